@@ -1,0 +1,234 @@
+"""Driving scenarios: typed, frozen configs over highway-env, and the one place that builds an env.
+
+`ScenarioConfig.to_highway_config()` is the only place where highway-env's config keys are written;
+every stage builds its environment with `make_env`. Each scenario is also registered with gymnasium as
+`drive/<name>-v0`, so SB3, rl-zoo3 and any gymnasium tool can use it directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from typing import Any, Literal, get_args
+
+import gymnasium as gym
+import numpy as np
+
+ScenarioName = Literal["highway", "highway-fast", "merge", "roundabout"]
+ObservationKind = Literal["kinematics", "image"]
+ActionKind = Literal["discrete", "continuous"]
+
+SCENARIOS: tuple[str, ...] = get_args(ScenarioName)
+OBSERVATIONS: tuple[str, ...] = get_args(ObservationKind)
+ACTIONS: tuple[str, ...] = get_args(ActionKind)
+
+# highway-env environment id behind each scenario.
+_HIGHWAY_ENV_IDS: dict[str, str] = {
+    "highway": "highway-v0",
+    "highway-fast": "highway-fast-v0",
+    "merge": "merge-v0",
+    "roundabout": "roundabout-v0",
+}
+# Scenarios whose road highway-env builds from lanes_count / vehicles_count / density.
+_TRAFFIC_KNOB_SCENARIOS = ("highway", "highway-fast")
+
+# The kinematics observation: one row per vehicle, ego first, then the nearest vehicles (sorted by
+# distance along the lane, behind included, because lane changes need the follower in the target lane).
+KINEMATICS_FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h", "lat_off", "ang_off")
+# Fixed normalisation ranges (m, m/s): every value maps linearly to [-1, 1]. Fixed rather than derived
+# from the road, so experts and learners can decode the observation without the simulator.
+KINEMATICS_RANGES: dict[str, tuple[float, float]] = {
+    "x": (-200.0, 200.0),
+    "y": (-20.0, 20.0),
+    "vx": (-80.0, 80.0),
+    "vy": (-80.0, 80.0),
+}
+LANE_WIDTH_M = 4.0  # highway-env's AbstractLane.DEFAULT_WIDTH
+CONTINUOUS_POLICY_FREQUENCY_HZ = 5
+IMAGE_SHAPE = (128, 64)  # width, height in pixels
+IMAGE_STACK = 4
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """A driving scenario: which highway-env road, what the policy sees and how it acts.
+
+    Fields left as None keep highway-env's own default for that scenario, so results stay comparable
+    with published ones.
+    """
+
+    name: ScenarioName = "highway-fast"
+    """Scenario: highway (highway-v0), highway-fast (highway-fast-v0), merge (merge-v0), roundabout."""
+    observation: ObservationKind = "kinematics"
+    """What the policy sees: kinematics (nearby vehicles' states) or image (stacked grayscale frames)."""
+    action: ActionKind = "discrete"
+    """How the policy acts: discrete meta-actions or continuous (acceleration, steering)."""
+    observed_vehicles: int = 15
+    """Rows of the kinematics observation: the ego plus the nearest vehicles (>= 10)."""
+    vehicles_count: int | None = None
+    """Other vehicles on the road (highway scenarios; default 50 for highway, 20 for highway-fast)."""
+    vehicles_density: float | None = None
+    """Traffic density multiplier (highway scenarios; default 1)."""
+    lanes_count: int | None = None
+    """Number of lanes (highway scenarios; default 4 for highway, 3 for highway-fast)."""
+    duration_s: float | None = None
+    """Episode length in seconds of simulated time (default 40 highway, 30 highway-fast)."""
+    policy_frequency_hz: int | None = None
+    """Decisions per second of simulated time (default 1 for discrete actions, 5 for continuous)."""
+    simulation_frequency_hz: int | None = None
+    """Simulation frames per second (default 15 highway, 5 highway-fast)."""
+    target_speeds_mps: tuple[float, ...] | None = None
+    """Cruise set-points of the discrete meta-actions in m/s (default highway-env's 20, 25, 30)."""
+
+    def __post_init__(self) -> None:
+        if self.name not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.name!r}: choose one of {', '.join(SCENARIOS)}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"unknown observation {self.observation!r}: choose one of {', '.join(OBSERVATIONS)}")
+        if self.action not in ACTIONS:
+            raise ValueError(f"unknown action {self.action!r}: choose one of {', '.join(ACTIONS)}")
+        if self.observed_vehicles < 10:
+            raise ValueError(f"observed_vehicles is {self.observed_vehicles}: use at least 10")
+        if self.name not in _TRAFFIC_KNOB_SCENARIOS:
+            for knob in ("vehicles_count", "vehicles_density", "lanes_count"):
+                if getattr(self, knob) is not None:
+                    raise ValueError(f"{knob} applies only to {' and '.join(_TRAFFIC_KNOB_SCENARIOS)}, not {self.name}")
+        for knob in ("vehicles_count", "lanes_count", "policy_frequency_hz", "simulation_frequency_hz"):
+            value = getattr(self, knob)
+            if value is not None and value < 1:
+                raise ValueError(f"{knob} is {value}: use a whole number of at least 1")
+        for knob in ("vehicles_density", "duration_s"):
+            value = getattr(self, knob)
+            if value is not None and not value > 0:
+                raise ValueError(f"{knob} is {value}: use a positive number")
+        if self.target_speeds_mps is not None:
+            speeds = tuple(float(s) for s in self.target_speeds_mps)
+            if len(speeds) < 2 or list(speeds) != sorted(speeds) or speeds[0] < 0:
+                raise ValueError("target_speeds_mps must be at least two increasing speeds >= 0, e.g. 10,15,20,25,30")
+            object.__setattr__(self, "target_speeds_mps", speeds)
+        if self.target_speeds_mps is not None and self.action != "discrete":
+            raise ValueError("target_speeds_mps applies to discrete meta-actions only")
+
+    @property
+    def env_id(self) -> str:
+        """The gymnasium id drive registers for this scenario."""
+        return f"drive/{self.name}-v0"
+
+    def replace(self, **changes: Any) -> ScenarioConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ScenarioConfig:
+        data = dict(data)
+        if data.get("target_speeds_mps") is not None:
+            data["target_speeds_mps"] = tuple(data["target_speeds_mps"])
+        return cls(**data)
+
+    def to_highway_config(self) -> dict[str, Any]:
+        """The highway-env config dict for this scenario, merged over the env's own defaults."""
+        defaults = _highway_env_class(self.name).default_config()
+        config: dict[str, Any] = {}
+        if self.observation == "kinematics":
+            config["observation"] = {
+                "type": "Kinematics",
+                "vehicles_count": self.observed_vehicles,
+                "features": list(KINEMATICS_FEATURES),
+                "features_range": {k: list(v) for k, v in KINEMATICS_RANGES.items()},
+                "absolute": False,
+                "normalize": True,
+                "clip": True,
+                "see_behind": True,
+                "order": "sorted",
+            }
+        else:
+            config["observation"] = {
+                "type": "GrayscaleObservation",
+                "observation_shape": IMAGE_SHAPE,
+                "stack_size": IMAGE_STACK,
+                "weights": [0.2989, 0.5870, 0.1140],
+                "scaling": 1.75,
+            }
+        if self.action == "discrete":
+            action = dict(defaults["action"], type="DiscreteMetaAction")
+            if self.target_speeds_mps is not None:
+                action["target_speeds"] = list(self.target_speeds_mps)
+        else:
+            action = {"type": "ContinuousAction", "longitudinal": True, "lateral": True, "clip": True}
+            # highway-env's 1 Hz default would hold one steering command for a whole second, which no
+            # lateral controller keeps stable at 30 m/s; continuous control decides 5 times a second.
+            config["policy_frequency"] = CONTINUOUS_POLICY_FREQUENCY_HZ
+        config["action"] = action
+        for key, value in (
+            ("vehicles_count", self.vehicles_count),
+            ("vehicles_density", self.vehicles_density),
+            ("lanes_count", self.lanes_count),
+            ("duration", self.duration_s),
+            ("policy_frequency", self.policy_frequency_hz),
+            ("simulation_frequency", self.simulation_frequency_hz),
+        ):
+            if value is not None:
+                config[key] = value
+        return config
+
+    def resolved(self) -> dict[str, Any]:
+        """Every highway-env setting in effect (defaults included), for records and model cards."""
+        config = _highway_env_class(self.name).default_config()
+        config.update(self.to_highway_config())
+        return config
+
+    @property
+    def target_speeds(self) -> np.ndarray:
+        """The meta-action cruise set-points in effect, m/s (discrete actions)."""
+        return np.asarray(self.resolved()["action"].get("target_speeds", _default_target_speeds()), dtype=float)
+
+    @property
+    def policy_dt_s(self) -> float:
+        return 1.0 / float(self.resolved()["policy_frequency"])
+
+
+def _default_target_speeds() -> np.ndarray:
+    from highway_env.vehicle.controller import MDPVehicle
+
+    return np.asarray(MDPVehicle.DEFAULT_TARGET_SPEEDS, dtype=float)
+
+
+def _highway_env_class(name: str) -> type:
+    import highway_env  # noqa: F401  (registers highway-env's ids)
+
+    spec = gym.spec(_HIGHWAY_ENV_IDS[name])
+    module, _, cls = str(spec.entry_point).partition(":")
+    return getattr(__import__(module, fromlist=[cls]), cls)
+
+
+def make_env(scenario: ScenarioConfig, render_mode: str | None = None) -> gym.Env:
+    """Build the gymnasium env for a scenario, with the standard wrappers (time limit, order enforcing)."""
+    return gym.make(scenario.env_id, render_mode=render_mode, **scenario.to_dict())
+
+
+def _make_highway_env(render_mode: str | None = None, **scenario_fields: Any) -> gym.Env:
+    """gymnasium entry point of the `drive/...` ids: keyword arguments are ScenarioConfig fields."""
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # offscreen rendering on headless machines
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    scenario = ScenarioConfig.from_dict(scenario_fields)
+    env_class = _highway_env_class(scenario.name)
+    return env_class(config=scenario.to_highway_config(), render_mode=render_mode)
+
+
+def register_envs() -> None:
+    """Register `drive/<scenario>-v0` for every scenario (idempotent)."""
+    for name in SCENARIOS:
+        env_id = f"drive/{name}-v0"
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point=_make_highway_env,
+            kwargs={"name": name},
+            # highway-env ends episodes itself through `duration` (truncated); no extra TimeLimit.
+            max_episode_steps=None,
+            disable_env_checker=True,
+        )

@@ -1,0 +1,86 @@
+"""Scripted experts and reference policies, all behind SB3's `predict(obs, state, episode_start, deterministic)`.
+
+| name     | actions    | reads               | what it is                                              |
+|----------|------------|---------------------|---------------------------------------------------------|
+| rule     | discrete   | observation         | IDM + MOBIL + gap/TTC check, mapped to meta-actions      |
+| pursuit  | continuous | observation         | IDM + MOBIL + Stanley lateral control, rate-limited      |
+| planner  | discrete   | simulator (copies)  | look-ahead over meta-actions, rule driver as rollout     |
+| vi       | discrete   | simulator (TTC MDP) | value iteration on highway-env's finite MDP              |
+| idle     | both       | nothing             | keeps lane and speed                                     |
+| random   | both       | nothing             | uniform random actions                                   |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from drive.envs import ScenarioConfig
+
+
+@dataclass(frozen=True)
+class ExpertSpec:
+    actions: tuple[str, ...]
+    observations: tuple[str, ...]
+    privileged: bool
+    summary: str
+
+
+EXPERTS: dict[str, ExpertSpec] = {
+    "rule": ExpertSpec(("discrete",), ("kinematics",), False, "IDM + MOBIL + gap/TTC check (meta-actions)"),
+    "pursuit": ExpertSpec(("continuous",), ("kinematics",), False, "IDM + MOBIL + Stanley steering"),
+    "planner": ExpertSpec(("discrete",), ("kinematics",), True, "look-ahead on simulator copies"),
+    "vi": ExpertSpec(("discrete",), ("kinematics", "image"), True, "value iteration on the TTC MDP"),
+    "idle": ExpertSpec(("discrete", "continuous"), ("kinematics", "image"), False, "keeps lane and speed"),
+    "random": ExpertSpec(("discrete", "continuous"), ("kinematics", "image"), False, "uniform random actions"),
+}
+
+
+def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
+    """Raise ValueError with what to do when `name` cannot drive `scenario`."""
+    if name not in EXPERTS:
+        raise ValueError(f"unknown expert {name!r}: choose one of {', '.join(EXPERTS)}")
+    spec = EXPERTS[name]
+    if scenario.action not in spec.actions:
+        fitting = [n for n, s in EXPERTS.items() if scenario.action in s.actions]
+        raise ValueError(
+            f"expert {name!r} drives {'/'.join(spec.actions)} actions, but the scenario uses {scenario.action} "
+            f"actions: pick --action {spec.actions[0]} or one of the experts {', '.join(fitting)}"
+        )
+    if scenario.observation not in spec.observations:
+        raise ValueError(
+            f"expert {name!r} decides from the kinematics observation, not from images: "
+            "use --expert vi, idle or random for image datasets"
+        )
+
+
+def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.random.Generator) -> Any:
+    """Build expert `name` for `scenario`; privileged experts keep a reference to `env`'s simulator."""
+    check_expert_fits(name, scenario)
+    resolved = scenario.resolved()
+    lanes = int(resolved.get("lanes_count", 2))
+    if name == "rule":
+        from drive.experts.rule import RuleExpert
+
+        return RuleExpert(lanes, scenario.target_speeds)
+    if name == "pursuit":
+        from drive.experts.pursuit import PursuitExpert
+
+        return PursuitExpert(lanes, scenario.policy_dt_s)
+    if name == "planner":
+        from drive.experts.planner import PlannerExpert
+        from drive.experts.rule import RuleExpert
+
+        return PlannerExpert(env, RuleExpert(lanes, scenario.target_speeds))
+    if name == "vi":
+        from drive.experts.vi import ValueIterationExpert
+
+        return ValueIterationExpert(env)
+    from drive.experts.reference import IdlePolicy, RandomPolicy
+
+    if name == "idle":
+        return IdlePolicy(env.action_space)
+    return RandomPolicy(env.action_space, rng=rng)

@@ -1,0 +1,83 @@
+"""`rule`: IDM car following, MOBIL lane choice and a gap/TTC check, mapped to highway-env meta-actions.
+
+Decides from the kinematics observation alone (no simulator state, no memory), so its action is a
+function of what a learner sees and can be imitated exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drive.experts.lane_choice import LaneChoiceConfig, choose_lane, lane_change_is_safe
+from drive.experts.scene import Neighbour, Scene, idm_acceleration, time_to_collision_s
+
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class RuleConfig:
+    """Thresholds of the rule driver."""
+
+    lane_choice: LaneChoiceConfig = field(default_factory=LaneChoiceConfig)
+    brake_ttc_s: float = 5.0
+    """Slow down when the time to collision with the leader falls below this."""
+    brake_headway_s: float = 1.0
+    """Slow down when the gap to the leader, as time at the ego's speed, falls below this."""
+    speed_up_headway_s: float = 1.6
+    """Speed up only if, at the next set-point, the gap would still be at least this long."""
+
+
+class RuleExpert:
+    """Meta-action driver (discrete actions) built on IDM and MOBIL; see the module docstring."""
+
+    def __init__(self, lanes_count: int, target_speeds_mps: np.ndarray, config: RuleConfig | None = None):
+        self.lanes_count = lanes_count
+        self.target_speeds_mps = np.asarray(target_speeds_mps, dtype=float)
+        self.config = config or RuleConfig()
+
+    def act(self, obs: np.ndarray) -> int:
+        """One meta-action index for one (rows, features) kinematics observation."""
+        scene = Scene.from_observation(obs, self.lanes_count)
+        cfg = self.config
+        v = scene.speed_mps
+        leader = scene.leader(scene.lane)
+        set_point = int(np.argmin(np.abs(self.target_speeds_mps - v)))
+        ttc = time_to_collision_s(v, leader)
+        too_close = leader is not None and (ttc < cfg.brake_ttc_s or leader.gap_m < cfg.brake_headway_s * v)
+
+        target_lane = choose_lane(scene, cfg.lane_choice)
+        if too_close and target_lane == scene.lane and set_point == 0 and scene.centred:
+            # Already at the slowest set-point and still closing: escape to any safe side lane.
+            for lane in (scene.lane + 1, scene.lane - 1):
+                if 0 <= lane < self.lanes_count and lane_change_is_safe(scene, lane, cfg.lane_choice):
+                    target_lane = lane
+                    break
+        if too_close and (target_lane == scene.lane or set_point > 0 and ttc < 0.5 * cfg.brake_ttc_s):
+            return SLOWER
+        if target_lane < scene.lane:
+            return LANE_LEFT
+        if target_lane > scene.lane:
+            return LANE_RIGHT
+        if set_point + 1 < len(self.target_speeds_mps):
+            faster = float(self.target_speeds_mps[set_point + 1])
+            if leader is None or (
+                leader.gap_m >= cfg.speed_up_headway_s * faster
+                and time_to_collision_s(faster, leader) >= cfg.brake_ttc_s
+                and idm_acceleration(faster, leader, cfg.lane_choice.desired_speed_mps) > 0.0
+            ):
+                return FASTER
+        if leader is not None and set_point > 0 and self._wants_slower(v, leader):
+            return SLOWER
+        return IDLE
+
+    def _wants_slower(self, speed_mps: float, leader: Neighbour) -> bool:
+        return idm_acceleration(speed_mps, leader, self.config.lane_choice.desired_speed_mps) < -2.0
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """SB3's PolicyPredictor interface; accepts one observation or a batch."""
+        obs = np.asarray(observation)
+        if obs.ndim == 3:
+            return np.array([self.act(o) for o in obs], dtype=np.int64), state
+        return np.int64(self.act(obs)), state

@@ -1,0 +1,141 @@
+"""What a scripted driver reads from the kinematics observation: lanes, leaders, followers, gaps.
+
+Decoding uses only the observation and the scenario's fixed normalisation ranges, so an expert built
+on a `Scene` decides from exactly what a learner sees.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drive.envs import KINEMATICS_FEATURES, KINEMATICS_RANGES, LANE_WIDTH_M
+
+VEHICLE_LENGTH_M = 5.0  # highway-env's Vehicle.LENGTH
+_COL = {name: i for i, name in enumerate(KINEMATICS_FEATURES)}
+# A vehicle occupies every lane whose centre is within half a lane plus half a car width (2 m wide),
+# less a margin: a car straddling a lane line blocks both lanes.
+_OCCUPANCY_M = 0.5 * LANE_WIDTH_M + 0.8
+
+
+def _decode(column: np.ndarray, feature: str) -> np.ndarray:
+    lo, hi = KINEMATICS_RANGES[feature]
+    return lo + (column + 1.0) * 0.5 * (hi - lo)
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """Another vehicle relative to the ego: gap bumper to bumper (m, >= 0) and its speed (m/s)."""
+
+    gap_m: float
+    speed_mps: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The ego and its neighbours, decoded from one kinematics observation (straight multi-lane road).
+
+    Attributes:
+        speed_mps: ego forward speed.
+        y_m: ego lateral position; lane k's centre is at k * LANE_WIDTH_M.
+        heading_rad: ego heading relative to the road direction.
+        lat_off_m, ang_off_rad: ego offset from its current lane's centre line, and heading error.
+        lane: ego's current lane index (0 = leftmost).
+        lanes_count: lanes on the road.
+        others: (n, 4) array of dx (m, ahead > 0), y (m, absolute), vx (m/s, absolute), vy for each present vehicle.
+    """
+
+    speed_mps: float
+    y_m: float
+    heading_rad: float
+    lat_off_m: float
+    ang_off_rad: float
+    lane: int
+    lanes_count: int
+    others: np.ndarray
+
+    @classmethod
+    def from_observation(cls, obs: np.ndarray, lanes_count: int) -> Scene:
+        obs = np.asarray(obs, dtype=np.float64)
+        ego = obs[0]
+        y = float(_decode(ego[_COL["y"]], "y"))
+        vx = float(_decode(ego[_COL["vx"]], "vx"))
+        vy = float(_decode(ego[_COL["vy"]], "vy"))
+        heading = math.atan2(float(ego[_COL["sin_h"]]), float(ego[_COL["cos_h"]]))
+        lane = int(min(max(round(y / LANE_WIDTH_M), 0), lanes_count - 1))
+        rows = obs[1:][obs[1:, _COL["presence"]] > 0.5]
+        others = np.stack(
+            [
+                _decode(rows[:, _COL["x"]], "x"),
+                y + _decode(rows[:, _COL["y"]], "y"),
+                vx + _decode(rows[:, _COL["vx"]], "vx"),
+                vy + _decode(rows[:, _COL["vy"]], "vy"),
+            ],
+            axis=1,
+        ) if len(rows) else np.zeros((0, 4))
+        return cls(
+            speed_mps=math.hypot(vx, vy),
+            y_m=y,
+            heading_rad=heading,
+            lat_off_m=float(ego[_COL["lat_off"]]),
+            ang_off_rad=float(ego[_COL["ang_off"]]),
+            lane=lane,
+            lanes_count=lanes_count,
+            others=others,
+        )
+
+    @property
+    def centred(self) -> bool:
+        """True when the ego is close to a lane centre, i.e. not in the middle of a lane change."""
+        return abs(self.y_m - self.lane * LANE_WIDTH_M) < 1.0
+
+    def _in_lane(self, lane: int) -> np.ndarray:
+        return np.abs(self.others[:, 1] - lane * LANE_WIDTH_M) < _OCCUPANCY_M
+
+    def leader(self, lane: int) -> Neighbour | None:
+        """Nearest vehicle ahead of the ego's front bumper in `lane`, or None."""
+        mask = self._in_lane(lane) & (self.others[:, 0] > 0.0)
+        if not mask.any():
+            return None
+        i = int(np.argmin(np.where(mask, self.others[:, 0], np.inf)))
+        return Neighbour(max(self.others[i, 0] - VEHICLE_LENGTH_M, 0.0), float(self.others[i, 2]))
+
+    def follower(self, lane: int) -> Neighbour | None:
+        """Nearest vehicle behind the ego in `lane` (alongside counts as gap 0), or None."""
+        mask = self._in_lane(lane) & (self.others[:, 0] <= 0.0)
+        if not mask.any():
+            return None
+        i = int(np.argmax(np.where(mask, self.others[:, 0], -np.inf)))
+        return Neighbour(max(-self.others[i, 0] - VEHICLE_LENGTH_M, 0.0), float(self.others[i, 2]))
+
+
+def idm_acceleration(
+    speed_mps: float,
+    leader: Neighbour | None,
+    desired_speed_mps: float,
+    *,
+    max_accel_mps2: float = 3.0,
+    comfort_decel_mps2: float = 5.0,
+    min_gap_m: float = 5.0,
+    headway_s: float = 1.5,
+    delta: float = 4.0,
+) -> float:
+    """Intelligent Driver Model acceleration (Treiber et al. 2000), m/s^2."""
+    free = 1.0 - (max(speed_mps, 0.0) / max(desired_speed_mps, 0.1)) ** delta
+    if leader is None:
+        return max_accel_mps2 * free
+    closing = speed_mps - leader.speed_mps
+    desired_gap = min_gap_m + max(
+        0.0, speed_mps * headway_s + speed_mps * closing / (2.0 * math.sqrt(max_accel_mps2 * comfort_decel_mps2))
+    )
+    return max_accel_mps2 * (free - (desired_gap / max(leader.gap_m, 0.1)) ** 2)
+
+
+def time_to_collision_s(speed_mps: float, leader: Neighbour | None) -> float:
+    """Constant-speed time until the ego reaches its leader's rear bumper; inf when not closing."""
+    if leader is None:
+        return math.inf
+    closing = speed_mps - leader.speed_mps
+    return leader.gap_m / closing if closing > 1e-6 else math.inf

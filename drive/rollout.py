@@ -1,0 +1,197 @@
+"""The one episode loop, and the engine that runs whole episodes in worker processes.
+
+`run_episode` drives any SB3-style predictor (expert or learned policy) through one seeded episode and
+returns a validated `Episode`. `run_episodes` runs many seeds on N processes, one whole episode per task
+(no per-step messaging), and yields them in seed order, so results do not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from drive.envs import ScenarioConfig, make_env
+
+logger = logging.getLogger(__name__)
+
+# Ego signals recorded at every policy step, with their units.
+EGO_SIGNALS: dict[str, str] = {
+    "speed_mps": "m/s",
+    "accel_mps2": "m/s^2",
+    "heading_rad": "rad",
+    "x_m": "m",
+    "y_m": "m",
+    "lane": "lane index, 0 = leftmost",
+    "on_road": "bool",
+    "crashed": "bool, after the step",
+}
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One recorded episode: equal-length arrays, one row per policy step.
+
+    Attributes:
+        seed: the scenario seed passed to `reset`.
+        observations: (T, *obs_shape) observation before each action (float32, or uint8 for images).
+        actions: (T,) int64 meta-actions or (T, 2) float32 [accel, steer] in [-1, 1].
+        rewards: (T,) float32 reward after each action.
+        terminated, truncated: (T,) bool flags after each action (only the last row can be True).
+        ego: name -> (T,) array of the ego's signals (see EGO_SIGNALS); the state seen by the action,
+            except `crashed`, which is after it.
+    """
+
+    seed: int
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    ego: dict[str, np.ndarray]
+
+    def __post_init__(self) -> None:
+        n = len(self.actions)
+        if n == 0:
+            raise ValueError(f"episode {self.seed} has no steps")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray) and len(value) != n:
+                raise ValueError(f"episode {self.seed}: {f.name} has {len(value)} rows, actions have {n}")
+        for name, values in self.ego.items():
+            if len(values) != n:
+                raise ValueError(f"episode {self.seed}: ego signal {name} has {len(values)} rows, actions have {n}")
+        done = self.terminated | self.truncated
+        if done[:-1].any():
+            raise ValueError(f"episode {self.seed} continues after it ended")
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @property
+    def crashed(self) -> bool:
+        return bool(self.ego["crashed"][-1])
+
+    @property
+    def episode_return(self) -> float:
+        return float(self.rewards.sum())
+
+
+def _ego_state(env: gym.Env) -> dict[str, float]:
+    vehicle = env.unwrapped.vehicle
+    return {
+        "speed_mps": float(vehicle.speed),
+        "accel_mps2": float(vehicle.action.get("acceleration", 0.0)),
+        "heading_rad": float(vehicle.heading),
+        "x_m": float(vehicle.position[0]),
+        "y_m": float(vehicle.position[1]),
+        "lane": int(vehicle.lane_index[2]) if vehicle.lane_index is not None else -1,
+        "on_road": bool(vehicle.on_road),
+    }
+
+
+def run_episode(env: gym.Env, policy: Any, seed: int, *, deterministic: bool = True) -> Episode:
+    """Drive `policy` through the episode that `env.reset(seed=seed)` starts, until it ends."""
+    obs, _ = env.reset(seed=seed)
+    observations, actions, rewards, terminated, truncated = [], [], [], [], []
+    ego: dict[str, list] = {name: [] for name in EGO_SIGNALS}
+    state, episode_start = None, np.ones((1,), dtype=bool)
+    done = False
+    while not done:
+        action, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+        episode_start = np.zeros((1,), dtype=bool)
+        for name, value in _ego_state(env).items():
+            ego[name].append(value)
+        next_obs, reward, term, trunc, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        terminated.append(term)
+        truncated.append(trunc)
+        ego["crashed"].append(bool(info["crashed"]))
+        obs, done = next_obs, term or trunc
+    discrete = isinstance(env.action_space, gym.spaces.Discrete)
+    return Episode(
+        seed=seed,
+        observations=np.asarray(observations, dtype=env.observation_space.dtype),
+        actions=np.asarray(actions, dtype=np.int64 if discrete else np.float32).reshape(
+            (len(actions),) if discrete else (len(actions), -1)
+        ),
+        rewards=np.asarray(rewards, dtype=np.float32),
+        terminated=np.asarray(terminated, dtype=bool),
+        truncated=np.asarray(truncated, dtype=bool),
+        ego={
+            name: np.asarray(values, dtype=bool if name in ("crashed", "on_road") else np.int64 if name == "lane" else np.float64)
+            for name, values in ego.items()
+        },
+    )
+
+
+@dataclass(frozen=True)
+class ExpertSource:
+    """Picklable description of who drives: a scripted expert or reference policy by name."""
+
+    name: str
+
+    def build(self, scenario: ScenarioConfig, env: gym.Env, seed: int) -> Any:
+        from drive.experts import make_expert
+
+        # The random policy draws from a generator tied to the episode seed, so the same seed gives
+        # the same actions whichever worker runs it.
+        return make_expert(self.name, scenario, env, rng=np.random.default_rng([seed, 0x5EED]))
+
+
+_worker_env: dict[str, Any] = {}
+
+
+def _init_worker(scenario: ScenarioConfig) -> None:
+    import drive  # noqa: F401  (registers the gymnasium ids in a spawned process)
+
+    _worker_env["scenario"] = scenario
+    _worker_env["env"] = make_env(scenario)
+
+
+def _run_in_worker(task: tuple[Any, int]) -> Episode:
+    source, seed = task
+    env, scenario = _worker_env["env"], _worker_env["scenario"]
+    return run_episode(env, source.build(scenario, env, seed), seed)
+
+
+def run_episodes(
+    scenario: ScenarioConfig,
+    source: Any,
+    seeds: Sequence[int],
+    *,
+    n_workers: int = 1,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> Iterator[Episode]:
+    """Run one episode per seed and yield them in seed order.
+
+    Args:
+        scenario: the scenario every episode uses.
+        source: picklable object whose `build(scenario, env, seed)` returns the predictor for one episode.
+        seeds: scenario seeds, in the order episodes are yielded.
+        n_workers: worker processes; 1 runs in this process.
+        on_episode: called with each episode as it is yielded (progress bars).
+    """
+    if n_workers < 1:
+        raise ValueError(f"n_workers is {n_workers}: use at least 1")
+    if n_workers == 1 or len(seeds) <= 1:
+        _init_worker(scenario)
+        for seed in seeds:
+            episode = _run_in_worker((source, seed))
+            if on_episode:
+                on_episode(episode)
+            yield episode
+        return
+    context = mp.get_context("spawn")  # no inherited torch/threads state; identical in every worker
+    with context.Pool(n_workers, initializer=_init_worker, initargs=(scenario,)) as pool:
+        for episode in pool.imap(_run_in_worker, [(source, s) for s in seeds], chunksize=1):
+            if on_episode:
+                on_episode(episode)
+            yield episode

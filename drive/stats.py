@@ -1,0 +1,30 @@
+"""Interval estimates shared by benchmarks, evaluation and reports: Wilson for rates, bootstrap for means."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def wilson_interval(successes: int, n: int, confidence_z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval for a binomial rate (95% by default); (0, 1) when n is 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    z2 = confidence_z**2
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = confidence_z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def bootstrap_interval(
+    values: np.ndarray, *, rng: np.random.Generator, n_resamples: int = 2000, confidence: float = 0.95
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean over independent samples (episodes)."""
+    values = np.asarray(values, dtype=float)
+    if len(values) == 0:
+        return math.nan, math.nan
+    means = values[rng.integers(0, len(values), size=(n_resamples, len(values)))].mean(axis=1)
+    alpha = (1 - confidence) / 2
+    return float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha))
