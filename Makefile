@@ -1,0 +1,46 @@
+# Set-up and entry points. `make demo` and `make test` do all set-up on a fresh machine with Python 3.12.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+# python3.12 from PATH, else pyenv's 3.12 build.
+PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/local/bin/python3.12 /usr/bin/python3.12; do \
+	if command -v $$p >/dev/null 2>&1 && $$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1; then echo $$p; break; fi; done)
+export HF_HUB_OFFLINE := 1
+export PYTHONWARNINGS := ignore::DeprecationWarning
+# FFmpeg 5.1 libraries let torchcodec load (LeRobot otherwise falls back to PyAV after a long warning).
+FFMPEG_LIBS := libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8
+
+.PHONY: demo test test-slow bench install sysdeps clean
+
+$(VENV)/.installed: pyproject.toml
+	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install python3.12 or set PYTHON312=/path/to/python3.12"; exit 1; }
+	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' || true
+	set -o pipefail; $(PY) -m pip install -q -e '.[test]' 2>&1 | { grep -v '^WARNING: Location' || true; }
+	touch $@
+
+sysdeps:
+	@if ! ldconfig -p | grep -q 'libavcodec.so.59'; then \
+		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(FFMPEG_LIBS) >/dev/null; \
+		else echo "note: FFmpeg 5.1 libraries missing ($(FFMPEG_LIBS)); LeRobot falls back to PyAV"; fi; \
+	fi
+
+install: sysdeps $(VENV)/.installed
+
+demo: install
+	$(VENV)/bin/drive collect --scenario highway-fast --expert rule --episodes 20 --workers 2 \
+		--out datasets/demo-highway-fast-rule --overwrite
+	$(VENV)/bin/drive dataset info datasets/demo-highway-fast-rule
+
+test: install
+	$(PY) -m pytest -q
+
+test-slow: install
+	$(PY) -m pytest -q -m slow
+
+bench: install
+	$(PY) tools/bench/experts.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

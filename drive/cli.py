@@ -1,0 +1,186 @@
+"""The `drive` command: one subcommand per pipeline stage.
+
+Examples:
+    drive collect --scenario highway-fast --expert rule --episodes 200 --seed 0 \\
+        --out datasets/highway-fast-rule --workers 2
+    drive collect --scenario highway-fast --expert pursuit --action continuous --episodes 100 \\
+        --out datasets/highway-fast-pursuit
+    drive collect --scenario highway-fast --expert rule --episodes 400 --out datasets/highway-fast-rule --resume
+    drive collect --scenario highway --expert rule --target-speeds 10,15,20,25,30 --out datasets/highway-slow-ok
+    drive dataset info datasets/highway-fast-rule
+    python -m drive --help
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import logging
+import sys
+import textwrap
+from pathlib import Path
+
+from drive.envs import ACTIONS, OBSERVATIONS, SCENARIOS, ScenarioConfig
+
+logger = logging.getLogger("drive")
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    """Attribute docstrings of a dataclass (the string literal under each field), for --help texts."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    docs: dict[str, str] = {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    for node, following in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            if isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
+                docs[node.target.id] = " ".join(str(following.value.value).split())
+    return docs
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors that point at --help instead of dumping the usage."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
+    docs = _field_docs(ScenarioConfig)
+    group = parser.add_argument_group("scenario")
+    group.add_argument("--scenario", choices=SCENARIOS, default="highway-fast", help=docs["name"] + " (default: %(default)s)")
+    group.add_argument("--observation", choices=OBSERVATIONS, default="kinematics", help=docs["observation"] + " (default: %(default)s)")
+    group.add_argument("--action", choices=ACTIONS, default=None, help=docs["action"] + " (default: the expert's kind, else discrete)")
+    group.add_argument("--observed-vehicles", type=int, default=15, help=docs["observed_vehicles"] + " (default: %(default)s)")
+    group.add_argument("--vehicles", type=int, dest="vehicles_count", help=docs["vehicles_count"])
+    group.add_argument("--density", type=float, dest="vehicles_density", help=docs["vehicles_density"])
+    group.add_argument("--lanes", type=int, dest="lanes_count", help=docs["lanes_count"])
+    group.add_argument("--duration", type=float, dest="duration_s", help=docs["duration_s"])
+    group.add_argument("--policy-frequency", type=int, dest="policy_frequency_hz", help=docs["policy_frequency_hz"])
+    group.add_argument("--simulation-frequency", type=int, dest="simulation_frequency_hz", help=docs["simulation_frequency_hz"])
+    group.add_argument("--target-speeds", dest="target_speeds_mps", help=docs["target_speeds_mps"] + "; comma-separated, e.g. 10,15,20,25,30")
+
+
+def _scenario_from_args(args: argparse.Namespace, default_action: str = "discrete") -> ScenarioConfig:
+    speeds = None
+    if args.target_speeds_mps:
+        try:
+            speeds = tuple(float(s) for s in args.target_speeds_mps.split(","))
+        except ValueError:
+            raise ValueError(f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers") from None
+    return ScenarioConfig(
+        name=args.scenario,
+        observation=args.observation,
+        action=args.action or default_action,
+        observed_vehicles=args.observed_vehicles,
+        vehicles_count=args.vehicles_count,
+        vehicles_density=args.vehicles_density,
+        lanes_count=args.lanes_count,
+        duration_s=args.duration_s,
+        policy_frequency_hz=args.policy_frequency_hz,
+        simulation_frequency_hz=args.simulation_frequency_hz,
+        target_speeds_mps=speeds,
+    )
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from drive.collect import CollectConfig, collect
+    from drive.experts import EXPERTS
+
+    expert_actions = EXPERTS[args.expert].actions if args.expert in EXPERTS else ("discrete",)
+    config = CollectConfig(
+        scenario=_scenario_from_args(args, default_action=expert_actions[0]),
+        expert=args.expert,
+        n_episodes=args.episodes,
+        seed=args.seed,
+        out=Path(args.out) if args.out else Path("datasets") / f"{args.scenario}-{args.expert}",
+        n_workers=args.workers,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        commit_every=args.commit_every,
+        progress=not args.no_progress,
+    )
+    result = collect(config)
+    print(f"{result.path}: added {result.n_added} episodes ({result.n_frames_added} frames) in {result.seconds:.1f} s; "
+          f"{result.n_episodes} episodes in total")
+    return 0
+
+
+def _cmd_dataset_info(args: argparse.Namespace) -> int:
+    from drive.dataset import load_demonstrations, summarize
+
+    summary = summarize(load_demonstrations(Path(args.path)))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"dataset     {args.path}")
+    print(f"expert      {summary['expert']} on {summary['scenario']}")
+    print(f"episodes    {summary['episodes']}")
+    print(f"frames      {summary['frames']}")
+    print(f"return      {summary['return_mean']:.2f} ± {summary['return_std']:.2f} (min {summary['return_min']:.2f}, max {summary['return_max']:.2f})")
+    print(f"collisions  {summary['collisions']} ({100 * summary['collision_rate']:.1f}% of episodes)")
+    print(f"speed       {summary['mean_speed_mps']:.2f} m/s mean")
+    if "action_histogram" in summary:
+        names = ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"]
+        total = max(sum(summary["action_histogram"]), 1)
+        print("actions     " + ", ".join(
+            f"{names[i] if i < len(names) else i}: {c} ({100 * c / total:.0f}%)" for i, c in enumerate(summary["action_histogram"])
+        ))
+    else:
+        print(f"actions     min {summary['action_min']}, max {summary['action_max']}, mean {summary['action_mean']}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from drive.collect import CollectConfig
+
+    parser = _Parser(
+        prog="drive", description="Imitation-then-RL driving on highway-env.",
+        epilog=__doc__.split("Examples:")[1] if __doc__ else None,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    docs = _field_docs(CollectConfig)
+    collect = commands.add_parser("collect", help="record an expert's demonstrations as a LeRobot dataset")
+    collect.add_argument("--expert", default="rule", help=docs["expert"] + " (default: %(default)s)")
+    collect.add_argument("--episodes", type=int, default=200, help=docs["n_episodes"] + " (default: %(default)s)")
+    collect.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
+    collect.add_argument("--out", help=docs["out"] + " (default: datasets/SCENARIO-EXPERT)")
+    collect.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
+    collect.add_argument("--resume", action="store_true", help=docs["resume"])
+    collect.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    collect.add_argument("--commit-every", type=int, default=25, help=docs["commit_every"] + " (default: %(default)s)")
+    collect.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_scenario_options(collect)
+    collect.set_defaults(func=_cmd_collect)
+
+    dataset = commands.add_parser("dataset", help="inspect datasets")
+    dataset_commands = dataset.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    info = dataset_commands.add_parser("info", help="episodes, frames, actions, returns and collisions of a dataset")
+    info.add_argument("path", help="dataset directory")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    info.set_defaults(func=_cmd_dataset_info)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from drive.dataset import DatasetError
+
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, DatasetError, FileNotFoundError, PermissionError) as error:
+        print(f"drive {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"drive {args.command}: interrupted; committed episodes are kept (resume with --resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""`drive collect`: record an expert's demonstrations as a LeRobot dataset, crash-safe and resumable."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+import drive
+from drive.dataset import DatasetError, DatasetSpec, read_metadata, recover, write_episodes
+from drive.envs import ScenarioConfig, make_env
+from drive.experts import check_expert_fits
+from drive.rollout import Episode, ExpertSource, run_episodes
+from drive.seeding import scenario_seeds
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Which expert drives which scenario, how many episodes, and where the dataset goes."""
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    expert: str = "rule"
+    """Who drives: rule, pursuit, planner, vi, idle or random."""
+    n_episodes: int = 200
+    """Episodes in the finished dataset (with --resume: the total, counting those already recorded)."""
+    seed: int = 0
+    """First training seed; episode i uses training seed `seed + i`."""
+    out: Path = Path("datasets/highway-fast-rule")
+    """Dataset directory (a LeRobot v3 dataset)."""
+    n_workers: int = 1
+    """Worker processes running episodes; the dataset is the same for any count."""
+    resume: bool = False
+    """Add the missing episodes to an existing dataset, skipping seeds already recorded."""
+    overwrite: bool = False
+    """Delete an existing dataset at `out` first."""
+    commit_every: int = 25
+    """Episodes per crash-safe commit: a killed run loses at most the episodes since the last one."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        check_expert_fits(self.expert, self.scenario)
+        for name in ("n_episodes", "n_workers", "commit_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name.replace('n_', '')} is {getattr(self, name)}: use at least 1")
+        if self.seed < 0:
+            raise ValueError(f"seed is {self.seed}: use a seed >= 0")
+        if self.resume and self.overwrite:
+            raise ValueError("--resume and --overwrite contradict each other: pick one")
+
+
+@dataclass(frozen=True)
+class CollectResult:
+    path: Path
+    n_added: int
+    n_episodes: int
+    n_frames_added: int
+    seconds: float
+
+
+def _dataset_spec(config: CollectConfig) -> DatasetSpec:
+    env = make_env(config.scenario)
+    try:
+        obs_shape = tuple(env.observation_space.shape)
+        discrete = config.scenario.action == "discrete"
+        return DatasetSpec(
+            fps=int(config.scenario.resolved()["policy_frequency"]),
+            observation_shape=obs_shape,
+            image_shape=(obs_shape[2], obs_shape[1]) if config.scenario.observation == "image" else None,
+            action_kind=config.scenario.action,
+            action_dim=1 if discrete else int(env.action_space.shape[0]),
+            n_actions=int(env.action_space.n) if discrete else None,
+            metadata={
+                "drive_version": drive.__version__,
+                "scenario": config.scenario.to_dict(),
+                "highway_env_config": config.scenario.resolved(),
+                "expert": config.expert,
+                "first_seed": config.seed,
+            },
+        )
+    finally:
+        env.close()
+
+
+def _prepare_output(config: CollectConfig) -> list[int]:
+    """Check the output directory and return the seeds still to record."""
+    out = Path(config.out)
+    recover(out)
+    wanted = scenario_seeds("train", config.seed, config.n_episodes)
+    if out.exists() and any(out.iterdir()):
+        if config.overwrite:
+            shutil.rmtree(out)
+            return wanted
+        if not config.resume:
+            raise DatasetError(f"{out} already holds a dataset: pass --resume to add to it or --overwrite to replace it")
+        meta = read_metadata(out)
+        if meta["scenario"] != config.scenario.to_dict() or meta["expert"] != config.expert:
+            raise DatasetError(
+                f"{out} was recorded with expert {meta['expert']!r} on {meta['scenario']['name']!r} with other "
+                "settings: resume with the same options, or use --overwrite or another --out"
+            )
+        done = set(meta["seeds"])
+        return [s for s in wanted if s not in done]
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.parent / f".{out.name}.probe"
+        probe.touch()
+        probe.unlink()
+    except OSError as error:
+        raise DatasetError(f"cannot write to {out.parent} ({error.strerror}): choose another --out") from error
+    if out.exists():
+        out.rmdir()  # an empty directory: the dataset is created fresh
+    return wanted
+
+
+def collect(config: CollectConfig) -> CollectResult:
+    """Record `config.expert` on `config.scenario` into the LeRobot dataset at `config.out`."""
+    seeds = _prepare_output(config)
+    spec = _dataset_spec(config)
+    task = f"drive {config.scenario.name}: {config.expert} expert"
+    start = time.perf_counter()
+    pending: list[Episode] = []
+    frames = 0
+    bar = tqdm(total=len(seeds), unit="ep", desc=f"collect {config.expert}", disable=not config.progress)
+    for episode in run_episodes(config.scenario, ExpertSource(config.expert), seeds, n_workers=config.n_workers):
+        pending.append(episode)
+        frames += len(episode)
+        elapsed = max(time.perf_counter() - start, 1e-9)
+        bar.set_postfix_str(f"{frames / elapsed:.0f} frames/s")
+        bar.update(1)
+        if len(pending) >= config.commit_every:
+            write_episodes(config.out, spec, pending, task)
+            pending = []
+    write_episodes(config.out, spec, pending, task)
+    bar.close()
+    seconds = time.perf_counter() - start
+    n_total = len(read_metadata(config.out)["seeds"]) if Path(config.out).exists() else 0
+    logger.info("recorded %d episodes (%d frames) in %.1f s into %s", len(seeds), frames, seconds, config.out)
+    return CollectResult(Path(config.out), len(seeds), n_total, frames, seconds)

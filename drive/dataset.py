@@ -1,0 +1,303 @@
+"""Demonstration datasets in LeRobot's v3 format; the only module that talks to LeRobot's API.
+
+Writes go through `LeRobotDataset.create` / `.resume` / `.finalize`. LeRobot only writes episode
+metadata at `finalize()`, so a writer killed mid-way leaves a dataset that does not load. drive commits
+in batches instead: each batch is written into a staging copy of the dataset (immutable data files are
+hard links, the small mutable metadata files are copied), finalized there, then swapped in by two
+renames. A killed run therefore leaves the last committed dataset, which loads and can be resumed;
+`recover()` (run by every open) finishes or discards an interrupted swap.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import os
+import shutil
+import warnings
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drive.rollout import EGO_SIGNALS, Episode
+
+logger = logging.getLogger(__name__)
+
+DRIVE_META = "meta/drive.json"
+REPO_PREFIX = "drive/"
+# Top-level metadata files that LeRobot rewrites in place; everything else it writes once.
+_MUTABLE_META = {"info.json", "stats.json", "tasks.parquet", "drive.json"}
+_COMPLETE_MARK = ".drive-complete"
+# observation.state of image datasets: the ego's signals (the image is the observation proper).
+_STATE_SIGNALS = [name for name in EGO_SIGNALS if name != "crashed"]
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be used as asked; the message says what to do."""
+
+
+def _lerobot():
+    """Import LeRobot's dataset class quietly (torchcodec prints a long warning without FFmpeg)."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        import datasets
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    datasets.disable_progress_bars()  # drive shows its own progress; per-episode "Map" bars are noise
+    logging.getLogger("lerobot").setLevel(logging.WARNING)
+    return LeRobotDataset
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What every frame of a dataset holds, and what made it."""
+
+    fps: int
+    observation_shape: tuple[int, ...]
+    image_shape: tuple[int, ...] | None  # (H, W) of one grayscale frame, for image observations
+    action_kind: str  # "discrete" or "continuous"
+    action_dim: int  # 1 for meta-actions, 2 for [accel, steer]
+    n_actions: int | None  # meta-actions count, discrete only
+    metadata: dict[str, Any]  # scenario config, expert, drive version, ...
+
+    def lerobot_features(self) -> dict[str, dict]:
+        state_dim = int(np.prod(self.observation_shape)) if self.image_shape is None else len(_STATE_SIGNALS)
+        features: dict[str, dict] = {
+            "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
+            "action": {
+                "dtype": "int64" if self.action_kind == "discrete" else "float32",
+                "shape": (self.action_dim,),
+                "names": ["meta_action"] if self.action_kind == "discrete" else ["acceleration", "steering"],
+            },
+            "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+            "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+            "next.crashed": {"dtype": "bool", "shape": (1,), "names": None},
+            "episode.seed": {"dtype": "int64", "shape": (1,), "names": None},
+        }
+        for name in _STATE_SIGNALS:
+            dtype = "bool" if name == "on_road" else "int64" if name == "lane" else "float32"
+            features[f"ego.{name}"] = {"dtype": dtype, "shape": (1,), "names": None}
+        if self.image_shape is not None:
+            h, w = self.image_shape
+            features["observation.image"] = {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channel"]}
+        return features
+
+
+def _frames(episode: Episode, spec: DatasetSpec, task: str) -> Iterable[dict]:
+    done = episode.terminated | episode.truncated
+    for t in range(len(episode)):
+        frame: dict[str, Any] = {
+            "action": np.atleast_1d(episode.actions[t]).astype(np.int64 if spec.action_kind == "discrete" else np.float32),
+            "next.reward": np.array([episode.rewards[t]], dtype=np.float32),
+            "next.done": np.array([done[t]], dtype=bool),
+            "next.crashed": np.array([episode.ego["crashed"][t]], dtype=bool),
+            "episode.seed": np.array([episode.seed], dtype=np.int64),
+            "task": task,
+        }
+        for name in _STATE_SIGNALS:
+            dtype = bool if name == "on_road" else np.int64 if name == "lane" else np.float32
+            frame[f"ego.{name}"] = np.array([episode.ego[name][t]], dtype=dtype)
+        if spec.image_shape is None:
+            frame["observation.state"] = episode.observations[t].reshape(-1).astype(np.float32)
+        else:
+            frame["observation.state"] = np.array([episode.ego[n][t] for n in _STATE_SIGNALS], dtype=np.float32)
+            # The newest frame of highway-env's (stack, W, H) grayscale stack, stored as an RGB image.
+            newest = episode.observations[t][-1].T  # (H, W)
+            frame["observation.image"] = np.repeat(newest[:, :, None], 3, axis=2).astype(np.uint8)
+        yield frame
+
+
+def _staging(path: Path) -> Path:
+    return path.parent / f".{path.name}.staging"
+
+
+def _retired(path: Path) -> Path:
+    return path.parent / f".{path.name}.old"
+
+
+def recover(path: Path) -> None:
+    """Finish or discard a commit that a killed run interrupted; a no-op on a clean dataset."""
+    path, stage, old = Path(path), _staging(Path(path)), _retired(Path(path))
+    if not path.exists() and (stage / _COMPLETE_MARK).exists():
+        stage.rename(path)  # killed between the two renames of a finished commit
+    elif not path.exists() and old.exists():
+        old.rename(path)
+    for leftover in (stage, old):
+        if leftover.exists():
+            shutil.rmtree(leftover)
+    (path / _COMPLETE_MARK).unlink(missing_ok=True)
+
+
+def _copy_for_update(src: Path, dst: Path) -> None:
+    """Copy a dataset for appending: hard links for write-once files, real copies for mutable metadata."""
+    for root, _, files in os.walk(src):
+        rel = Path(root).relative_to(src)
+        (dst / rel).mkdir(parents=True, exist_ok=True)
+        for name in files:
+            source, target = Path(root) / name, dst / rel / name
+            if rel == Path("meta") and name in _MUTABLE_META:
+                shutil.copy2(source, target)
+            else:
+                try:
+                    os.link(source, target)
+                except OSError:
+                    shutil.copy2(source, target)
+
+
+def read_metadata(path: Path) -> dict[str, Any]:
+    """drive's metadata of a dataset (scenario, expert, seeds, spec); DatasetError if it is not one."""
+    path = Path(path)
+    recover(path)
+    meta_file = path / DRIVE_META
+    if not (path / "meta" / "info.json").exists():
+        raise DatasetError(f"{path} is not a LeRobot dataset (no meta/info.json): check the path")
+    if not meta_file.exists():
+        raise DatasetError(f"{path} is a LeRobot dataset without drive's metadata ({DRIVE_META}): collect it with `drive collect`")
+    return json.loads(meta_file.read_text())
+
+
+def write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task: str) -> None:
+    """Append `episodes` to the dataset at `path` (created if missing) as one crash-safe commit."""
+    if not episodes:
+        return
+    LeRobotDataset = _lerobot()
+    path = Path(path)
+    recover(path)
+    stage = _staging(path)
+    repo_id = REPO_PREFIX + path.name
+    if path.exists():
+        meta = read_metadata(path)
+        _copy_for_update(path, stage)
+        dataset = LeRobotDataset.resume(repo_id, root=stage)
+    else:
+        meta = dict(spec.metadata, seeds=[], observation_shape=list(spec.observation_shape),
+                    image_shape=list(spec.image_shape) if spec.image_shape else None,
+                    action_kind=spec.action_kind, action_dim=spec.action_dim, n_actions=spec.n_actions, fps=spec.fps)
+        stage.parent.mkdir(parents=True, exist_ok=True)
+        dataset = LeRobotDataset.create(
+            repo_id, fps=spec.fps, features=spec.lerobot_features(), root=stage, robot_type="highway-env",
+            use_videos=False,
+        )
+    for episode in episodes:
+        for frame in _frames(episode, spec, task):
+            dataset.add_frame(frame)
+        dataset.save_episode()
+    dataset.finalize()
+    meta["seeds"] = list(meta["seeds"]) + [int(e.seed) for e in episodes]
+    (stage / DRIVE_META).write_text(json.dumps(meta, indent=2))
+    (stage / _COMPLETE_MARK).touch()
+    if path.exists():
+        path.rename(_retired(path))
+    stage.rename(path)
+    recover(path)
+
+
+@dataclass(frozen=True)
+class Demonstrations:
+    """A dataset's frames as numpy arrays, in frame order.
+
+    Attributes:
+        observations: (N, *observation_shape) float32 kinematics, or (N, stack, W, H) uint8 image stacks.
+        actions: (N,) int64 meta-actions or (N, 2) float32.
+        episode_index: (N,) int64 LeRobot episode index of each frame.
+        seeds: (N,) int64 scenario seed of each frame's episode.
+        rewards, dones, crashed: (N,) per-frame results of the action.
+        ego: name -> (N,) array of ego signals.
+        metadata: drive's dataset metadata.
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    episode_index: np.ndarray
+    seeds: np.ndarray
+    rewards: np.ndarray
+    dones: np.ndarray
+    crashed: np.ndarray
+    ego: dict[str, np.ndarray]
+    metadata: dict[str, Any]
+
+    @property
+    def n_episodes(self) -> int:
+        return len(np.unique(self.episode_index))
+
+
+def open_lerobot(path: Path):
+    """The dataset as LeRobot's own `LeRobotDataset` (for LeRobot tooling)."""
+    path = Path(path)
+    read_metadata(path)
+    return _lerobot()(REPO_PREFIX + path.name, root=path)
+
+
+def load_demonstrations(path: Path) -> Demonstrations:
+    """Read every frame of a drive dataset through LeRobot into numpy arrays."""
+    meta = read_metadata(Path(path))
+    table = open_lerobot(path).hf_dataset.with_format("numpy")[:]
+    obs_shape = tuple(meta["observation_shape"])
+    if meta.get("image_shape"):
+        observations = _stack_images(table["observation.image"], table["episode_index"], obs_shape)
+    else:
+        observations = np.asarray(table["observation.state"], dtype=np.float32).reshape((-1, *obs_shape))
+    actions = np.asarray(table["action"])
+    actions = actions.reshape(-1).astype(np.int64) if meta["action_kind"] == "discrete" else actions.astype(np.float32)
+    flat = lambda key: np.asarray(table[key]).reshape(-1)  # noqa: E731
+    return Demonstrations(
+        observations=observations,
+        actions=actions,
+        episode_index=flat("episode_index").astype(np.int64),
+        seeds=flat("episode.seed").astype(np.int64),
+        rewards=flat("next.reward").astype(np.float32),
+        dones=flat("next.done").astype(bool),
+        crashed=flat("next.crashed").astype(bool),
+        ego={name: flat(f"ego.{name}") for name in _STATE_SIGNALS},
+        metadata=meta,
+    )
+
+
+def _stack_images(images: Any, episode_index: np.ndarray, obs_shape: tuple[int, ...]) -> np.ndarray:
+    """Rebuild highway-env's frame stacks from the newest frames: stack_t = frames t-k+1..t, zeros before reset."""
+    stack = obs_shape[0]
+    frames = np.stack([np.asarray(img)[..., 0].T for img in images]).astype(np.uint8)  # (N, W, H)
+    episode_index = np.asarray(episode_index).reshape(-1)
+    out = np.zeros((len(frames), *obs_shape), dtype=np.uint8)
+    start = 0
+    for t in range(len(frames)):
+        if t == 0 or episode_index[t] != episode_index[t - 1]:
+            start = t
+        for k in range(stack):
+            src = t - (stack - 1 - k)
+            if src >= start:
+                out[t, k] = frames[src]
+    return out
+
+
+def summarize(demos: Demonstrations) -> dict[str, Any]:
+    """Episodes, frames, action histogram (discrete) or ranges (continuous), returns and collisions."""
+    episodes = np.unique(demos.episode_index)
+    returns = np.array([demos.rewards[demos.episode_index == e].sum() for e in episodes])
+    crashed = np.array([demos.crashed[demos.episode_index == e].any() for e in episodes])
+    summary: dict[str, Any] = {
+        "expert": demos.metadata.get("expert"),
+        "scenario": demos.metadata.get("scenario", {}).get("name"),
+        "episodes": int(len(episodes)),
+        "frames": int(len(demos.actions)),
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "return_min": float(returns.min()),
+        "return_max": float(returns.max()),
+        "collisions": int(crashed.sum()),
+        "collision_rate": float(crashed.mean()),
+        "mean_speed_mps": float(demos.ego["speed_mps"].mean()),
+    }
+    if demos.metadata["action_kind"] == "discrete":
+        n = int(demos.metadata.get("n_actions") or demos.actions.max() + 1)
+        summary["action_histogram"] = np.bincount(demos.actions, minlength=n).tolist()
+    else:
+        summary["action_min"] = demos.actions.min(axis=0).tolist()
+        summary["action_max"] = demos.actions.max(axis=0).tolist()
+        summary["action_mean"] = demos.actions.mean(axis=0).tolist()
+    return summary

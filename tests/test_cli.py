@@ -1,0 +1,102 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import frames_digest
+
+DRIVE = [sys.executable, "-m", "drive"]
+TINY = ["--scenario", "highway-fast", "--duration", "6", "--no-progress"]
+
+
+def run(*args, check=True):
+    result = subprocess.run([*DRIVE, *args], capture_output=True, text=True, timeout=600)
+    if check and result.returncode != 0:
+        raise AssertionError(result.stderr)
+    return result
+
+
+def test_help_explains_every_option():
+    out = run("collect", "--help").stdout
+    for option in ("--expert", "--episodes", "--workers", "--resume", "--overwrite", "--target-speeds", "--lanes"):
+        assert option in out
+    assert "m/s" in out and "default" in out
+
+
+def test_collect_info_refuse_resume_overwrite(tmp_path):
+    out = tmp_path / "ds"
+    run("collect", "--episodes", "2", "--out", str(out), *TINY)
+    info = run("dataset", "info", str(out)).stdout
+    assert "episodes    2" in info and "IDLE" in info
+    refused = run("collect", "--episodes", "2", "--out", str(out), *TINY, check=False)
+    assert refused.returncode != 0 and "--resume" in refused.stderr and "Traceback" not in refused.stderr
+    before = frames_digest(out)
+    run("collect", "--episodes", "3", "--out", str(out), "--resume", *TINY)
+    assert "episodes    3" in run("dataset", "info", str(out)).stdout
+    run("collect", "--episodes", "1", "--out", str(out), "--overwrite", *TINY)
+    assert "episodes    1" in run("dataset", "info", str(out)).stdout
+    assert before != frames_digest(out)
+
+
+def test_same_command_twice_gives_identical_frames_and_workers_do_not_matter(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    run("collect", "--episodes", "3", "--out", str(a), *TINY)
+    run("collect", "--episodes", "3", "--out", str(b), "--workers", "2", *TINY)
+    assert frames_digest(a) == frames_digest(b)
+
+
+def test_resumed_dataset_equals_one_collected_in_one_go(tmp_path):
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    run("collect", "--episodes", "3", "--out", str(whole), *TINY)
+    run("collect", "--episodes", "1", "--out", str(parts), *TINY)
+    run("collect", "--episodes", "3", "--out", str(parts), "--resume", *TINY)
+    assert frames_digest(whole) == frames_digest(parts)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--scenario", "motorway"], "invalid choice"),
+        (["--expert", "pilot"], "unknown expert"),
+        (["--expert", "pursuit", "--action", "discrete"], "--action continuous"),
+        (["--episodes", "0"], "at least 1"),
+        (["--out", "/proc/forbidden/ds"], "cannot write"),
+        (["--target-speeds", "fast"], "comma-separated"),
+    ],
+)
+def test_bad_arguments_give_one_line_errors(args, message, tmp_path):
+    argv = ["collect", "--no-progress", *args]
+    if "--out" not in args:
+        argv += ["--out", str(tmp_path / "x")]
+    result = run(*argv, check=False)
+    assert result.returncode != 0
+    assert message in result.stderr and "Traceback" not in result.stderr
+    assert len([l for l in result.stderr.strip().splitlines() if l.strip()]) <= 3
+
+
+def test_killed_collection_loads_and_resumes(tmp_path):
+    from drive.dataset import load_demonstrations, open_lerobot
+
+    out = tmp_path / "ds"
+    proc = subprocess.Popen(
+        [*DRIVE, "collect", "--episodes", "40", "--commit-every", "1", "--out", str(out), *TINY],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 300
+    while time.time() < deadline and not (out / "meta" / "drive.json").exists():
+        time.sleep(0.2)
+    time.sleep(1.5)  # let it get into the middle of later commits
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (out / "meta" / "drive.json").exists(), "no commit happened before the kill"
+    # Straight after the kill, LeRobot itself loads the dataset, with complete episodes only.
+    committed = open_lerobot(out).num_episodes
+    assert 1 <= committed < 40
+    demos = load_demonstrations(out)
+    assert demos.dones.sum() == demos.n_episodes == committed
+    run("collect", "--episodes", "5" if committed < 5 else str(committed + 1), "--out", str(out), "--resume", *TINY)
+    assert load_demonstrations(out).n_episodes == max(5, committed + 1)

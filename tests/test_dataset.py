@@ -1,0 +1,70 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drive.collect import CollectConfig, collect
+from drive.dataset import DatasetError, _retired, _staging, load_demonstrations, open_lerobot, read_metadata, recover
+from drive.envs import ScenarioConfig
+
+
+@pytest.fixture(scope="module")
+def rule_dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ds") / "rule"
+    collect(CollectConfig(scenario=ScenarioConfig(name="highway-fast", duration_s=8), expert="rule", n_episodes=3,
+                          seed=10, out=out, commit_every=2, progress=False))
+    return out
+
+
+def test_lerobot_loads_what_drive_writes(rule_dataset):
+    dataset = open_lerobot(rule_dataset)
+    assert dataset.num_episodes == 3
+    item = dataset[0]
+    assert item["observation.state"].shape == (15 * 9,)
+    assert {"action", "next.reward", "next.done", "ego.speed_mps", "ego.lane", "next.crashed"} <= set(item)
+    meta = read_metadata(rule_dataset)
+    assert meta["expert"] == "rule" and meta["seeds"] == [10, 11, 12]
+    assert meta["scenario"]["name"] == "highway-fast" and "drive_version" in meta
+
+
+def test_loader_returns_observations_in_their_shape(rule_dataset):
+    demos = load_demonstrations(rule_dataset)
+    assert demos.observations.shape[1:] == (15, 9) and demos.observations.dtype == np.float32
+    assert demos.n_episodes == 3 and list(np.unique(demos.seeds)) == [10, 11, 12]
+    assert demos.dones.sum() == 3  # one ending frame per episode
+
+
+def test_interrupted_swap_is_recovered(rule_dataset, tmp_path):
+    import shutil
+
+    path = tmp_path / "ds"
+    shutil.copytree(rule_dataset, path)
+    # Killed after retiring the old dataset, before the finished staging copy was renamed into place.
+    path.rename(_retired(path))
+    recover(path)
+    assert load_demonstrations(path).n_episodes == 3
+    # A half-written staging copy is discarded.
+    _staging(path).mkdir()
+    (_staging(path) / "junk").write_text("x")
+    recover(path)
+    assert not _staging(path).exists() and load_demonstrations(path).n_episodes == 3
+
+
+def test_not_a_dataset_is_a_clear_error(tmp_path):
+    with pytest.raises(DatasetError, match="not a LeRobot dataset"):
+        read_metadata(tmp_path)
+
+
+def test_image_dataset_rebuilds_frame_stacks(tmp_path):
+    from drive.envs import make_env
+    from drive.experts import make_expert
+    from drive.rollout import run_episode
+
+    scenario = ScenarioConfig(name="highway-fast", observation="image", duration_s=4)
+    out = tmp_path / "img"
+    collect(CollectConfig(scenario=scenario, expert="idle", n_episodes=1, seed=0, out=out, progress=False))
+    demos = load_demonstrations(out)
+    env = make_env(scenario)
+    episode = run_episode(env, make_expert("idle", scenario, env, rng=np.random.default_rng(0)), seed=0)
+    assert demos.observations.shape == episode.observations.shape
+    assert np.array_equal(demos.observations, episode.observations)

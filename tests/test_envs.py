@@ -1,0 +1,87 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from drive.envs import ACTIONS, OBSERVATIONS, SCENARIOS, ScenarioConfig, make_env
+
+
+def _trajectory(scenario: ScenarioConfig, seed: int, n_steps: int = 6):
+    env = make_env(scenario)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(123)
+    out = [obs.copy()]
+    for _ in range(n_steps):
+        obs, reward, terminated, truncated, info = env.step(_action(env, rng))
+        vehicles = [(v.position.copy(), v.speed, v.heading) for v in env.unwrapped.road.vehicles]
+        out.append((obs.copy(), reward, terminated, truncated, info["crashed"], vehicles))
+        if terminated or truncated:
+            break
+    env.close()
+    return out
+
+
+def _action(env, rng):
+    if isinstance(env.action_space, gym.spaces.Discrete):
+        return int(rng.integers(env.action_space.n))
+    return rng.uniform(-1, 1, size=env.action_space.shape).astype(np.float32)
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray):
+        return a.shape == b.shape and a.tobytes() == b.tobytes()
+    return a == b
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_same_seed_same_actions_gives_identical_trajectory(name):
+    scenario = ScenarioConfig(name=name)
+    first, second = _trajectory(scenario, seed=7), _trajectory(scenario, seed=7)
+    assert _equal(first, second)
+    assert not _equal(first, _trajectory(scenario, seed=8))
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("observation", OBSERVATIONS)
+@pytest.mark.parametrize("action", ACTIONS)
+def test_gymnasium_env_checker_passes(name, observation, action):
+    env = gym.make(f"drive/{name}-v0", observation=observation, action=action).unwrapped
+    check_env(env, skip_render_check=True)
+    env.close()
+
+
+def test_registered_ids_take_scenario_options():
+    env = gym.make("drive/highway-fast-v0", lanes_count=2, vehicles_count=5, target_speeds_mps=(10, 20, 30))
+    config = env.unwrapped.config
+    assert config["lanes_count"] == 2 and config["vehicles_count"] == 5
+    assert list(config["action"]["target_speeds"]) == [10.0, 20.0, 30.0]
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (15, 9)
+
+
+def test_defaults_are_highway_envs_own():
+    highway = ScenarioConfig(name="highway").resolved()
+    assert (highway["lanes_count"], highway["vehicles_count"], highway["duration"]) == (4, 50, 40)
+    fast = ScenarioConfig(name="highway-fast").resolved()
+    assert (fast["lanes_count"], fast["simulation_frequency"], fast["policy_frequency"]) == (3, 5, 1)
+    assert list(ScenarioConfig(name="highway").target_speeds) == [20.0, 25.0, 30.0]
+    # roundabout keeps its own meta-action speeds
+    assert list(ScenarioConfig(name="roundabout").target_speeds) == [0.0, 8.0, 16.0]
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"name": "motorway"}, "unknown scenario"),
+        ({"observed_vehicles": 5}, "at least 10"),
+        ({"name": "merge", "lanes_count": 3}, "applies only to"),
+        ({"lanes_count": 0}, "at least 1"),
+        ({"target_speeds_mps": (30, 20)}, "increasing"),
+        ({"action": "continuous", "target_speeds_mps": (10, 20)}, "discrete"),
+    ],
+)
+def test_bad_scenario_options_say_what_to_do(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ScenarioConfig(**kwargs)

@@ -1,0 +1,110 @@
+import numpy as np
+import pytest
+
+from drive.envs import ScenarioConfig, make_env
+from drive.experts import check_expert_fits, make_expert
+from drive.experts.pursuit import ACCEL_RANGE_MPS2, STEER_RANGE_RAD
+from drive.experts.rule import RuleExpert
+from drive.experts.scene import Neighbour, Scene, idm_acceleration, time_to_collision_s
+from drive.experts.vi import DeterministicMDP, value_iteration
+from drive.rollout import ExpertSource, run_episode, run_episodes
+
+
+def test_rule_action_is_a_function_of_the_observation(tiny_scenario):
+    env = make_env(tiny_scenario)
+    expert = make_expert("rule", tiny_scenario, env, rng=np.random.default_rng(0))
+    episode = run_episode(env, expert, seed=3)
+    # A fresh expert that never saw the env reproduces every action from the recorded observations alone.
+    fresh = RuleExpert(lanes_count=3, target_speeds_mps=tiny_scenario.target_speeds)
+    relabelled = [fresh.act(obs) for obs in episode.observations]
+    assert relabelled == episode.actions.tolist()
+
+
+def test_rule_brakes_for_a_close_slow_leader():
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :5] = [1, 0.0, 4 / 20, 25 / 80, 0]  # ego in lane 1 at 25 m/s
+    obs[0, 5] = 1
+    obs[1, :5] = [1, 15 / 200, 0, -10 / 80, 0]  # 15 m ahead, 10 m/s slower, same lane
+    obs[1, 5] = 1
+    obs[2, :5] = [1, 3 / 200, 4 / 20, 0, 0]  # left and right lanes blocked alongside
+    obs[3, :5] = [1, 3 / 200, -4 / 20, 0, 0]
+    obs[2:4, 5] = 1
+    expert = RuleExpert(lanes_count=3, target_speeds_mps=np.array([20.0, 25.0, 30.0]))
+    assert expert.act(obs) == 4  # SLOWER
+
+
+def test_scene_decodes_gaps_and_lanes():
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0, 8 / 20, 20 / 80, 0, 1]  # lane 2 at 20 m/s
+    obs[1, :6] = [1, 30 / 200, 0, 5 / 80, 0, 1]  # 30 m ahead, 25 m/s
+    obs[2, :6] = [1, -20 / 200, -4 / 20, 0, 0, 1]  # behind, lane 1
+    scene = Scene.from_observation(obs, lanes_count=3)
+    assert scene.lane == 2 and scene.speed_mps == pytest.approx(20)
+    assert scene.leader(2).gap_m == pytest.approx(25) and scene.leader(2).speed_mps == pytest.approx(25)
+    assert scene.follower(1).gap_m == pytest.approx(15) and scene.leader(1) is None
+
+
+def test_idm_and_ttc_known_values():
+    assert idm_acceleration(30.0, None, 30.0) == pytest.approx(0.0)
+    assert idm_acceleration(0.0, None, 30.0) == pytest.approx(3.0)
+    assert idm_acceleration(20.0, Neighbour(10.0, 10.0), 30.0) < -5.0
+    assert time_to_collision_s(20.0, Neighbour(30.0, 10.0)) == pytest.approx(3.0)
+    assert time_to_collision_s(10.0, Neighbour(30.0, 20.0)) == np.inf
+
+
+def test_rule_drives_a_handful_of_seeds_safely():
+    scenario = ScenarioConfig(name="highway-fast")
+    episodes = list(run_episodes(scenario, ExpertSource("rule"), range(500, 506), n_workers=1))
+    assert sum(e.crashed for e in episodes) <= 1
+    assert np.mean([e.ego["speed_mps"].mean() for e in episodes]) > 20.0
+
+
+def test_idle_crashes_far_more_often_than_rule():
+    scenario = ScenarioConfig(name="highway-fast")
+    idle = list(run_episodes(scenario, ExpertSource("idle"), range(500, 506)))
+    assert sum(e.crashed for e in idle) >= 3
+
+
+def test_pursuit_is_smooth_and_stays_on_the_road():
+    scenario = ScenarioConfig(name="highway-fast", action="continuous", duration_s=15)
+    episodes = list(run_episodes(scenario, ExpertSource("pursuit"), range(600, 603)))
+    dt = scenario.policy_dt_s
+    for episode in episodes:
+        assert episode.ego["on_road"].all()
+        steer = episode.actions[:, 1] * STEER_RANGE_RAD[1]
+        assert np.abs(np.diff(steer)).max() <= 0.3 * dt + 1e-5
+        accel = episode.actions[:, 0] * ACCEL_RANGE_MPS2[1]
+        assert np.abs(accel).max() <= 5.0 + 1e-6
+
+
+@pytest.mark.parametrize("name", ["planner", "vi", "random"])
+def test_other_experts_produce_valid_actions(name):
+    scenario = ScenarioConfig(name="highway-fast", duration_s=3)
+    env = make_env(scenario)
+    episode = run_episode(env, make_expert(name, scenario, env, rng=np.random.default_rng(0)), seed=11)
+    assert all(env.action_space.contains(int(a)) for a in episode.actions)
+
+
+def test_value_iteration_prefers_the_safe_branch():
+    # state 0: action 0 -> crash state 1 (terminal, -1), action 1 -> state 2 (terminal, +1)
+    mdp = DeterministicMDP(
+        transition=np.array([[1, 2], [1, 1], [2, 2]]),
+        reward=np.array([[0.0, 0.0], [-1.0, -1.0], [1.0, 1.0]]),
+        terminal=np.array([False, True, True]),
+    )
+    q = value_iteration(mdp, discount=0.9, tolerance=1e-8)
+    assert q[0].argmax() == 1 and q[0, 1] == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize(
+    "expert, scenario, message",
+    [
+        ("pilot", ScenarioConfig(), "unknown expert"),
+        ("pursuit", ScenarioConfig(action="discrete"), "--action continuous"),
+        ("rule", ScenarioConfig(action="continuous"), "--action discrete"),
+        ("rule", ScenarioConfig(observation="image"), "image"),
+    ],
+)
+def test_expert_must_fit_the_scenario(expert, scenario, message):
+    with pytest.raises(ValueError, match=message):
+        check_expert_fits(expert, scenario)
