@@ -22,6 +22,8 @@ ActionKind = Literal["discrete", "continuous"]
 SCENARIOS: tuple[str, ...] = get_args(ScenarioName)
 OBSERVATIONS: tuple[str, ...] = get_args(ObservationKind)
 ACTIONS: tuple[str, ...] = get_args(ActionKind)
+# Scenarios whose road highway-env builds from lanes_count / vehicles_count / density.
+_TRAFFIC_KNOB_SCENARIOS = ("highway", "highway-fast")
 
 # highway-env environment id behind each scenario.
 _HIGHWAY_ENV_IDS: dict[str, str] = {
@@ -30,8 +32,6 @@ _HIGHWAY_ENV_IDS: dict[str, str] = {
     "merge": "merge-v0",
     "roundabout": "roundabout-v0",
 }
-# Scenarios whose road highway-env builds from lanes_count / vehicles_count / density.
-_TRAFFIC_KNOB_SCENARIOS = ("highway", "highway-fast")
 
 # The kinematics observation: one row per vehicle, ego first, then the nearest vehicles (sorted by
 # distance along the lane, behind included, because lane changes need the follower in the target lane).
@@ -107,6 +107,9 @@ class ScenarioConfig:
             if len(speeds) < 2 or list(speeds) != sorted(speeds) or speeds[0] < 0:
                 raise ValueError("target_speeds_mps must be at least two increasing speeds >= 0, e.g. 10,15,20,25,30")
             object.__setattr__(self, "target_speeds_mps", speeds)
+        if self.action == "continuous" and self.name not in _TRAFFIC_KNOB_SCENARIOS:
+            # highway-env 1.12 writes merge's and roundabout's rewards for meta-actions only.
+            raise ValueError(f"{self.name} supports discrete actions only: drop --action continuous")
         if self.target_speeds_mps is not None and self.action != "discrete":
             raise ValueError("target_speeds_mps applies to discrete meta-actions only")
 
@@ -188,6 +191,17 @@ class ScenarioConfig:
     @property
     def policy_dt_s(self) -> float:
         return 1.0 / float(self.resolved()["policy_frequency"])
+
+
+def offered_combinations() -> list[tuple[str, str, str]]:
+    """Every (scenario, observation, action) drive offers."""
+    return [
+        (name, observation, action)
+        for name in SCENARIOS
+        for observation in OBSERVATIONS
+        for action in ACTIONS
+        if action == "discrete" or name in _TRAFFIC_KNOB_SCENARIOS
+    ]
 
 
 def _default_target_speeds() -> np.ndarray:

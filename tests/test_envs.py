@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from drive.envs import ACTIONS, OBSERVATIONS, SCENARIOS, ScenarioConfig, make_env
+from drive.envs import SCENARIOS, ScenarioConfig, make_env, offered_combinations
 
 
 def _trajectory(scenario: ScenarioConfig, seed: int, n_steps: int = 6):
@@ -43,9 +43,7 @@ def test_same_seed_same_actions_gives_identical_trajectory(name):
     assert not _equal(first, _trajectory(scenario, seed=8))
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
-@pytest.mark.parametrize("observation", OBSERVATIONS)
-@pytest.mark.parametrize("action", ACTIONS)
+@pytest.mark.parametrize("name, observation, action", offered_combinations())
 def test_gymnasium_env_checker_passes(name, observation, action):
     env = gym.make(f"drive/{name}-v0", observation=observation, action=action).unwrapped
     check_env(env, skip_render_check=True)
@@ -80,6 +78,7 @@ def test_defaults_are_highway_envs_own():
         ({"lanes_count": 0}, "at least 1"),
         ({"target_speeds_mps": (30, 20)}, "increasing"),
         ({"action": "continuous", "target_speeds_mps": (10, 20)}, "discrete"),
+        ({"name": "roundabout", "action": "continuous"}, "discrete actions only"),
     ],
 )
 def test_bad_scenario_options_say_what_to_do(kwargs, message):

@@ -47,13 +47,14 @@ def _install_finite_mdp_module() -> None:
 
 
 def value_iteration(mdp: DeterministicMDP, discount: float, tolerance: float, max_iterations: int = 1000) -> np.ndarray:
-    """Q-values (n_states, n_actions) by Bellman optimality backups until max |V' - V| < tolerance."""
-    n_states = mdp.reward.shape[0]
-    value = np.zeros(n_states)
-    not_terminal = ~mdp.terminal
+    """Q-values (n_states, n_actions) by Bellman optimality backups until max |V' - V| < tolerance.
+
+    A terminal state pays its reward once and ends: V(s) = max_a R(s, a) there.
+    """
+    value = np.zeros(mdp.reward.shape[0])
     q = mdp.reward.copy()
     for _ in range(max_iterations):
-        q = mdp.reward + discount * (value[mdp.transition] * not_terminal[mdp.transition])
+        q = mdp.reward + discount * value[mdp.transition]
         new_value = np.where(mdp.terminal, mdp.reward.max(axis=1), q.max(axis=1))
         if np.max(np.abs(new_value - value)) < tolerance:
             value = new_value
