@@ -25,7 +25,7 @@ class RuleConfig:
     """Slow down when the time to collision with the leader falls below this."""
     brake_headway_s: float = 1.0
     """Slow down when the gap to the leader, as time at the ego's speed, falls below this."""
-    speed_up_headway_s: float = 1.6
+    speed_up_headway_s: float = 1.2
     """Speed up only if, at the next set-point, the gap would still be at least this long."""
 
 
@@ -65,7 +65,6 @@ class RuleExpert:
             if leader is None or (
                 leader.gap_m >= cfg.speed_up_headway_s * faster
                 and time_to_collision_s(faster, leader) >= cfg.brake_ttc_s
-                and idm_acceleration(faster, leader, cfg.lane_choice.desired_speed_mps) > 0.0
             ):
                 return FASTER
         if leader is not None and set_point > 0 and self._wants_slower(v, leader):
