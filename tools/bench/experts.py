@@ -57,6 +57,7 @@ def main() -> int:
     parser.add_argument("--episodes-fast", type=int, default=500)
     parser.add_argument("--episodes-highway", type=int, default=100)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--no-slow-speeds", action="store_true", help="skip the 10-30 m/s target-speed variant")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
@@ -67,7 +68,7 @@ def main() -> int:
             if n <= 0:
                 continue
             variants = [ScenarioConfig(name=name, action=action)]
-            if action == "discrete" and expert in ("rule", "planner"):
+            if action == "discrete" and expert in ("rule", "planner") and not args.no_slow_speeds:
                 variants.append(ScenarioConfig(name=name, target_speeds_mps=SLOW_SPEEDS))
             for scenario in variants:
                 row = bench(expert, scenario, n, args.workers)
