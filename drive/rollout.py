@@ -182,12 +182,15 @@ def run_episodes(
     if n_workers < 1:
         raise ValueError(f"n_workers is {n_workers}: use at least 1")
     if n_workers == 1 or len(seeds) <= 1:
-        _init_worker(scenario)
-        for seed in seeds:
-            episode = _run_in_worker((source, seed))
-            if on_episode:
-                on_episode(episode)
-            yield episode
+        env = make_env(scenario)
+        try:
+            for seed in seeds:
+                episode = run_episode(env, source.build(scenario, env, seed), seed)
+                if on_episode:
+                    on_episode(episode)
+                yield episode
+        finally:
+            env.close()
         return
     context = mp.get_context("spawn")  # no inherited torch/threads state; identical in every worker
     with context.Pool(n_workers, initializer=_init_worker, initargs=(scenario,)) as pool:

@@ -54,7 +54,8 @@ class RuleExpert:
                 if 0 <= lane < self.lanes_count and lane_change_is_safe(scene, lane, cfg.lane_choice):
                     target_lane = lane
                     break
-        if too_close and (target_lane == scene.lane or set_point > 0 and ttc < 0.5 * cfg.brake_ttc_s):
+        urgent = set_point > 0 and ttc < 0.5 * cfg.brake_ttc_s  # brake now rather than change lane
+        if too_close and (target_lane == scene.lane or urgent):
             return SLOWER
         if target_lane < scene.lane:
             return LANE_LEFT
