@@ -27,6 +27,14 @@ class RuleConfig:
     """Slow down when the gap to the leader, as time at the ego's speed, falls below this."""
     speed_up_headway_s: float = 1.2
     """Speed up only if, at the next set-point, the gap would still be at least this long."""
+    escape_ttc_s: float = 15.0
+    """At the slowest set-point, look for another lane once the leader is this close in time."""
+    emergency_lane_choice: LaneChoiceConfig = field(
+        default_factory=lambda: LaneChoiceConfig(
+            min_front_gap_s=0.3, min_front_ttc_s=2.0, min_rear_gap_m=1.0, safe_decel_mps2=5.0
+        )
+    )
+    """Margins accepted for a lane change when staying means a collision within brake_ttc_s."""
 
 
 class RuleExpert:
@@ -48,11 +56,16 @@ class RuleExpert:
         too_close = leader is not None and (ttc < cfg.brake_ttc_s or leader.gap_m < cfg.brake_headway_s * v)
 
         target_lane = choose_lane(scene, cfg.lane_choice)
-        if too_close and target_lane == scene.lane and set_point == 0 and scene.centred:
-            # Already at the slowest set-point and still closing: escape to any safe side lane.
-            for lane in (scene.lane + 1, scene.lane - 1):
-                if 0 <= lane < self.lanes_count and lane_change_is_safe(scene, lane, cfg.lane_choice):
-                    target_lane = lane
+        # At the slowest set-point behind a slower leader a crash is only a matter of time: leave the lane,
+        # with the usual margins while there is time, with emergency margins when there is not.
+        stuck = set_point == 0 and leader is not None and ttc < cfg.escape_ttc_s
+        if stuck and target_lane == scene.lane and scene.centred:
+            margins = [cfg.lane_choice] + ([cfg.emergency_lane_choice] if ttc < cfg.brake_ttc_s else [])
+            for lane_config in margins:
+                lanes = [lane for lane in (scene.lane + 1, scene.lane - 1)
+                         if 0 <= lane < self.lanes_count and lane_change_is_safe(scene, lane, lane_config)]
+                if lanes:
+                    target_lane = lanes[0]
                     break
         urgent = set_point > 0 and ttc < 0.5 * cfg.brake_ttc_s  # brake now rather than change lane
         if too_close and (target_lane == scene.lane or urgent):
@@ -68,12 +81,7 @@ class RuleExpert:
                 and time_to_collision_s(faster, leader) >= cfg.brake_ttc_s
             ):
                 return FASTER
-        if leader is not None and set_point > 0 and self._wants_slower(v, leader):
-            return SLOWER
         return IDLE
-
-    def _wants_slower(self, speed_mps: float, leader: Neighbour) -> bool:
-        return idm_acceleration(speed_mps, leader, self.config.lane_choice.desired_speed_mps) < -2.0
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """SB3's PolicyPredictor interface; accepts one observation or a batch."""
