@@ -108,3 +108,15 @@ def test_value_iteration_prefers_the_safe_branch():
 def test_expert_must_fit_the_scenario(expert, scenario, message):
     with pytest.raises(ValueError, match=message):
         check_expert_fits(expert, scenario)
+
+
+def test_planner_skips_meta_actions_that_would_change_nothing():
+    scenario = ScenarioConfig(name="highway-fast", duration_s=3)
+    env = make_env(scenario)
+    env.reset(seed=2)
+    planner = make_expert("planner", scenario, env, rng=np.random.default_rng(0))
+    vehicle = env.unwrapped.vehicle
+    lane = vehicle.target_lane_index[2]
+    candidates = planner._distinct_actions()
+    assert (0 in candidates) == (lane > 0) and (2 in candidates) == (lane < 2)
+    assert 1 in candidates

@@ -52,8 +52,25 @@ class PlannerExpert:
             a = self.rule.act(obs)
         return value
 
+    def _distinct_actions(self) -> list[int]:
+        """Meta-actions that change something: no lane change off the road, no set-point beyond the ends
+        (highway-env turns those into IDLE, so simulating them again would only repeat IDLE)."""
+        vehicle = self.env.unwrapped.vehicle
+        lanes = len(self.env.unwrapped.road.network.all_side_lanes(vehicle.lane_index))
+        lane, top = vehicle.target_lane_index[2], len(vehicle.target_speeds) - 1
+        # MDPVehicle.act: FASTER/SLOWER move one set-point from the current speed's, clipped to the ends.
+        current = vehicle.speed_to_index(vehicle.speed)
+        useless = {
+            0: lane == 0,
+            2: lane == lanes - 1,
+            3: min(current + 1, top) == vehicle.speed_index,
+            4: max(current - 1, 0) == vehicle.speed_index,
+        }
+        return [a for a in _ACTION_ORDER if not useless.get(a, False)]
+
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """SB3's PolicyPredictor interface; plans from the simulator state, not from `observation`."""
-        values = {a: self._rollout_value(a) for a in _ACTION_ORDER}
-        best = max(_ACTION_ORDER, key=lambda a: (values[a], -_ACTION_ORDER.index(a)))
+        candidates = self._distinct_actions()
+        values = {a: self._rollout_value(a) for a in candidates}
+        best = max(candidates, key=lambda a: (values[a], -_ACTION_ORDER.index(a)))
         return np.int64(best), state

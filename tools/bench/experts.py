@@ -19,12 +19,38 @@ from pathlib import Path
 import numpy as np
 
 import drive
-from drive.envs import ScenarioConfig
-from drive.rollout import ExpertSource, run_episodes
+from drive.envs import ScenarioConfig, make_env
+from drive.rollout import ExpertSource, run_episode, run_episodes
 from drive.seeding import scenario_seeds
 from drive.stats import wilson_interval
 
 SLOW_SPEEDS = (10.0, 15.0, 20.0, 25.0, 30.0)
+
+
+class _TimedPolicy:
+    """Wraps a predictor and adds up the wall time spent deciding."""
+
+    def __init__(self, policy):
+        self.policy, self.seconds, self.calls = policy, 0.0, 0
+
+    def predict(self, *args, **kwargs):
+        start = time.perf_counter()
+        out = self.policy.predict(*args, **kwargs)
+        self.seconds += time.perf_counter() - start
+        self.calls += 1
+        return out
+
+
+def expert_decisions_per_s(expert: str, scenario: ScenarioConfig, n_episodes: int = 5) -> float:
+    """Decisions per second of the expert alone (simulation excluded), over a few in-process episodes."""
+    env = make_env(scenario)
+    seconds = calls = 0
+    for seed in scenario_seeds("eval", 0, n_episodes):
+        timed = _TimedPolicy(ExpertSource(expert).build(scenario, env, seed))
+        run_episode(env, timed, seed)
+        seconds, calls = seconds + timed.seconds, calls + timed.calls
+    env.close()
+    return calls / max(seconds, 1e-9)
 
 
 def bench(expert: str, scenario: ScenarioConfig, n_episodes: int, n_workers: int) -> dict:
@@ -46,8 +72,9 @@ def bench(expert: str, scenario: ScenarioConfig, n_episodes: int, n_workers: int
         "speed": float(np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes]))),
         "return": float(np.mean([e.episode_return for e in episodes])),
         "offroad": int(sum((~e.ego["on_road"]).any() for e in episodes)),
-        # decisions per second of one process: total decisions over the wall time of all workers
-        "decisions_per_s": steps / (wall * n_workers),
+        # steps per second of one process: decisions plus simulation, over the wall time of all workers
+        "steps_per_s": steps / (wall * n_workers),
+        "decisions_per_s": expert_decisions_per_s(expert, scenario),
     }
 
 
@@ -76,7 +103,7 @@ def main() -> int:
                 print(_format(row), flush=True)
 
     header = ("| expert | scenario | target speeds | episodes | collisions | rate [95% CI] | mean speed m/s "
-              "| return | left road | decisions/s |\n|---|---|---|---|---|---|---|---|---|---|")
+              "| return | left road | expert decisions/s | env steps/s |\n|---|---|---|---|---|---|---|---|---|---|---|")
     table = "\n".join([header, *(_format(r) for r in rows)])
     if not args.no_write:
         command = "python tools/bench/experts.py " + " ".join(sys.argv[1:])
@@ -94,7 +121,7 @@ def _format(r: dict) -> str:
     lo, hi = r["ci"]
     return (f"| {r['expert']} | {r['scenario']} | {r['speeds']} | {r['episodes']} | {r['collisions']} | "
             f"{100 * r['rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] | {r['speed']:.2f} | {r['return']:.2f} | "
-            f"{r['offroad']} | {r['decisions_per_s']:.1f} |")
+            f"{r['offroad']} | {r['decisions_per_s']:.0f} | {r['steps_per_s']:.1f} |")
 
 
 if __name__ == "__main__":
