@@ -120,3 +120,13 @@ def test_planner_skips_meta_actions_that_would_change_nothing():
     candidates = planner._distinct_actions()
     assert (0 in candidates) == (lane > 0) and (2 in candidates) == (lane < 2)
     assert 1 in candidates
+
+
+@pytest.mark.slow
+def test_rule_quality_on_100_held_out_seeds():
+    from drive.seeding import scenario_seeds
+
+    scenario = ScenarioConfig(name="highway-fast", target_speeds_mps=(10, 15, 20, 25, 30))
+    episodes = list(run_episodes(scenario, ExpertSource("rule"), scenario_seeds("eval", 0, 100), n_workers=2))
+    assert sum(e.crashed for e in episodes) <= 3
+    assert np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes])) > 21.0
