@@ -85,6 +85,7 @@ def main() -> int:
     parser.add_argument("--episodes-highway", type=int, default=100)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-slow-speeds", action="store_true", help="skip the 10-30 m/s target-speed variant")
+    parser.add_argument("--only-slow-speeds", action="store_true", help="run only the 10-30 m/s variant")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
@@ -97,6 +98,8 @@ def main() -> int:
             variants = [ScenarioConfig(name=name, action=action)]
             if action == "discrete" and expert in ("rule", "planner") and not args.no_slow_speeds:
                 variants.append(ScenarioConfig(name=name, target_speeds_mps=SLOW_SPEEDS))
+            if args.only_slow_speeds:
+                variants = variants[1:]
             for scenario in variants:
                 row = bench(expert, scenario, n, args.workers)
                 rows.append(row)
