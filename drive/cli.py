@@ -8,6 +8,9 @@ Examples:
     drive collect --scenario highway-fast --expert rule --episodes 400 --out datasets/highway-fast-rule --resume
     drive collect --scenario highway --expert rule --target-speeds 10,15,20,25,30 --out datasets/highway-slow-ok
     drive dataset info datasets/highway-fast-rule
+    drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast --episodes 1000 \
+        --out reports/highway-fast --workers 2 --fail-above collision_rate=0.05
+    drive report compare reports/highway-fast reports/highway-fast-ppo --out reports/merged
     python -m drive --help
 """
 
@@ -51,7 +54,7 @@ def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
     docs = _field_docs(ScenarioConfig)
     group = parser.add_argument_group("scenario")
     group.add_argument("--scenario", choices=SCENARIOS, default="highway-fast", help=docs["name"] + " (default: %(default)s)")
-    group.add_argument("--observation", choices=OBSERVATIONS, default="kinematics", help=docs["observation"] + " (default: %(default)s)")
+    group.add_argument("--observation", choices=OBSERVATIONS, default=None, help=docs["observation"] + " (default: the policy's, else kinematics)")
     group.add_argument("--action", choices=ACTIONS, default=None, help=docs["action"] + " (default: the expert's kind, else discrete)")
     group.add_argument("--observed-vehicles", type=int, default=15, help=docs["observed_vehicles"] + " (default: %(default)s)")
     group.add_argument("--vehicles", type=int, dest="vehicles_count", help=docs["vehicles_count"])
@@ -63,7 +66,9 @@ def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--target-speeds", dest="target_speeds_mps", help=docs["target_speeds_mps"] + "; comma-separated, e.g. 10,15,20,25,30")
 
 
-def _scenario_from_args(args: argparse.Namespace, default_action: str = "discrete") -> ScenarioConfig:
+def _scenario_from_args(
+    args: argparse.Namespace, default_action: str = "discrete", default_observation: str = "kinematics"
+) -> ScenarioConfig:
     speeds = None
     if args.target_speeds_mps:
         try:
@@ -72,7 +77,7 @@ def _scenario_from_args(args: argparse.Namespace, default_action: str = "discret
             raise ValueError(f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers") from None
     return ScenarioConfig(
         name=args.scenario,
-        observation=args.observation,
+        observation=args.observation or default_observation,
         action=args.action or default_action,
         observed_vehicles=args.observed_vehicles,
         vehicles_count=args.vehicles_count,
@@ -133,8 +138,76 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _metric_bounds(items: list[str], flag: str) -> dict[str, float]:
+    bounds = {}
+    for item in items:
+        metric, _, value = item.partition("=")
+        try:
+            bounds[metric] = float(value)
+        except ValueError:
+            raise ValueError(f"{flag} {item!r} is not METRIC=NUMBER, e.g. {flag} collision_rate=0.05") from None
+    return bounds
+
+
+def _policy_kinds(specs: list[str]) -> tuple[str, str]:
+    """Default action and observation kinds: the first policy's (an expert's kind, or a model card's scenario)."""
+    from drive.experts import EXPERTS
+    from drive.policies import read_card
+
+    for spec in specs:
+        if spec in EXPERTS:
+            return EXPERTS[spec].actions[0], "kinematics"
+        scenario = read_card(Path(spec)).get("scenario")
+        if scenario:
+            return scenario.get("action", "discrete"), scenario.get("observation", "kinematics")
+    return "discrete", "kinematics"
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from drive.evaluate import GATE_METRICS, EvalConfig, check_gates, evaluate
+
+    below, above = _metric_bounds(args.fail_below, "--fail-below"), _metric_bounds(args.fail_above, "--fail-above")
+    unknown = sorted((set(below) | set(above)) - GATE_METRICS)
+    if unknown:
+        raise ValueError(f"cannot gate on {', '.join(unknown)}: use one of {', '.join(sorted(GATE_METRICS))}")
+    action, observation = _policy_kinds(args.policy)
+    config = EvalConfig(
+        scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
+        policies=tuple(args.policy),
+        n_episodes=args.episodes,
+        first_seed=args.first_seed,
+        out=Path(args.out) if args.out else Path("reports") / args.scenario,
+        n_workers=args.workers,
+        autonomy_mode=args.autonomy_mode,
+        n_videos=args.videos,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    result = evaluate(config)
+    for label, values in result.summary["policies"].items():
+        print(f"{label:>24}: collisions {100 * values['collision_rate']:.1f}% "
+              f"[{100 * values['collision_rate_ci'][0]:.1f}, {100 * values['collision_rate_ci'][1]:.1f}], "
+              f"return {values['return_mean']:.2f}, score {values['score']:.3f}, speed {values['mean_speed_mps']:.1f} m/s, "
+              f"autonomy {values['autonomy_pct']:.1f}%")
+    print(f"report: {result.out / 'report.html'} (summary.json, summary.md, episodes.csv/.parquet, videos/)")
+    failures = check_gates(result.summary, below, above)
+    for failure in failures:
+        print(f"gate failed: {failure}", file=sys.stderr)
+    return 3 if failures else 0
+
+
+def _cmd_report_compare(args: argparse.Namespace) -> int:
+    from drive.report import compare_reports
+
+    out = Path(args.out)
+    summary = compare_reports([Path(p) for p in args.reports], out, overwrite=args.overwrite)
+    print(f"{out / 'report.html'}: {len(summary['policies'])} policies on seeds {summary['seeds'][0]}-{summary['seeds'][1]}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from drive.collect import CollectConfig
+    from drive.evaluate import EvalConfig
 
     parser = _Parser(
         prog="drive", description="Imitation-then-RL driving on highway-env.",
@@ -158,6 +231,33 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_options(collect)
     collect.set_defaults(func=_cmd_collect)
 
+    docs = _field_docs(EvalConfig)
+    evaluation = commands.add_parser("eval", help="safety and comfort of policies on held-out seeds, as a report")
+    evaluation.add_argument("--policy", action="append", required=True, help=docs["policies"] + " Repeat for several.")
+    evaluation.add_argument("--episodes", type=int, default=1000, help=docs["n_episodes"] + " (default: %(default)s)")
+    evaluation.add_argument("--first-seed", type=int, default=0, help=docs["first_seed"] + " (default: %(default)s)")
+    evaluation.add_argument("--out", help=docs["out"] + " (default: reports/SCENARIO)")
+    evaluation.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
+    evaluation.add_argument("--autonomy-mode", choices=("counting", "takeover", "both"), default="both",
+                            help=docs["autonomy_mode"] + " (default: %(default)s)")
+    evaluation.add_argument("--videos", type=int, default=2, help=docs["n_videos"] + " (default: %(default)s)")
+    evaluation.add_argument("--fail-below", action="append", default=[], metavar="METRIC=VALUE",
+                            help="exit with status 3 when any policy's METRIC (a summary.json key) is below VALUE")
+    evaluation.add_argument("--fail-above", action="append", default=[], metavar="METRIC=VALUE",
+                            help="exit with status 3 when any policy's METRIC is above VALUE, e.g. collision_rate=0.05")
+    evaluation.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    evaluation.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    _add_scenario_options(evaluation)
+    evaluation.set_defaults(func=_cmd_eval)
+
+    report = commands.add_parser("report", help="work with evaluation reports")
+    report_commands = report.add_subparsers(dest="report_command", required=True, metavar="ACTION")
+    compare = report_commands.add_parser("compare", help="merge reports on the same seeds into one")
+    compare.add_argument("reports", nargs="+", help="report folders written by drive eval")
+    compare.add_argument("--out", required=True, help="folder for the merged report")
+    compare.add_argument("--overwrite", action="store_true", help="replace an existing report at --out")
+    compare.set_defaults(func=_cmd_report_compare)
+
     dataset = commands.add_parser("dataset", help="inspect datasets")
     dataset_commands = dataset.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
     info = dataset_commands.add_parser("info", help="episodes, frames, actions, returns and collisions of a dataset")
@@ -174,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (ValueError, DatasetError, FileNotFoundError, PermissionError) as error:
+    except (ValueError, DatasetError, FileNotFoundError, FileExistsError, PermissionError) as error:
         print(f"drive {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -128,7 +128,7 @@ def collect(config: CollectConfig) -> CollectResult:
     pending: list[Episode] = []
     frames = 0
     bar = tqdm(total=len(seeds), unit="ep", desc=f"collect {config.expert}", disable=not config.progress)
-    for episode in run_episodes(config.scenario, ExpertSource(config.expert), seeds, n_workers=config.n_workers):
+    for episode in run_episodes(config.scenario, ExpertSource(config.expert), seeds, n_workers=config.n_workers, record_frames=False):
         pending.append(episode)
         frames += len(episode)
         elapsed = max(time.perf_counter() - start, 1e-9)

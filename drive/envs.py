@@ -189,6 +189,12 @@ class ScenarioConfig:
         return np.asarray(self.resolved()["action"].get("target_speeds", _default_target_speeds()), dtype=float)
 
     @property
+    def episode_duration_s(self) -> float | None:
+        """Simulated seconds after which an episode is truncated; None where the road's end ends it (merge)."""
+        duration = self.resolved().get("duration")
+        return float(duration) if duration is not None else None
+
+    @property
     def policy_dt_s(self) -> float:
         return 1.0 / float(self.resolved()["policy_frequency"])
 
@@ -225,7 +231,10 @@ def make_env(scenario: ScenarioConfig, render_mode: str | None = None) -> gym.En
 
 def _make_highway_env(render_mode: str | None = None, **scenario_fields: Any) -> gym.Env:
     """gymnasium entry point of the `drive/...` ids: keyword arguments are ScenarioConfig fields."""
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # offscreen rendering on headless machines
+    # Headless rendering: highway-env's frames come out all black under SDL's "dummy" video driver (a
+    # common headless setting); its "offscreen" driver draws them.
+    if os.environ.get("SDL_VIDEODRIVER", "dummy") == "dummy":
+        os.environ["SDL_VIDEODRIVER"] = "offscreen"
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     scenario = ScenarioConfig.from_dict(scenario_fields)
     env_class = _highway_env_class(scenario.name)

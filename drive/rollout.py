@@ -8,15 +8,18 @@ returns a validated `Episode`. `run_episodes` runs many seeds on N processes, on
 from __future__ import annotations
 
 import logging
+import math
+import os
 import multiprocessing as mp
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 
 from drive.envs import ScenarioConfig, make_env
+from drive.frames import FrameRecorder
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +48,10 @@ class Episode:
         terminated, truncated: (T,) bool flags after each action (only the last row can be True).
         ego: name -> (T,) array of the ego's signals (see EGO_SIGNALS); the state seen by the action,
             except `crashed`, which is after it.
+        fallback_acted: (T,) bool, True where a supervisor's fallback driver acted instead of the policy.
+        frames: name -> array with one row per simulation frame (see `drive.frames`); empty when the
+            episode was run without frame recording.
+        frame_dt_s: seconds between recorded frames.
     """
 
     seed: int
@@ -54,6 +61,9 @@ class Episode:
     terminated: np.ndarray
     truncated: np.ndarray
     ego: dict[str, np.ndarray]
+    fallback_acted: np.ndarray
+    frames: dict[str, np.ndarray]
+    frame_dt_s: float
 
     def __post_init__(self) -> None:
         n = len(self.actions)
@@ -66,6 +76,9 @@ class Episode:
         for name, values in self.ego.items():
             if len(values) != n:
                 raise ValueError(f"episode {self.seed}: ego signal {name} has {len(values)} rows, actions have {n}")
+        n_frames = {len(values) for values in self.frames.values()}
+        if len(n_frames) > 1:
+            raise ValueError(f"episode {self.seed}: frame signals have different lengths {sorted(n_frames)}")
         done = self.terminated | self.truncated
         if done[:-1].any():
             raise ValueError(f"episode {self.seed} continues after it ended")
@@ -95,16 +108,54 @@ def _ego_state(env: gym.Env) -> dict[str, float]:
     }
 
 
-def run_episode(env: gym.Env, policy: Any, seed: int, *, deterministic: bool = True) -> Episode:
-    """Drive `policy` through the episode that `env.reset(seed=seed)` starts, until it ends."""
+class Supervisor(Protocol):
+    """Takes over from the policy, as a safety driver does: `fallback` drives for `hold_s` after a trigger."""
+
+    fallback: Any
+    hold_s: float
+
+    def triggered(self, frames: dict[str, np.ndarray], dt_s: float, since_frame: int) -> bool:
+        """Whether a trigger fired at or after frame `since_frame` of the recording so far."""
+        ...
+
+
+def run_episode(
+    env: gym.Env,
+    policy: Any,
+    seed: int,
+    *,
+    deterministic: bool = True,
+    record_frames: bool = True,
+    supervisor: Supervisor | None = None,
+) -> Episode:
+    """Drive `policy` through the episode that `env.reset(seed=seed)` starts, until it ends.
+
+    With a `supervisor`, its fallback driver acts for `hold_s` seconds after each trigger, then hands back.
+    """
     obs, _ = env.reset(seed=seed)
-    observations, actions, rewards, terminated, truncated = [], [], [], [], []
+    recorder = FrameRecorder()
+    if record_frames or supervisor is not None:
+        recorder.start(env)
+    observations, actions, rewards, terminated, truncated, fallback_acted = [], [], [], [], [], []
     ego: dict[str, list] = {name: [] for name in EGO_SIGNALS}
     state, episode_start = None, np.ones((1,), dtype=bool)
+    fallback_state = None
+    hand_back_s, checked_frames = -math.inf, 0
+    policy_dt_s = 1.0 / env.unwrapped.config["policy_frequency"]
     done = False
     while not done:
-        action, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
-        episode_start = np.zeros((1,), dtype=bool)
+        t_s = len(actions) * policy_dt_s
+        if supervisor is not None and t_s >= hand_back_s:
+            frames = recorder.arrays()
+            if supervisor.triggered(frames, recorder.dt_s, checked_frames):
+                hand_back_s = t_s + supervisor.hold_s
+            checked_frames = len(frames["t_s"])
+        use_fallback = t_s < hand_back_s
+        if use_fallback:
+            action, fallback_state = supervisor.fallback.predict(obs, state=fallback_state, deterministic=True)
+        else:
+            action, state = policy.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+            episode_start = np.zeros((1,), dtype=bool)
         for name, value in _ego_state(env).items():
             ego[name].append(value)
         next_obs, reward, term, trunc, info = env.step(action)
@@ -113,6 +164,7 @@ def run_episode(env: gym.Env, policy: Any, seed: int, *, deterministic: bool = T
         rewards.append(reward)
         terminated.append(term)
         truncated.append(trunc)
+        fallback_acted.append(use_fallback)
         ego["crashed"].append(bool(info["crashed"]))
         obs, done = next_obs, term or trunc
     discrete = isinstance(env.action_space, gym.spaces.Discrete)
@@ -129,6 +181,9 @@ def run_episode(env: gym.Env, policy: Any, seed: int, *, deterministic: bool = T
             name: np.asarray(values, dtype=bool if name in ("crashed", "on_road") else np.int64 if name == "lane" else np.float64)
             for name, values in ego.items()
         },
+        fallback_acted=np.asarray(fallback_acted, dtype=bool),
+        frames=recorder.arrays() if record_frames else {},
+        frame_dt_s=1.0 / env.unwrapped.config["simulation_frequency"],
     )
 
 
@@ -150,16 +205,27 @@ _worker_env: dict[str, Any] = {}
 
 
 def _init_worker(scenario: ScenarioConfig) -> None:
+    # One thread per worker: N workers on N cores, and no oversubscription when a worker runs torch.
+    os.environ["OMP_NUM_THREADS"] = "1"
     import drive  # noqa: F401  (registers the gymnasium ids in a spawned process)
 
     _worker_env["scenario"] = scenario
     _worker_env["env"] = make_env(scenario)
 
 
-def _run_in_worker(task: tuple[Any, int]) -> Episode:
-    source, seed = task
-    env, scenario = _worker_env["env"], _worker_env["scenario"]
-    return run_episode(env, source.build(scenario, env, seed), seed)
+def _run_one(env: gym.Env, scenario: ScenarioConfig, task: tuple[Any, Any, bool, int]) -> Episode:
+    source, supervisor, record_frames, seed = task
+    return run_episode(
+        env,
+        source.build(scenario, env, seed),
+        seed,
+        record_frames=record_frames,
+        supervisor=supervisor.build(scenario, env, seed) if supervisor is not None else None,
+    )
+
+
+def _run_in_worker(task: tuple[Any, Any, bool, int]) -> Episode:
+    return _run_one(_worker_env["env"], _worker_env["scenario"], task)
 
 
 def run_episodes(
@@ -168,6 +234,8 @@ def run_episodes(
     seeds: Sequence[int],
     *,
     n_workers: int = 1,
+    record_frames: bool = True,
+    supervisor: Any = None,
     on_episode: Callable[[Episode], None] | None = None,
 ) -> Iterator[Episode]:
     """Run one episode per seed and yield them in seed order.
@@ -177,15 +245,18 @@ def run_episodes(
         source: picklable object whose `build(scenario, env, seed)` returns the predictor for one episode.
         seeds: scenario seeds, in the order episodes are yielded.
         n_workers: worker processes; 1 runs in this process.
+        record_frames: keep the per-simulation-frame recording that the metrics read.
+        supervisor: picklable object whose `build(scenario, env, seed)` returns a `Supervisor`, or None.
         on_episode: called with each episode as it is yielded (progress bars).
     """
     if n_workers < 1:
         raise ValueError(f"n_workers is {n_workers}: use at least 1")
+    tasks = [(source, supervisor, record_frames, seed) for seed in seeds]
     if n_workers == 1 or len(seeds) <= 1:
         env = make_env(scenario)
         try:
-            for seed in seeds:
-                episode = run_episode(env, source.build(scenario, env, seed), seed)
+            for task in tasks:
+                episode = _run_one(env, scenario, task)
                 if on_episode:
                     on_episode(episode)
                 yield episode
@@ -194,7 +265,7 @@ def run_episodes(
         return
     context = mp.get_context("spawn")  # no inherited torch/threads state; identical in every worker
     with context.Pool(n_workers, initializer=_init_worker, initargs=(scenario,)) as pool:
-        for episode in pool.imap(_run_in_worker, [(source, s) for s in seeds], chunksize=1):
+        for episode in pool.imap(_run_in_worker, tasks, chunksize=1):
             if on_episode:
                 on_episode(episode)
             yield episode

@@ -84,3 +84,14 @@ def test_defaults_are_highway_envs_own():
 def test_bad_scenario_options_say_what_to_do(kwargs, message):
     with pytest.raises(ValueError, match=message):
         ScenarioConfig(**kwargs)
+
+
+@pytest.mark.parametrize("driver", ["dummy", "offscreen"])
+def test_image_observation_shows_the_road(driver, monkeypatch):
+    # Under SDL's dummy driver highway-env draws all-black frames; drive must still see the road.
+    monkeypatch.setenv("SDL_VIDEODRIVER", driver)
+    env = make_env(ScenarioConfig(name="highway-fast", observation="image"))
+    obs, _ = env.reset(seed=2)
+    obs, *_ = env.step(1)
+    env.close()
+    assert obs.dtype == np.uint8 and obs.std() > 10, "image observation is blank"

@@ -1,0 +1,368 @@
+"""`drive eval`: drive every policy on the same held-out seeds, measure the metric suite, write a report.
+
+Each policy runs twice per seed where the autonomy mode asks for it: counting mode (the policy keeps
+driving through every trigger) and takeover mode (a fallback expert drives for 6 s after a trigger, as
+the safety driver of Bojarski et al. 2016 did). Finished parts are kept in the report's `.partial`
+folder, so a killed evaluation resumes where it stopped; the report appears only when complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import json
+import logging
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from tqdm import tqdm
+
+import drive
+from drive.envs import ScenarioConfig, make_env
+from drive.metrics import HIGHER_IS_BETTER, MetricsConfig, autonomy_triggers, comfort_signals, episode_metrics, summarize_report, time_to_collision
+from drive.policies import PolicySource
+from drive.rollout import Episode, ExpertSource, run_episodes
+from drive.report import write_report
+from drive.runs import provenance, write_json
+from drive.seeding import scenario_seeds
+
+logger = logging.getLogger(__name__)
+
+AutonomyMode = Literal["counting", "takeover", "both"]
+REFERENCE_DRIVER = "rule"  # progress is measured against it, as nuPlan measures against the expert route
+SUMMARY_FILE = "summary.json"
+EPISODES_FILE = "episodes.parquet"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Which policies to evaluate, on which held-out seeds, and where the report goes."""
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    policies: tuple[str, ...] = ("rule",)
+    """Policies: expert names (rule, pursuit, planner, vi, idle, random), drive policy folders or SB3 zips."""
+    n_episodes: int = 1000
+    """Held-out episodes per policy (about 1,000 tell a 1% from a 3% collision rate apart)."""
+    first_seed: int = 0
+    """Offset into the evaluation seed range (9,000,000 + offset); every policy drives the same seeds."""
+    out: Path = Path("reports/eval")
+    """Report folder."""
+    n_workers: int = 1
+    """Worker processes running episodes; results do not depend on the count."""
+    autonomy_mode: AutonomyMode = "both"
+    """Autonomy: counting (policy keeps driving), takeover (a fallback drives 6 s after each trigger), or both."""
+    n_videos: int = 2
+    """Worst episodes (by score) per policy rendered to MP4."""
+    overwrite: bool = False
+    """Replace an existing report at `out`."""
+    progress: bool = True
+    """Show progress bars."""
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+
+    def __post_init__(self) -> None:
+        if not self.policies:
+            raise ValueError("no policy to evaluate: pass --policy at least once")
+        if len(set(self.policies)) != len(self.policies):
+            raise ValueError("a policy is named twice: pass each --policy once")
+        for name in ("n_episodes", "n_workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name.removeprefix('n_')} is {getattr(self, name)}: use at least 1")
+        if self.n_videos < 0 or self.first_seed < 0:
+            raise ValueError("videos and first seed must be >= 0")
+
+    @property
+    def fallback(self) -> str:
+        """Who takes over: the rule expert, or pursuit where the scenario's actions are continuous."""
+        return "pursuit" if self.scenario.action == "continuous" else REFERENCE_DRIVER
+
+    def identity(self) -> dict[str, Any]:
+        """What a resumed run must share with the one it continues."""
+        return {
+            "scenario": self.scenario.to_dict(),
+            "policies": list(self.policies),
+            "n_episodes": self.n_episodes,
+            "first_seed": self.first_seed,
+            "autonomy_mode": self.autonomy_mode,
+            "metrics": self.metrics.to_dict(),
+            "drive_version": drive.__version__,
+        }
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    out: Path
+    summary: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TakeoverSupervisor:
+    """The safety driver of takeover mode: on a trigger, `fallback` drives for `hold_s`."""
+
+    fallback: Any
+    hold_s: float
+    config: MetricsConfig
+    # Triggers look back at most this far (stall needs 5 s, lane keeping 3 s, erratic lateral 10 s).
+    lookback_s: float = 12.0
+
+    def triggered(self, frames: dict[str, np.ndarray], dt_s: float, since_frame: int) -> bool:
+        if since_frame >= len(frames["t_s"]):
+            return False
+        start = max(0, since_frame - int(self.lookback_s / dt_s))
+        window = {name: values[start:] for name, values in frames.items()}
+        since_t = frames["t_s"][since_frame]
+        return any(t >= since_t for t, _ in autonomy_triggers(window, dt_s, self.config))
+
+
+@dataclass(frozen=True)
+class TakeoverSource:
+    fallback: str
+    config: MetricsConfig
+
+    def build(self, scenario: ScenarioConfig, env: Any, seed: int) -> TakeoverSupervisor:
+        return TakeoverSupervisor(ExpertSource(self.fallback).build(scenario, env, seed), self.config.intervention_s, self.config)
+
+
+def _label(spec: str, taken: set[str]) -> str:
+    label = PolicySource(spec).label
+    while label in taken:
+        label += "'"
+    taken.add(label)
+    return label
+
+
+def _episodes(config: EvalConfig, source: Any, seeds: list[int], desc: str, scenario: ScenarioConfig | None = None, supervisor: Any = None) -> Iterator[Episode]:
+    bar = tqdm(total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True)
+    try:
+        yield from run_episodes(
+            scenario or config.scenario, source, seeds, n_workers=config.n_workers, supervisor=supervisor,
+            on_episode=lambda _: bar.update(1),
+        )
+    finally:
+        bar.close()
+
+
+def _reference_distances(config: EvalConfig, seeds: list[int], work: Path) -> dict[int, float]:
+    """Distance the reference driver covers on each seed (on discrete actions, so any scenario can use it)."""
+    cache = work / "reference.json"
+    if cache.is_file():
+        return {int(k): v for k, v in json.loads(cache.read_text()).items()}
+    scenario = config.scenario.replace(action="discrete", observation="kinematics")
+    distances = {
+        episode.seed: float(episode.frames["ds_m"].sum())
+        for episode in _episodes(config, ExpertSource(REFERENCE_DRIVER), seeds, f"reference ({REFERENCE_DRIVER})", scenario)
+    }
+    write_json(cache, {str(k): v for k, v in distances.items()})
+    return distances
+
+
+def _evaluate_part(
+    config: EvalConfig, spec: str, label: str, mode: str, seeds: list[int], references: dict[int, float], work: Path
+) -> list[dict[str, Any]]:
+    """Rows of one policy in one mode; kept frames of its worst and first episodes go under work/frames."""
+    part = work / f"rows-{label}-{mode}.json"
+    if part.is_file():
+        return json.loads(part.read_text())
+    supervisor = TakeoverSource(config.fallback, config.metrics) if mode == "takeover" else None
+    rows: list[dict[str, Any]] = []
+    worst: list[tuple[float, int, Episode]] = []  # max-heap on badness via negative score
+    duration_s = config.scenario.episode_duration_s
+    for episode in _episodes(config, PolicySource(spec), seeds, f"{label} ({mode})", supervisor=supervisor):
+        row = episode_metrics(
+            episode.frames, episode.frame_dt_s, episode_duration_s=duration_s, episode_return=episode.episode_return,
+            reference_distance_m=references.get(episode.seed), config=config.metrics,
+        )
+        row = {"policy": label, "mode": mode, "seed": episode.seed, "steps": len(episode),
+               "fallback_share": float(episode.fallback_acted.mean()), **row}
+        rows.append(row)
+        if mode == "counting":
+            if episode.seed == seeds[0]:
+                _save_frames(work / "frames" / f"{label}-{episode.seed}.npz", episode, config.metrics)
+            heapq.heappush(worst, (-row["score"], -episode.seed, episode))
+            if len(worst) > config.n_videos:
+                heapq.heappop(worst)  # drops the best of the kept ones
+    for _, _, episode in worst:
+        _save_frames(work / "frames" / f"{label}-{episode.seed}.npz", episode, config.metrics)
+    write_json(part, rows)
+    return rows
+
+
+def _save_frames(path: Path, episode: Episode, metrics: MetricsConfig) -> None:
+    """The time series a report plots for one episode: frames, box TTC and the comfort signals."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    signals = comfort_signals(episode.frames, metrics)
+    arrays = {**episode.frames, "ttc_s": time_to_collision(episode.frames, metrics)}
+    arrays.update({f"comfort_{k}": v for k, v in signals.items()})
+    partial = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(partial, **arrays)
+    partial.replace(path)
+
+
+def _prepare(config: EvalConfig) -> Path:
+    out = Path(config.out)
+    if (out / SUMMARY_FILE).exists() and not config.overwrite:
+        raise FileExistsError(f"{out} already holds a report: pass --overwrite to replace it, or choose another --out")
+    work = out.parent / f".{out.name}.partial"
+    identity = work / "identity.json"
+    if work.exists():
+        same = identity.is_file() and json.loads(identity.read_text()) == json.loads(json.dumps(config.identity(), default=str))
+        if same:
+            logger.info("resuming the unfinished evaluation in %s", work)
+            return work
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    write_json(identity, config.identity())
+    return work
+
+
+def evaluate(config: EvalConfig) -> EvalResult:
+    """Run the evaluation and write the report folder (see `drive.report.write_report`)."""
+    for spec in config.policies:
+        PolicySource(spec).validate(config.scenario)
+    work = _prepare(config)
+    seeds = scenario_seeds("eval", config.first_seed, config.n_episodes)
+    start = time.monotonic()
+    references = _reference_distances(config, seeds, work)
+    modes = ["counting", "takeover"] if config.autonomy_mode == "both" else [config.autonomy_mode]
+    taken: set[str] = set()
+    labels = {spec: _label(spec, taken) for spec in config.policies}
+    parts = {
+        labels[spec]: {mode: _evaluate_part(config, spec, labels[spec], mode, seeds, references, work) for mode in modes}
+        for spec in config.policies
+    }
+    meta = {
+        "scenario": config.scenario.name,
+        "scenario_config": config.scenario.resolved(),
+        "seeds": [seeds[0], seeds[-1]],
+        "autonomy_mode": config.autonomy_mode,
+        "fallback": config.fallback,
+        "reference_driver": REFERENCE_DRIVER,
+        "policy_specs": {labels[s]: s for s in config.policies},
+        "metrics_config": config.metrics.to_dict(),
+        **provenance(),
+        "elapsed_s": time.monotonic() - start,
+    }
+    summary = summarize_report(meta, parts, config.metrics)
+    rows = [row for modes_rows in parts.values() for mode_rows in modes_rows.values() for row in mode_rows]
+    videos = _render_worst(config, labels, parts, work)
+    write_report(work, summary, rows, videos)
+    out = Path(config.out)
+    if out.exists():
+        shutil.rmtree(out)
+    for name in ("identity.json", "reference.json"):
+        (work / name).unlink(missing_ok=True)
+    for part in work.glob("rows-*.json"):
+        part.unlink()
+    work.replace(out)
+    logger.info("evaluated %d policies on %d seeds in %.0f s", len(config.policies), len(seeds), time.monotonic() - start)
+    return EvalResult(out=out, summary=summary)
+
+
+# ------------------------------------------------------------------------------------------------ video
+
+
+@contextlib.contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """OpenCV's FFmpeg backend prints codec-tag notices straight to fd 2; keep them off users' terminals."""
+    saved = os.dup(2)
+    with open(os.devnull, "w") as devnull:
+        os.dup2(devnull.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def render_video(scenario: ScenarioConfig, spec: str, seed: int, path: Path) -> list[Path]:
+    """Re-drive one episode offscreen and write it as MP4 (and WebM, which browsers play inline).
+
+    Rendering does not change the simulation, so the video shows exactly the evaluated episode.
+    """
+    import cv2
+
+    env = make_env(scenario, render_mode="rgb_array")
+    images: list[np.ndarray] = []
+    try:
+        policy = PolicySource(spec).build(scenario, env, seed)
+        obs, _ = env.reset(seed=seed)
+        images.append(env.render())
+        road = env.unwrapped.road
+        step = road.step
+
+        def step_and_render(dt: float) -> None:
+            step(dt)
+            images.append(env.render())
+
+        road.step = step_and_render  # this episode's road only, as drive.frames records
+        done, state = False, None
+        while not done:
+            action, state = policy.predict(obs, state=state, deterministic=True)
+            obs, _, term, trunc, _ = env.step(action)
+            done = term or trunc
+    finally:
+        env.close()
+    height, width = images[0].shape[:2]
+    fps = scenario.resolved()["simulation_frequency"]
+    written = []
+    for suffix, codec in ((".mp4", "mp4v"), (".webm", "VP90")):
+        target = path.with_suffix(suffix)
+        partial = target.with_name(target.stem + ".partial" + suffix)
+        with _quiet_stderr():
+            writer = cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*codec), fps, (width, height))
+        if not writer.isOpened():
+            logger.warning("OpenCV cannot write %s video here; skipped %s", codec, target.name)
+            continue
+        for image in images:
+            writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        writer.release()
+        partial.replace(target)
+        written.append(target)
+    return written
+
+
+def _render_worst(config: EvalConfig, labels: dict[str, str], parts: dict[str, Any], work: Path) -> dict[str, list[dict[str, Any]]]:
+    """Videos of each policy's worst episodes by score: label -> [{seed, score, mp4, webm}]."""
+    videos: dict[str, list[dict[str, Any]]] = {}
+    if config.n_videos == 0:
+        return videos
+    for spec, label in labels.items():
+        rows = parts[label].get("counting") or parts[label].get("takeover")
+        worst = sorted(rows, key=lambda r: (r["score"], r["seed"]))[: config.n_videos]
+        videos[label] = []
+        for row in worst:
+            target = work / "videos" / f"{label}-{row['seed']}"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if not target.with_suffix(".mp4").exists():
+                render_video(config.scenario, spec, row["seed"], target)
+            videos[label].append({
+                "seed": row["seed"], "score": row["score"], "collision": row["collision"],
+                "mp4": f"videos/{target.name}.mp4", "webm": f"videos/{target.name}.webm",
+            })
+    return videos
+
+
+# summary.json numbers a gate can test.
+GATE_METRICS: set[str] = set(HIGHER_IS_BETTER) | {"interventions", "km_per_intervention", "distance_km", "takeover_collision_rate"}
+
+
+def check_gates(summary: dict[str, Any], below: dict[str, float], above: dict[str, float]) -> list[str]:
+    """Failed gates as one line each: `--fail-below score=0.8` fails when a policy's score is under 0.8."""
+    failures = []
+    for label, values in summary["policies"].items():
+        for metric, bound in below.items():
+            value = values.get(metric)
+            if value is None or value < bound:
+                failures.append(f"{label}: {metric} = {value} is below {bound}")
+        for metric, bound in above.items():
+            value = values.get(metric)
+            if value is None or value > bound:
+                failures.append(f"{label}: {metric} = {value} is above {bound}")
+    return failures
+
+

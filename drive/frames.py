@@ -1,0 +1,189 @@
+"""What is recorded at every simulation frame: the ego's state and its surroundings, as plain arrays.
+
+A policy step spans several simulation frames (5 on highway-fast, 15 on highway); lane changes and
+braking happen between policy steps, so the metrics of `drive.metrics` read these per-frame arrays,
+never the simulator. `FrameRecorder` hooks the road's `step` of one episode and appends one row per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+# Nearest other vehicles kept per frame, within NEIGHBOUR_RADIUS_M (enough for TTC and at-fault checks).
+N_NEIGHBOURS = 8
+NEIGHBOUR_RADIUS_M = 100.0
+# Tolerance of the drivable-area check, as in nuPlan.
+DRIVABLE_TOLERANCE_M = 0.3
+
+# Per-frame ego signals and their units; every array has one row per recorded frame.
+EGO_FRAME_SIGNALS: dict[str, str] = {
+    "t_s": "s since reset",
+    "x_m": "m, world",
+    "y_m": "m, world",
+    "heading_rad": "rad, world",
+    "speed_mps": "m/s",
+    "length_m": "m",
+    "width_m": "m",
+    "segment": "road segment (from, to node pair) as a small integer, stable within an episode",
+    "lane": "lane index within its road segment, -1 if none",
+    "lane_offset_m": "m, lateral offset from the current lane's centre (left negative)",
+    "target_lane_offset_m": "m, lateral offset from the centre of the lane the ego is heading for",
+    "heading_error_rad": "rad, heading minus the current lane's heading, in (-pi, pi]",
+    "ds_m": "m, progress along the road since the previous frame (negative when backing up)",
+    "speed_limit_mps": "m/s, the current lane's limit",
+    "target_speed_mps": "m/s, the meta-action set-point (NaN for continuous control)",
+    "on_road": "bool, every corner on some lane within the tolerance",
+    "spans_lanes": "bool, some corner outside the current lane",
+    "changing_lane": "bool, the ego heads for another lane",
+    "leader_gap_m": "m, bumper-to-bumper gap to the vehicle ahead in the lane (inf if none)",
+    "leader_speed_mps": "m/s, its speed (NaN if none)",
+    "traffic_speed_mps": "m/s, mean speed of other vehicles within 100 m (NaN if none)",
+    "crashed": "bool",
+}
+# Per-frame arrays of shape (frames, N_NEIGHBOURS), nearest first, padded with NaN (-1 for ids).
+NEIGHBOUR_FRAME_SIGNALS: dict[str, str] = {
+    "nb_id": "index of the vehicle on the road, stable within an episode",
+    "nb_x_m": "m, world",
+    "nb_y_m": "m, world",
+    "nb_heading_rad": "rad, world",
+    "nb_speed_mps": "m/s",
+    "nb_length_m": "m",
+    "nb_width_m": "m",
+    "nb_crashed": "1.0 if crashed",
+}
+_BOOL_SIGNALS = ("on_road", "spans_lanes", "changing_lane", "crashed")
+
+
+def _wrap_angle(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _on_some_lane(road: Any, point: np.ndarray, first: Any) -> bool:
+    if first.on_lane(point, margin=DRIVABLE_TOLERANCE_M):
+        return True
+    return any(lane.on_lane(point, margin=DRIVABLE_TOLERANCE_M) for lane in road.network.lanes_list())
+
+
+class FrameRecorder:
+    """Records one row per simulation frame of one episode: call `start(env)` after each reset.
+
+    It wraps the episode's `road.step` (the road is rebuilt at every reset) so a row is taken after
+    every frame's dynamics and collision checks; recording stops after the first crashed frame.
+    """
+
+    def __init__(self) -> None:
+        self._rows: list[dict[str, Any]] = []
+        self._neighbours: list[dict[str, np.ndarray]] = []
+        self._stopped = False
+
+    def start(self, env: Any) -> None:
+        base = env.unwrapped
+        self._rows, self._neighbours, self._stopped = [], [], False
+        self._env = base
+        self._dt = 1.0 / base.config["simulation_frequency"]
+        self._t = 0.0
+        self._previous_lane = None
+        self._segments: dict[tuple[str, str], int] = {}
+        road = base.road
+        step = road.step
+
+        def recording_step(dt: float) -> None:
+            step(dt)
+            self._t += dt
+            self._record()
+
+        road.step = recording_step  # instance attribute: this episode's road only
+        self._record()
+
+    def _record(self) -> None:
+        if self._stopped:
+            return
+        base = self._env
+        road, ego = base.road, base.vehicle
+        lane = ego.lane
+        s, lateral = lane.local_coordinates(ego.position)
+        if self._previous_lane is None:
+            ds = 0.0
+        else:
+            previous_lane, previous_s = self._previous_lane
+            ds = float(previous_lane.local_coordinates(ego.position)[0] - previous_s)
+        self._previous_lane = (lane, float(s))
+        target_index = getattr(ego, "target_lane_index", None) or ego.lane_index
+        target_lane = road.network.get_lane(target_index)
+        target_lateral = target_lane.local_coordinates(ego.position)[1]
+        corners = ego.polygon()[:4]
+        leader, _ = road.neighbour_vehicles(ego, ego.lane_index)
+        if leader is not None:
+            gap = float(lane.local_coordinates(leader.position)[0] - s - (leader.LENGTH + ego.LENGTH) / 2)
+            leader_speed = float(leader.speed)
+        else:
+            gap, leader_speed = math.inf, math.nan
+        others = [v for v in road.vehicles if v is not ego]
+        if others:
+            positions = np.array([v.position for v in others])
+            distances = np.linalg.norm(positions - ego.position, axis=1)
+            near = np.flatnonzero(distances <= NEIGHBOUR_RADIUS_M)
+            traffic_speed = float(np.mean([others[i].speed for i in near])) if len(near) else math.nan
+            nearest = near[np.argsort(distances[near], kind="stable")][:N_NEIGHBOURS]
+        else:
+            traffic_speed, nearest = math.nan, np.array([], dtype=int)
+        neighbours = {name: np.full(N_NEIGHBOURS, np.nan) for name in NEIGHBOUR_FRAME_SIGNALS}
+        neighbours["nb_id"] = np.full(N_NEIGHBOURS, -1, dtype=np.int64)
+        for k, i in enumerate(nearest):
+            other = others[i]
+            neighbours["nb_id"][k] = road.vehicles.index(other)
+            neighbours["nb_x_m"][k], neighbours["nb_y_m"][k] = other.position
+            neighbours["nb_heading_rad"][k] = other.heading
+            neighbours["nb_speed_mps"][k] = other.speed
+            neighbours["nb_length_m"][k] = other.LENGTH
+            neighbours["nb_width_m"][k] = other.WIDTH
+            neighbours["nb_crashed"][k] = float(other.crashed)
+        heading_error = _wrap_angle(float(ego.heading - lane.heading_at(s)))
+        self._rows.append(
+            {
+                "t_s": self._t,
+                "x_m": float(ego.position[0]),
+                "y_m": float(ego.position[1]),
+                "heading_rad": float(ego.heading),
+                "speed_mps": float(ego.speed),
+                "length_m": float(ego.LENGTH),
+                "width_m": float(ego.WIDTH),
+                "segment": self._segments.setdefault(tuple(ego.lane_index[:2]), len(self._segments)),
+                "lane": int(ego.lane_index[2]),
+                "lane_offset_m": float(lateral),
+                "target_lane_offset_m": float(target_lateral),
+                "heading_error_rad": heading_error,
+                "ds_m": ds,
+                "speed_limit_mps": float(lane.speed_limit),
+                "target_speed_mps": float(getattr(ego, "target_speed", math.nan)),
+                "on_road": all(_on_some_lane(road, corner, lane) for corner in corners),
+                "spans_lanes": not all(lane.on_lane(corner) for corner in corners),
+                # Meta-action vehicles name the lane they steer to; continuous control counts as changing
+                # lane while its lateral speed towards another lane exceeds 0.5 m/s.
+                "changing_lane": target_index != ego.lane_index or abs(ego.speed * math.sin(heading_error)) > 0.5,
+                "leader_gap_m": gap,
+                "leader_speed_mps": leader_speed,
+                "traffic_speed_mps": traffic_speed,
+                "crashed": bool(ego.crashed),
+            }
+        )
+        self._neighbours.append(neighbours)
+        if ego.crashed:
+            self._stopped = True
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The recording as name -> array, (F,) for ego signals and (F, N_NEIGHBOURS) for neighbours."""
+        out: dict[str, np.ndarray] = {}
+        for name in EGO_FRAME_SIGNALS:
+            dtype = bool if name in _BOOL_SIGNALS else np.int64 if name in ("lane", "segment") else np.float64
+            out[name] = np.array([row[name] for row in self._rows], dtype=dtype)
+        for name in NEIGHBOUR_FRAME_SIGNALS:
+            out[name] = np.stack([row[name] for row in self._neighbours])
+        return out
+
+    @property
+    def dt_s(self) -> float:
+        return self._dt

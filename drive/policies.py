@@ -1,0 +1,142 @@
+"""Policies as SB3 models: drive's on-disk format, loading any policy by name or path, and the space checks.
+
+A policy drive trains is a folder with `model.zip` (an SB3 PPO or SAC zip that `PPO.load` / `SAC.load`
+open) and `model_card.json` (what it was trained on, and how). This module is the only one that knows
+SB3's save format; every stage loads policies through `load_model` / `PolicySource`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+
+from drive.envs import ScenarioConfig
+from drive.rollout import ExpertSource
+
+logger = logging.getLogger(__name__)
+
+Algorithm = Literal["ppo", "sac"]
+MODEL_FILE = "model.zip"
+CARD_FILE = "model_card.json"
+
+
+class PolicyError(ValueError):
+    """A policy that cannot be loaded or does not fit the scenario; the message says what to do."""
+
+
+def _algorithm_classes() -> dict[str, type]:
+    from stable_baselines3 import A2C, DQN, PPO, SAC, TD3
+
+    return {"ppo": PPO, "sac": SAC, "dqn": DQN, "a2c": A2C, "td3": TD3}
+
+
+def model_path(path: Path) -> Path:
+    """The SB3 zip behind a policy path: a drive policy folder or a zip file."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / MODEL_FILE
+    if not path.is_file():
+        raise PolicyError(f"no policy at {path}: pass a drive policy folder (with {MODEL_FILE}) or an SB3 model zip")
+    return path
+
+
+def read_card(path: Path) -> dict[str, Any]:
+    """The model card of a drive policy folder, or {} for a bare SB3 zip."""
+    card = Path(path) / CARD_FILE
+    return json.loads(card.read_text()) if Path(path).is_dir() and card.is_file() else {}
+
+
+def write_card(path: Path, card: dict[str, Any]) -> None:
+    """Write a model card next to its model, atomically."""
+    target = Path(path) / CARD_FILE
+    partial = target.with_suffix(".json.partial")
+    partial.write_text(json.dumps(card, indent=2, sort_keys=True, default=str) + "\n")
+    partial.replace(target)
+
+
+def _algorithm_of(zip_path: Path, card: dict[str, Any]) -> str:
+    if card.get("algorithm"):
+        return str(card["algorithm"])
+    with zipfile.ZipFile(zip_path) as archive:  # SB3 zips name the policy class in their "data" entry
+        data = json.loads(archive.read("data"))
+    policy_class = str(data.get("policy_class", {}).get(":serialized:", "")) + json.dumps(data.get("policy_class", ""))
+    for name in ("sac", "td3", "dqn"):
+        if name in policy_class.lower():
+            return name
+    return "ppo"
+
+
+def load_model(path: Path, device: str = "cpu") -> Any:
+    """Open a drive policy folder or an SB3 zip with its algorithm's `load` (PPO, SAC, DQN, A2C, TD3)."""
+    zip_path = model_path(path)
+    card = read_card(Path(path))
+    name = _algorithm_of(zip_path, card)
+    classes = _algorithm_classes()
+    tried = [name] + [n for n in classes if n != name]
+    for candidate in tried:
+        try:
+            return classes[candidate].load(zip_path, device=device)
+        except Exception as error:  # noqa: BLE001  (SB3 raises many kinds for a wrong class)
+            last = error
+    raise PolicyError(f"{zip_path} is not an SB3 model zip that PPO, SAC, DQN, A2C or TD3 can open ({last})")
+
+
+def check_fits(model: Any, env: gym.Env, what: str) -> None:
+    """Raise PolicyError naming both sides when the model's spaces differ from the env's."""
+    for kind in ("observation_space", "action_space"):
+        mine, theirs = getattr(model, kind), getattr(env, kind)
+        if mine.shape != theirs.shape or type(mine) is not type(theirs) or getattr(mine, "n", None) != getattr(theirs, "n", None):
+            raise PolicyError(f"{what} expects {kind.replace('_', ' ')} {mine} but the scenario has {theirs}: "
+                              "evaluate it on the scenario it was trained for (see its model_card.json)")
+
+
+@dataclass(frozen=True)
+class PolicySource:
+    """Picklable description of a policy to drive: a scripted expert by name, or a saved model by path."""
+
+    spec: str
+
+    @property
+    def is_expert(self) -> bool:
+        from drive.experts import EXPERTS
+
+        return self.spec in EXPERTS
+
+    @property
+    def label(self) -> str:
+        return self.spec if self.is_expert else Path(self.spec).stem if self.spec.endswith(".zip") else Path(self.spec).name
+
+    def validate(self, scenario: ScenarioConfig) -> None:
+        """Fail early, in the main process, with a one-line error."""
+        from drive.envs import make_env
+        from drive.experts import check_expert_fits
+
+        if self.is_expert:
+            check_expert_fits(self.spec, scenario)
+            return
+        if not Path(self.spec).exists():
+            from drive.experts import EXPERTS
+
+            raise PolicyError(f"{self.spec} is neither an expert ({', '.join(EXPERTS)}) nor a policy path")
+        env = make_env(scenario)
+        try:
+            check_fits(load_model(Path(self.spec)), env, self.spec)
+        finally:
+            env.close()
+
+    def build(self, scenario: ScenarioConfig, env: gym.Env, seed: int) -> Any:
+        if self.is_expert:
+            return ExpertSource(self.spec).build(scenario, env, seed)
+        cached = _loaded.get(self.spec)
+        if cached is None:
+            cached = _loaded[self.spec] = load_model(Path(self.spec))
+        return cached
+
+
+_loaded: dict[str, Any] = {}  # per process: a worker loads each model once

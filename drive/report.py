@@ -1,0 +1,342 @@
+"""Evaluation reports: per-episode tables, summary.json, Markdown, and a self-contained HTML page.
+
+`write_report` turns what `drive.evaluate` measured into files people read; `compare_reports` merges
+earlier reports on the same seeds into one. Plots are matplotlib PNGs and videos WebM, both embedded
+in the HTML as base64, so the page opens anywhere on its own.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import logging
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drive.metrics import HIGHER_IS_BETTER, MetricsConfig, summarize_report
+from drive.runs import write_json
+
+logger = logging.getLogger(__name__)
+
+# The comparison table, in reading order: (summary key, label, unit).
+TABLE: tuple[tuple[str, str, str], ...] = (
+    ("collision_rate", "collision rate", ""),
+    ("at_fault_collision_rate", "at-fault collision rate", ""),
+    ("severe_collision_rate", "severe collision rate (>= 11 m/s)", ""),
+    ("collisions_per_1000_km", "collisions per 1,000 km", ""),
+    ("drivable_area_violation_rate", "drivable-area violations", ""),
+    ("direction_multiplier", "driving direction", ""),
+    ("ttc_pass_rate", "min TTC > 0.95 s", ""),
+    ("min_ttc_s", "min TTC (capped at 3 s)", "s"),
+    ("time_ttc_below_1_5_s", "time with TTC < 1.5 s", "s"),
+    ("tailgating_share", "tailgating (headway < 0.9 s)", ""),
+    ("headway_below_2_s_share", "headway < 2 s", ""),
+    ("speed_compliance", "speed compliance", ""),
+    ("progress_ratio", "progress vs rule", ""),
+    ("completion", "completion", ""),
+    ("mean_speed_mps", "mean speed", "m/s"),
+    ("speed_vs_traffic", "speed / traffic speed", ""),
+    ("comfort_rate", "comfortable episodes (nuPlan bounds)", ""),
+    ("comfort_pct", "graded comfort", "%"),
+    ("lane_changes_per_km", "lane changes", "/km"),
+    ("ping_pongs", "ping-pongs per episode", ""),
+    ("setpoint_changes_per_min", "speed set-point changes", "/min"),
+    ("autonomy_pct", "autonomy (counting)", "%"),
+    ("autonomy_takeover_pct", "autonomy (takeover)", "%"),
+    ("interventions_per_100_km", "interventions per 100 km", ""),
+    ("score", "highway closed-loop score", ""),
+    ("score_graded", "score, graded comfort", ""),
+    ("driving_score", "driving score (CARLA-style)", ""),
+    ("return_mean", "return", ""),
+)
+# Metrics drawn as bar charts with intervals.
+CHARTS = ("collision_rate", "at_fault_collision_rate", "score", "return_mean", "mean_speed_mps", "autonomy_pct",
+          "comfort_pct", "ttc_pass_rate", "tailgating_share")
+COMFORT_NOTE = (
+    "highway-env's discrete meta-actions jump the acceleration to about ±8 m/s² and change lane in about 1.4 s, "
+    "so almost every lane change breaks nuPlan's comfort bounds: for discrete policies read comfort as economy of "
+    "manoeuvres (graded comfort, manoeuvre rates); for continuous policies the bounds hold as they stand."
+)
+
+
+def _ci_key(key: str) -> str:
+    return "return_ci" if key == "return_mean" else f"{key}_ci"
+
+
+def _fmt(value: Any, unit: str = "") -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, (int, float)):
+        magnitude = abs(value)
+        text = f"{value:.0f}" if magnitude >= 100 else f"{value:.2f}" if magnitude >= 1 else f"{value:.3f}"
+        return text + (f" {unit}" if unit else "")
+    return str(value)
+
+
+def _cell(values: dict[str, Any], key: str, unit: str) -> str:
+    ci = values.get(_ci_key(key))
+    text = _fmt(values.get(key), unit)
+    if ci and ci[0] is not None:
+        text += f" [{_fmt(ci[0])}, {_fmt(ci[1])}]"
+    return text
+
+
+def _separation(values: dict[str, Any], base: dict[str, Any], key: str) -> str:
+    """'better' / 'worse' when this policy's interval does not overlap the first policy's, else ''."""
+    a, b = values.get(_ci_key(key)), base.get(_ci_key(key))
+    if not a or not b or None in a or None in b or values is base:
+        return ""
+    if a[0] > b[1] or a[1] < b[0]:
+        higher = a[0] > b[1]
+        return "better" if higher == HIGHER_IS_BETTER.get(key, True) else "worse"
+    return ""
+
+
+def markdown_summary(summary: dict[str, Any]) -> str:
+    labels = list(summary["policies"])
+    base = summary["policies"][labels[0]]
+    lines = [
+        f"# Evaluation on {summary['scenario']}",
+        "",
+        f"Seeds {summary['seeds'][0]}–{summary['seeds'][1]} (held out), the same for every policy. "
+        "Intervals are 95%: Wilson for rates, bootstrap over episodes for means. ▲/▼: the interval does not "
+        f"overlap {labels[0]}'s (better/worse).",
+        "",
+        "| metric | " + " | ".join(labels) + " |",
+        "|---|" + "---|" * len(labels),
+    ]
+    for key, label, unit in TABLE:
+        cells = []
+        for name in labels:
+            values = summary["policies"][name]
+            mark = {"better": " ▲", "worse": " ▼"}.get(_separation(values, base, key), "")
+            cells.append(_cell(values, key, unit) + mark)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "| episodes | " + " | ".join(str(summary["policies"][n]["episodes"]) for n in labels) + " |", ""]
+    lines += [f"Comfort: {COMFORT_NOTE}", ""]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------- plots
+
+
+def _png(figure: Any) -> str:
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
+    plt.close(figure)
+    return base64.b64encode(buffer.getvalue()).decode()
+
+
+def _bar_charts(summary: dict[str, Any]) -> str:
+    import matplotlib.pyplot as plt
+
+    labels = list(summary["policies"])
+    figure, axes = plt.subplots(3, 3, figsize=(11, 8))
+    for ax, key in zip(axes.flat, CHARTS):
+        values = [summary["policies"][n].get(key) for n in labels]
+        cis = [summary["policies"][n].get(_ci_key(key)) or [None, None] for n in labels]
+        heights = [v if v is not None else 0.0 for v in values]
+        # A percentile bootstrap interval can sit beside a skewed mean; clip so error bars stay drawable.
+        low = [max(0.0, h - (c[0] if c[0] is not None else h)) for h, c in zip(heights, cis)]
+        high = [max(0.0, (c[1] if c[1] is not None else h) - h) for h, c in zip(heights, cis)]
+        ax.bar(range(len(labels)), heights, yerr=[low, high], capsize=4, color="#4477aa")
+        ax.set_xticks(range(len(labels)), labels, rotation=20, fontsize=8)
+        ax.set_title(key, fontsize=9)
+    figure.tight_layout()
+    return _png(figure)
+
+
+def _distributions(rows: list[dict[str, Any]], labels: list[str]) -> str:
+    import matplotlib.pyplot as plt
+
+    counting = [r for r in rows if r["mode"] == "counting"] or rows
+    figure, axes = plt.subplots(1, 4, figsize=(13, 3))
+    for ax, key in zip(axes, ("score", "return", "mean_speed_mps", "min_ttc_s")):
+        every = [r[key] for r in counting if r[key] is not None]
+        bins = np.histogram_bin_edges(every, bins=20) if every else 20  # shared bins, so bars line up
+        for label in labels:
+            values = [r[key] for r in counting if r["policy"] == label and r[key] is not None]
+            ax.hist(values, bins=bins, alpha=0.5, label=label)
+        ax.set_title(key, fontsize=9)
+    axes[0].legend(fontsize=7)
+    figure.tight_layout()
+    return _png(figure)
+
+
+def _time_series(path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    data = np.load(path)
+    t = data["t_s"]
+    figure, axes = plt.subplots(1, 4, figsize=(13, 2.6))
+    axes[0].plot(t, data["speed_mps"], label="ego")
+    axes[0].plot(t, data["traffic_speed_mps"], label="traffic", alpha=0.6)
+    axes[0].set_title("speed (m/s)", fontsize=9)
+    axes[0].legend(fontsize=7)
+    axes[1].plot(t, np.minimum(data["ttc_s"], 3.0))
+    axes[1].axhline(0.95, color="red", lw=0.8)
+    axes[1].set_title("box TTC (s, capped at 3)", fontsize=9)
+    axes[2].plot(data["comfort_t_s"], data["comfort_lon_accel_mps2"], label="longitudinal")
+    axes[2].plot(data["comfort_t_s"], data["comfort_lat_accel_mps2"], label="lateral")
+    axes[2].set_title("acceleration (m/s²)", fontsize=9)
+    axes[2].legend(fontsize=7)
+    axes[3].plot(t, data["lane"], drawstyle="steps-post")
+    axes[3].set_title("lane", fontsize=9)
+    for ax in axes:
+        ax.set_xlabel("t (s)", fontsize=8)
+    figure.tight_layout()
+    return _png(figure)
+
+
+def _html_page(summary: dict[str, Any], rows: list[dict[str, Any]], folder: Path, videos: dict[str, list[dict[str, Any]]]) -> str:
+    labels = list(summary["policies"])
+    base = summary["policies"][labels[0]]
+    esc = html.escape
+    head = "".join(f"<th>{esc(n)}</th>" for n in labels)
+    body = []
+    for key, label, unit in TABLE:
+        cells = []
+        for name in labels:
+            values = summary["policies"][name]
+            mark = _separation(values, base, key)
+            cells.append(f'<td class="{mark}">{esc(_cell(values, key, unit))}</td>')
+        body.append(f"<tr><th>{esc(label)}</th>{''.join(cells)}</tr>")
+    body.append("<tr><th>episodes</th>" + "".join(f"<td>{summary['policies'][n]['episodes']}</td>" for n in labels) + "</tr>")
+    series = []
+    for path in sorted((folder / "frames").glob("*.npz")):
+        series.append(f"<h3>{esc(path.stem)}</h3><img alt='{esc(path.stem)} time series' src='data:image/png;base64,{_time_series(path)}'>")
+    clips = []
+    for label, items in videos.items():
+        for item in items:
+            webm = folder / item["webm"]
+            if not webm.is_file():
+                continue
+            data = base64.b64encode(webm.read_bytes()).decode()
+            clips.append(
+                f"<figure><video controls muted loop src='data:video/webm;base64,{data}'></video>"
+                f"<figcaption>{esc(label)}, seed {item['seed']}: score {_fmt(item['score'])}"
+                f"{', collision' if item['collision'] else ''} (MP4: {esc(item['mp4'])})</figcaption></figure>"
+            )
+    config = esc(json.dumps(summary.get("metrics_config", {}), indent=1))
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>drive eval: {esc(summary['scenario'])}</title>
+<style>
+body {{ font-family: system-ui, sans-serif; margin: 2em; max-width: 1300px; }}
+table {{ border-collapse: collapse; }} th, td {{ border: 1px solid #ccc; padding: 3px 8px; font-size: 13px; }}
+td.better {{ background: #d9f2d9; }} td.worse {{ background: #f8d7d7; }} img {{ max-width: 100%; }}
+figure {{ display: inline-block; margin: 0 1em 1em 0; }} video {{ max-width: 600px; }}
+</style></head>
+<body>
+<h1>drive eval: {esc(summary['scenario'])}</h1>
+<p>{len(labels)} policies on held-out seeds {summary['seeds'][0]}–{summary['seeds'][1]}, the same seeds for every policy.
+Intervals are 95%: Wilson for rates, bootstrap over episodes for means. Green/red: the interval does not overlap
+{esc(labels[0])}'s, better/worse. Progress is measured against the {esc(str(summary.get('reference_driver', 'rule')))} expert
+on the same seed; takeover mode hands control to {esc(str(summary.get('fallback', 'rule')))} for 6 s after each trigger.</p>
+<h2>Comparison</h2>
+<table id="comparison"><thead><tr><th>metric</th>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>
+<p>{esc(COMFORT_NOTE)}</p>
+<h2>Metrics with intervals</h2><img alt="bar charts" src="data:image/png;base64,{_bar_charts(summary)}">
+<h2>Distributions over episodes</h2><img alt="distributions" src="data:image/png;base64,{_distributions(rows, labels)}">
+<h2>Time series</h2><p>The first seed of every policy (the same traffic), and each policy's worst episodes.</p>
+{''.join(series)}
+<h2>Worst episodes</h2>{''.join(clips) or '<p>No videos.</p>'}
+<h2>Thresholds used</h2><pre>{config}</pre>
+<script>
+window.addEventListener("load", () => {{
+  const images = [...document.images];
+  document.body.dataset.imagesOk = images.filter(i => i.complete && i.naturalWidth > 0).length;
+  document.body.dataset.imagesTotal = images.length;
+  document.body.dataset.tableRows = document.querySelectorAll("#comparison tbody tr").length;
+}});
+</script>
+</body></html>
+"""
+
+
+def write_report(folder: Path, summary: dict[str, Any], rows: list[dict[str, Any]], videos: dict[str, list[dict[str, Any]]]) -> None:
+    """Write episodes.csv/.parquet, summary.json, summary.md and report.html into `folder`."""
+    import pandas as pd
+
+    folder.mkdir(parents=True, exist_ok=True)
+    table = pd.DataFrame(rows)
+    table.to_csv(folder / "episodes.csv", index=False)
+    table.to_parquet(folder / "episodes.parquet", index=False)
+    write_json(folder / "summary.json", {**summary, "videos": videos})
+    (folder / "summary.md").write_text(markdown_summary(summary))
+    (folder / "report.html").write_text(_html_page(summary, rows, folder, videos))
+
+
+class ReportError(ValueError):
+    """Reports that cannot be merged; the message says why."""
+
+
+def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False) -> dict[str, Any]:
+    """Merge earlier evaluations on the same scenario and seeds into one report at `out`."""
+    import pandas as pd
+
+    if len(folders) < 2:
+        raise ReportError("compare needs at least two report folders")
+    if out.exists() and not overwrite:
+        raise ReportError(f"{out} exists: pass --overwrite or choose another --out")
+    summaries, tables = [], []
+    for folder in folders:
+        if not (folder / "summary.json").is_file() or not (folder / "episodes.parquet").is_file():
+            raise ReportError(f"{folder} is not a drive eval report (no summary.json / episodes.parquet)")
+        summaries.append(json.loads((folder / "summary.json").read_text()))
+        tables.append(pd.read_parquet(folder / "episodes.parquet"))
+    first = summaries[0]
+    for folder, summary in zip(folders[1:], summaries[1:]):
+        for key in ("scenario_config", "seeds", "metrics_config"):
+            if summary.get(key) != first.get(key):
+                raise ReportError(f"{folder} and {folders[0]} differ in {key}: compare reports of the same scenario, seeds and thresholds")
+    work = out.parent / f".{out.name}.partial"
+    if work.exists():
+        shutil.rmtree(work)
+    (work / "frames").mkdir(parents=True)
+    (work / "videos").mkdir()
+    parts: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    videos: dict[str, list[dict[str, Any]]] = {}
+    specs: dict[str, str] = {}
+    for folder, summary, table in zip(folders, summaries, tables):
+        renames = {}
+        for label in summary["policies"]:
+            new = label
+            while new in parts:
+                new += "'"
+            renames[label] = new
+            parts[new] = {}
+            specs[new] = summary.get("policy_specs", {}).get(label, label)
+        records = table.replace({np.nan: None}).to_dict("records")
+        for record in records:
+            record["policy"] = renames[record["policy"]]
+            parts[record["policy"]].setdefault(record["mode"], []).append(record)
+        for label, items in summary.get("videos", {}).items():
+            videos[renames[label]] = items
+            for item in items:
+                for key in ("mp4", "webm"):
+                    if (folder / item[key]).is_file():
+                        shutil.copy2(folder / item[key], work / item[key])
+        for path in (folder / "frames").glob("*.npz"):
+            label, _, seed = path.stem.rpartition("-")
+            shutil.copy2(path, work / "frames" / f"{renames.get(label, label)}-{seed}.npz")
+    meta = {k: v for k, v in first.items() if k not in ("policies", "videos", "policy_specs", "elapsed_s")}
+    meta["policy_specs"] = specs
+    meta["compared"] = [str(f) for f in folders]
+    metrics = MetricsConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in first["metrics_config"].items()})
+    summary = summarize_report(meta, parts, metrics)
+    rows = [r for modes in parts.values() for mode_rows in modes.values() for r in mode_rows]
+    write_report(work, summary, rows, videos)
+    if out.exists():
+        shutil.rmtree(out)
+    work.replace(out)
+    return summary
