@@ -1,0 +1,176 @@
+"""`drive eval` and `drive report compare` through the real console script, on small settings."""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from drive.report import TABLE
+
+DRIVE = [sys.executable, "-m", "drive"]
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+SMALL = ["--scenario", "highway-fast", "--episodes", "8", "--videos", "1", "--no-progress"]
+
+
+def run(*args: str, check_rc: int | None = 0) -> subprocess.CompletedProcess:
+    result = subprocess.run([*DRIVE, *args], capture_output=True, text=True, env=ENV, timeout=600)
+    if check_rc is not None:
+        assert result.returncode == check_rc, result.stdout + result.stderr
+    return result
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("eval") / "report"
+    run("eval", "--policy", "rule", "--policy", "idle", "--policy", "random", *SMALL, "--workers", "2", "--out", str(out))
+    return out
+
+
+def test_eval_writes_every_output(report):
+    for name in ("episodes.csv", "episodes.parquet", "summary.json", "summary.md", "report.html"):
+        assert (report / name).is_file(), name
+    summary = json.loads((report / "summary.json").read_text())
+    assert summary["scenario"] == "highway-fast"
+    assert summary["seeds"] == [9_000_000, 9_000_007]
+    rule = summary["policies"]["rule"]
+    for key in ("episodes", "collision_rate", "collision_rate_ci", "at_fault_collision_rate", "return_mean", "return_ci",
+                "mean_speed_mps", "score", "score_ci", "autonomy_pct", "autonomy_takeover_pct", "comfort_pct"):
+        assert key in rule, key
+    assert rule["episodes"] == 8
+    table = pd.read_parquet(report / "episodes.parquet")
+    assert len(table) == 3 * 2 * 8  # three policies, counting and takeover, eight seeds
+    assert set(table["seed"]) == set(range(9_000_000, 9_000_008))
+    videos = list((report / "videos").glob("*.mp4"))
+    assert len(videos) == 3 and all(v.stat().st_size > 1000 for v in videos)
+
+
+def test_rule_lands_in_sane_ranges_and_idle_and_random_score_worse(report):
+    policies = json.loads((report / "summary.json").read_text())["policies"]
+    rule = policies["rule"]
+    assert rule["collision_rate"] <= 0.25
+    assert 18.0 <= rule["mean_speed_mps"] <= 30.0
+    assert rule["score"] >= 0.5 and rule["autonomy_pct"] >= 50.0
+    for worse in ("idle", "random"):
+        assert policies[worse]["score"] < rule["score"] - 0.2
+        assert policies[worse]["return_mean"] < rule["return_mean"]
+    assert policies["random"]["lane_changes_per_km"] > rule["lane_changes_per_km"]
+
+
+def test_takeover_mode_hands_control_to_the_fallback(report):
+    table = pd.read_parquet(report / "episodes.parquet")
+    idle = table[(table["policy"] == "idle") & (table["mode"] == "takeover")]
+    assert idle["fallback_share"].max() > 0.0
+    counting = table[(table["policy"] == "idle") & (table["mode"] == "counting")]
+    assert counting["fallback_share"].max() == 0.0
+
+
+def _rows(folder: Path, policy: str) -> pd.DataFrame:
+    table = pd.read_parquet(folder / "episodes.parquet")
+    return table[table["policy"] == policy].reset_index(drop=True)
+
+
+def test_same_seeds_give_the_same_episodes(report, tmp_path):
+    # One worker here, two for the fixture: the random policy's draws and the traffic must not depend on it.
+    again = tmp_path / "again"
+    run("eval", "--policy", "random", *SMALL, "--workers", "1", "--videos", "0", "--out", str(again))
+    pd.testing.assert_frame_equal(_rows(report, "random"), _rows(again, "random"))
+
+
+def test_gates_exit_nonzero_when_they_fail(tmp_path):
+    out = tmp_path / "gated"
+    quick = [*SMALL, "--episodes", "3", "--autonomy-mode", "counting", "--videos", "0", "--out", str(out)]
+    result = run("eval", "--policy", "idle", *quick, "--fail-above", "collision_rate=0.01", check_rc=3)
+    assert "gate failed: idle: collision_rate" in result.stderr
+    result = run("eval", "--policy", "idle", *quick, "--overwrite", "--fail-below", "collision_rate=0.0")
+    assert "gate failed" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--policy", "no/such/policy"], "neither an expert"),
+        (["--policy", "rule", "--episodes", "0"], "episodes is 0"),
+        (["--policy", "rule", "--fail-above", "crashiness=0.1"], "cannot gate on crashiness"),
+        (["--policy", "rule", "--fail-above", "collision_rate"], "is not METRIC=NUMBER"),
+        (["--policy", "pursuit", "--action", "discrete"], "pursuit"),
+    ],
+)
+def test_bad_input_gives_one_line_errors(args, message, tmp_path):
+    result = run("eval", *args, "--out", str(tmp_path / "r"), check_rc=2)
+    assert message in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_policy_whose_spaces_do_not_fit_is_named(tmp_path):
+    from stable_baselines3 import PPO
+
+    from drive.envs import ScenarioConfig, make_env
+
+    env = make_env(ScenarioConfig(name="highway-fast", action="continuous"))
+    PPO("MlpPolicy", env, n_steps=8, batch_size=8).save(tmp_path / "continuous.zip")
+    result = run("eval", "--policy", str(tmp_path / "continuous.zip"), "--action", "discrete", "--out", str(tmp_path / "r"), check_rc=2)
+    assert "action space" in result.stderr and "Box" in result.stderr and "Discrete" in result.stderr
+
+
+def test_compare_merges_reports_on_the_same_seeds(report, tmp_path):
+    other = tmp_path / "other"
+    run("eval", "--policy", "rule", *SMALL, "--autonomy-mode", "counting", "--videos", "0", "--out", str(other))
+    merged = tmp_path / "merged"
+    run("report", "compare", str(report), str(other), "--out", str(merged))
+    summary = json.loads((merged / "summary.json").read_text())
+    assert list(summary["policies"]) == ["rule", "idle", "random", "rule'"]
+    assert summary["policies"]["rule'"]["score"] == summary["policies"]["rule"]["score"]
+    assert (merged / "report.html").is_file()
+    shifted = tmp_path / "shifted"
+    run("eval", "--policy", "rule", *SMALL, "--episodes", "2", "--autonomy-mode", "counting", "--videos", "0",
+        "--first-seed", "100", "--out", str(shifted))
+    result = run("report", "compare", str(report), str(shifted), "--out", str(tmp_path / "bad"), check_rc=2)
+    assert "differ in seeds" in result.stderr
+
+
+def test_a_killed_evaluation_resumes(report, tmp_path):
+    out = tmp_path / "killed"
+    args = [*DRIVE, "eval", "--policy", "rule", "--policy", "idle", *SMALL, "--videos", "0", "--out", str(out)]
+    process = subprocess.Popen(args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    work = tmp_path / ".killed.partial"
+    deadline = time.monotonic() + 300
+    while not list(work.glob("rows-rule-*.json")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert list(work.glob("rows-rule-*.json")) and not out.exists()
+    result = run("eval", "--policy", "rule", "--policy", "idle", *SMALL, "--videos", "0", "--out", str(out))
+    assert "resuming" in result.stderr
+    for policy in ("rule", "idle"):  # the same episodes as the uninterrupted fixture run
+        pd.testing.assert_frame_equal(_rows(out, policy), _rows(report, policy))
+    assert not work.exists()
+
+
+def _browser() -> str | None:
+    return next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+
+
+def test_html_report_renders_in_a_real_browser(report):
+    browser = _browser()
+    if browser is None:
+        pytest.skip("no Chromium: install it with `apt-get install chromium` (.ci/run does) to check the HTML report")
+    dom = subprocess.run(
+        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=10000", "--dump-dom",
+         (report / "report.html").as_uri()],
+        capture_output=True, text=True, timeout=120,
+    ).stdout
+    body = re.search(r"<body([^>]*)>", dom)
+    assert body, dom[:500]
+    attributes = dict(re.findall(r'data-([\w-]+)="(\d+)"', body.group(1)))
+    assert int(attributes["images-total"]) >= 4
+    assert attributes["images-ok"] == attributes["images-total"], "an image did not decode"
+    assert int(attributes["table-rows"]) == len(TABLE) + 1
