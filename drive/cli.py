@@ -8,6 +8,10 @@ Examples:
     drive collect --scenario highway-fast --expert rule --episodes 400 --out datasets/highway-fast-rule --resume
     drive collect --scenario highway --expert rule --target-speeds 10,15,20,25,30 --out datasets/highway-slow-ok
     drive dataset info datasets/highway-fast-rule
+    drive train bc --dataset datasets/highway-fast-rule --out policies/highway-fast-bc
+    drive train bc --dataset datasets/highway-fast-pursuit --for sac --out policies/highway-fast-cont-bc
+    drive train dagger --scenario highway-fast --expert rule --init policies/highway-fast-bc --rounds 5 \
+        --episodes-per-round 50 --beta linear --out policies/highway-fast-dagger
     drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast --episodes 1000 \
         --out reports/highway-fast --workers 2 --fail-above collision_rate=0.05
     drive report compare reports/highway-fast reports/highway-fast-ppo --out reports/merged
@@ -138,6 +142,67 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_fit_options(parser: argparse.ArgumentParser) -> None:
+    from drive.bc import FitConfig
+
+    docs = _field_docs(FitConfig)
+    group = parser.add_argument_group("fitting")
+    group.add_argument("--epochs", type=int, default=FitConfig.n_epochs, help=docs["n_epochs"] + " (default: %(default)s)")
+    group.add_argument("--batch-size", type=int, default=FitConfig.batch_size, help=docs["batch_size"] + " (default: %(default)s)")
+    group.add_argument("--lr", type=float, default=FitConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
+    group.add_argument("--ent-weight", type=float, default=FitConfig.ent_weight, help=docs["ent_weight"] + " (default: %(default)s)")
+    group.add_argument("--l2-weight", type=float, default=FitConfig.l2_weight, help=docs["l2_weight"] + " (default: %(default)s)")
+    group.add_argument("--val-fraction", type=float, default=FitConfig.val_fraction, help=docs["val_fraction"] + " (default: %(default)s)")
+    group.add_argument("--patience", type=int, default=FitConfig.patience, help=docs["patience"] + " (default: %(default)s)")
+    group.add_argument("--no-augment", action="store_true", help="turn off image augmentation")
+    group.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
+
+
+def _fit_from_args(args: argparse.Namespace):
+    from drive.bc import FitConfig
+
+    return FitConfig(
+        n_epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, ent_weight=args.ent_weight,
+        l2_weight=args.l2_weight, val_fraction=args.val_fraction, patience=args.patience, augment=not args.no_augment,
+        seed=args.seed,
+    )
+
+
+def _cmd_train_bc(args: argparse.Namespace) -> int:
+    from drive.bc import BCConfig, train_bc
+
+    config = BCConfig(
+        dataset=Path(args.dataset), out=Path(args.out), algorithm=args.algorithm, fit=_fit_from_args(args),
+        overwrite=args.overwrite, resume=args.resume, progress=not args.no_progress,
+    )
+    result = train_bc(config)
+    fit = result.fit
+    quality = f"val accuracy {fit.val_accuracy:.3f}" if fit.val_accuracy is not None else f"val action MSE {fit.val_action_mse:.4f}"
+    print(f"{result.out}: {fit.epochs} epochs (best {fit.best_epoch}), val loss {fit.best_val_loss:.4f}, {quality}, "
+          f"{fit.samples_per_s:.0f} samples/s, {fit.seconds:.0f} s")
+    return 0
+
+
+def _cmd_train_dagger(args: argparse.Namespace) -> int:
+    from drive.dagger import DAggerConfig, run_dagger
+
+    action, observation = _policy_kinds([args.init])
+    config = DAggerConfig(
+        scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
+        expert=args.expert, init=Path(args.init), dataset=Path(args.dataset) if args.dataset else None, out=Path(args.out),
+        n_rounds=args.rounds, n_episodes_per_round=args.episodes_per_round, beta=args.beta, beta_value=args.beta_value,
+        n_eval_episodes=args.eval_episodes, fit=_fit_from_args(args), n_workers=args.workers, overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    result = run_dagger(config)
+    for row in result.rounds:
+        print(f"round {row['round']}: beta {row['beta']:.2f}, {row['dataset_episodes']} episodes, collisions "
+              f"{100 * row['collision_rate']:.1f}% [{100 * row['collision_rate_ci_low']:.1f}, {100 * row['collision_rate_ci_high']:.1f}], "
+              f"return {row['return_mean']:.2f}, score {row['score']:.3f}")
+    print(f"{result.out}: final policy (model.zip, model_card.json), rounds.csv, dataset/")
+    return 0
+
+
 def _metric_bounds(items: list[str], flag: str) -> dict[str, float]:
     bounds = {}
     for item in items:
@@ -231,6 +296,41 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_options(collect)
     collect.set_defaults(func=_cmd_collect)
 
+    from drive.bc import BCConfig
+
+    train = commands.add_parser("train", help="train policies by imitation: bc, dagger")
+    train_commands = train.add_subparsers(dest="train_command", required=True, metavar="METHOD")
+    docs = _field_docs(BCConfig)
+    bc = train_commands.add_parser("bc", help="behavioural cloning of a dataset into an SB3 policy")
+    bc.add_argument("--dataset", required=True, help=docs["dataset"])
+    bc.add_argument("--out", required=True, help=docs["out"])
+    bc.add_argument("--for", dest="algorithm", choices=("ppo", "sac"), default="ppo", help=docs["algorithm"] + " (default: %(default)s)")
+    bc.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    bc.add_argument("--resume", action="store_true", help=docs["resume"])
+    bc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_fit_options(bc)
+    bc.set_defaults(func=_cmd_train_bc)
+
+    from drive.dagger import DAggerConfig
+
+    docs = _field_docs(DAggerConfig)
+    dagger = train_commands.add_parser("dagger", help="DAgger: the learner drives, the expert labels, retrain each round")
+    dagger.add_argument("--expert", default="rule", help=docs["expert"] + " (default: %(default)s)")
+    dagger.add_argument("--init", required=True, help=docs["init"])
+    dagger.add_argument("--dataset", help=docs["dataset"])
+    dagger.add_argument("--out", required=True, help=docs["out"])
+    dagger.add_argument("--rounds", type=int, default=5, help=docs["n_rounds"] + " (default: %(default)s)")
+    dagger.add_argument("--episodes-per-round", type=int, default=50, help=docs["n_episodes_per_round"] + " (default: %(default)s)")
+    dagger.add_argument("--beta", choices=("linear", "exponential", "constant"), default="linear", help=docs["beta"] + " (default: %(default)s)")
+    dagger.add_argument("--beta-value", type=float, default=0.5, help=docs["beta_value"] + " (default: %(default)s)")
+    dagger.add_argument("--eval-episodes", type=int, default=100, help=docs["n_eval_episodes"] + " (default: %(default)s)")
+    dagger.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
+    dagger.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    dagger.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    _add_fit_options(dagger)
+    _add_scenario_options(dagger)
+    dagger.set_defaults(func=_cmd_train_dagger)
+
     docs = _field_docs(EvalConfig)
     evaluation = commands.add_parser("eval", help="safety and comfort of policies on held-out seeds, as a report")
     evaluation.add_argument("--policy", action="append", required=True, help=docs["policies"] + " Repeat for several.")
@@ -274,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (ValueError, DatasetError, FileNotFoundError, FileExistsError, PermissionError) as error:
+    except (ValueError, DatasetError, FileNotFoundError, FileExistsError, PermissionError, FloatingPointError) as error:
         print(f"drive {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

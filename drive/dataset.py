@@ -41,14 +41,30 @@ class DatasetError(ValueError):
     """A dataset that cannot be used as asked; the message says what to do."""
 
 
+@contextlib.contextmanager
+def _no_progress_bars():
+    """Keep the datasets library's per-episode "Map" bars off: LeRobot's own suppressor turns them back on
+    when it exits, in the middle of its calls, so its re-enable is held off while drive calls LeRobot."""
+    import datasets.utils.logging as datasets_logging
+
+    enable = datasets_logging.enable_progress_bar
+    was_enabled = datasets_logging.is_progress_bar_enabled()
+    datasets_logging.enable_progress_bar = lambda: None
+    datasets_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        datasets_logging.enable_progress_bar = enable
+        if was_enabled:
+            enable()
+
+
 def _lerobot():
     """Import LeRobot's dataset class quietly (torchcodec prints a long warning without FFmpeg)."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
         warnings.simplefilter("ignore")
-        import datasets
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    datasets.disable_progress_bars()  # drive shows its own progress; per-episode "Map" bars are noise
     logging.getLogger("lerobot").setLevel(logging.WARNING)
     return LeRobotDataset
 
@@ -78,6 +94,12 @@ class DatasetSpec:
             "next.done": {"dtype": "bool", "shape": (1,), "names": None},
             "next.crashed": {"dtype": "bool", "shape": (1,), "names": None},
             "episode.seed": {"dtype": "int64", "shape": (1,), "names": None},
+            # DAgger's provenance of each label; a plain demonstration is round 0, driven by the expert.
+            "dagger.round": {"dtype": "int64", "shape": (1,), "names": None},
+            "dagger.learner_acted": {"dtype": "bool", "shape": (1,), "names": None},
+            "dagger.executed_action": {
+                "dtype": "int64" if self.action_kind == "discrete" else "float32", "shape": (self.action_dim,), "names": None,
+            },
         }
         for name in _STATE_SIGNALS:
             dtype = "bool" if name == "on_road" else "int64" if name == "lane" else "float32"
@@ -90,9 +112,15 @@ class DatasetSpec:
 
 def _frames(episode: Episode, spec: DatasetSpec, task: str) -> Iterable[dict]:
     done = episode.terminated | episode.truncated
+    action_dtype = np.int64 if spec.action_kind == "discrete" else np.float32
+    extras = episode.extras
     for t in range(len(episode)):
+        executed = extras["executed_action"][t] if "executed_action" in extras else episode.actions[t]
         frame: dict[str, Any] = {
-            "action": np.atleast_1d(episode.actions[t]).astype(np.int64 if spec.action_kind == "discrete" else np.float32),
+            "action": np.atleast_1d(episode.actions[t]).astype(action_dtype),
+            "dagger.round": np.array([extras.get("round", 0)], dtype=np.int64).reshape(1),
+            "dagger.learner_acted": np.array([extras["learner_acted"][t] if "learner_acted" in extras else False], dtype=bool),
+            "dagger.executed_action": np.atleast_1d(executed).astype(action_dtype),
             "next.reward": np.array([episode.rewards[t]], dtype=np.float32),
             "next.done": np.array([done[t]], dtype=bool),
             "next.crashed": np.array([episode.ego["crashed"][t]], dtype=bool),
@@ -165,6 +193,11 @@ def write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task:
     """Append `episodes` to the dataset at `path` (created if missing) as one crash-safe commit."""
     if not episodes:
         return
+    with _no_progress_bars():
+        _write_episodes(path, spec, episodes, task)
+
+
+def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task: str) -> None:
     LeRobotDataset = _lerobot()
     path = Path(path)
     recover(path)
@@ -205,6 +238,8 @@ class Demonstrations:
         observations: (N, *observation_shape) float32 kinematics, or (N, stack, W, H) uint8 image stacks.
         actions: (N,) int64 meta-actions or (N, 2) float32.
         episode_index: (N,) int64 LeRobot episode index of each frame.
+        rounds: (N,) int64 DAgger round of each frame (0: plain demonstrations).
+        learner_acted: (N,) bool, True where the learner, not the expert, drove (DAgger rounds).
         seeds: (N,) int64 scenario seed of each frame's episode.
         rewards, dones, crashed: (N,) per-frame results of the action.
         ego: name -> (N,) array of ego signals.
@@ -214,6 +249,8 @@ class Demonstrations:
     observations: np.ndarray
     actions: np.ndarray
     episode_index: np.ndarray
+    rounds: np.ndarray
+    learner_acted: np.ndarray
     seeds: np.ndarray
     rewards: np.ndarray
     dones: np.ndarray
@@ -236,7 +273,8 @@ def open_lerobot(path: Path):
 def load_demonstrations(path: Path) -> Demonstrations:
     """Read every frame of a drive dataset through LeRobot into numpy arrays."""
     meta = read_metadata(Path(path))
-    table = open_lerobot(path).hf_dataset.with_format("numpy")[:]
+    with _no_progress_bars():
+        table = open_lerobot(path).hf_dataset.with_format("numpy")[:]
     obs_shape = tuple(meta["observation_shape"])
     if meta.get("image_shape"):
         observations = _stack_images(table["observation.image"], table["episode_index"], obs_shape)
@@ -249,6 +287,8 @@ def load_demonstrations(path: Path) -> Demonstrations:
         observations=observations,
         actions=actions,
         episode_index=flat("episode_index").astype(np.int64),
+        rounds=flat("dagger.round").astype(np.int64),
+        learner_acted=flat("dagger.learner_acted").astype(bool),
         seeds=flat("episode.seed").astype(np.int64),
         rewards=flat("next.reward").astype(np.float32),
         dones=flat("next.done").astype(bool),

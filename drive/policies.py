@@ -1,8 +1,9 @@
-"""Policies as SB3 models: drive's on-disk format, loading any policy by name or path, and the space checks.
+"""Policies as SB3 models: the one network spec, drive's on-disk format, loading by name or path.
 
 A policy drive trains is a folder with `model.zip` (an SB3 PPO or SAC zip that `PPO.load` / `SAC.load`
-open) and `model_card.json` (what it was trained on, and how). This module is the only one that knows
-SB3's save format; every stage loads policies through `load_model` / `PolicySource`.
+open) and `model_card.json` (what it was trained on, and how). `new_model` builds the same network for
+BC and for PPO/SAC, so fine-tuning loads BC's weights through `state_dict`. This module is the only one
+that knows SB3's save format; every stage loads policies through `load_model` / `PolicySource`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,77 @@ CARD_FILE = "model_card.json"
 
 class PolicyError(ValueError):
     """A policy that cannot be loaded or does not fit the scenario; the message says what to do."""
+
+
+# Hidden layers of the kinematics MLP (policy and value/Q networks alike).
+MLP_LAYERS = (256, 256)
+
+
+def _pilotnet_class() -> type:
+    """PilotNet (Bojarski et al. 2016, arXiv 1604.07316) as an SB3 features extractor, sized to drive's images.
+
+    Input normalisation, five convolutions (5x5 stride 2 with 24, 36, 48 maps; 3x3 with 64, 64), then the
+    first two of PilotNet's three fully connected layers (100, 50); the third (10) is the policy's net_arch.
+    """
+    import torch
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class PilotNet(BaseFeaturesExtractor):
+        def __init__(self, observation_space: gym.spaces.Box, features_dim: int = 50) -> None:
+            super().__init__(observation_space, features_dim)
+            channels = observation_space.shape[0]
+            self.cnn = torch.nn.Sequential(
+                torch.nn.Conv2d(channels, 24, 5, stride=2), torch.nn.ELU(),
+                torch.nn.Conv2d(24, 36, 5, stride=2), torch.nn.ELU(),
+                torch.nn.Conv2d(36, 48, 5, stride=2), torch.nn.ELU(),
+                torch.nn.Conv2d(48, 64, 3), torch.nn.ELU(),
+                torch.nn.Conv2d(64, 64, 3), torch.nn.ELU(),
+                torch.nn.Flatten(),
+            )
+            with torch.no_grad():
+                flat = self.cnn(torch.zeros(1, *observation_space.shape)).shape[1]
+            self.head = torch.nn.Sequential(torch.nn.Linear(flat, 100), torch.nn.ELU(), torch.nn.Linear(100, features_dim), torch.nn.ELU())
+
+        def forward(self, observations: torch.Tensor) -> torch.Tensor:
+            # SB3 has scaled uint8 images to [0, 1]; centre them as PilotNet's normalisation layer does.
+            return self.head(self.cnn(observations * 2.0 - 1.0))
+
+    return PilotNet
+
+
+def policy_kwargs(scenario: ScenarioConfig, algorithm: Algorithm) -> dict[str, Any]:
+    """The network spec shared by BC, DAgger and fine-tuning for a scenario and algorithm."""
+    if scenario.observation == "image":
+        head = [10]
+        kwargs: dict[str, Any] = {"features_extractor_class": _pilotnet_class(), "normalize_images": True}
+    else:
+        head = list(MLP_LAYERS)
+        kwargs = {}
+    if algorithm == "ppo":
+        kwargs["net_arch"] = {"pi": head, "vf": head}
+    else:
+        kwargs["net_arch"] = {"pi": head, "qf": head}
+    return kwargs
+
+
+def new_model(scenario: ScenarioConfig, algorithm: Algorithm, env: gym.Env, *, seed: int, **algorithm_kwargs: Any) -> Any:
+    """A fresh SB3 PPO or SAC model with drive's network for `scenario`, on the CPU."""
+    if algorithm == "sac" and scenario.action != "continuous":
+        raise PolicyError("SAC needs continuous actions: use --action continuous, or PPO for meta-actions")
+    classes = _algorithm_classes()
+    policy = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
+    return classes[algorithm](policy, env, policy_kwargs=policy_kwargs(scenario, algorithm), seed=seed, device="cpu",
+                              verbose=0, **algorithm_kwargs)
+
+
+def save_policy(model: Any, out: Path, card: dict[str, Any]) -> None:
+    """Write `model.zip` and `model_card.json` into `out`, each atomically."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / "model.partial.zip"
+    model.save(partial)
+    partial.replace(out / MODEL_FILE)
+    write_card(out, card)
 
 
 def _algorithm_classes() -> dict[str, type]:

@@ -12,7 +12,7 @@ import math
 import os
 import multiprocessing as mp
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -52,6 +52,7 @@ class Episode:
         frames: name -> array with one row per simulation frame (see `drive.frames`); empty when the
             episode was run without frame recording.
         frame_dt_s: seconds between recorded frames.
+        extras: per-step arrays a predictor reported through `episode_extras()` (DAgger's labels), plus scalars.
     """
 
     seed: int
@@ -64,6 +65,7 @@ class Episode:
     fallback_acted: np.ndarray
     frames: dict[str, np.ndarray]
     frame_dt_s: float
+    extras: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.actions)
@@ -131,6 +133,7 @@ def run_episode(
     """Drive `policy` through the episode that `env.reset(seed=seed)` starts, until it ends.
 
     With a `supervisor`, its fallback driver acts for `hold_s` seconds after each trigger, then hands back.
+    A predictor with an `episode_extras()` method reports per-step arrays that land in `Episode.extras`.
     """
     obs, _ = env.reset(seed=seed)
     recorder = FrameRecorder()
@@ -184,6 +187,7 @@ def run_episode(
         fallback_acted=np.asarray(fallback_acted, dtype=bool),
         frames=recorder.arrays() if record_frames else {},
         frame_dt_s=1.0 / env.unwrapped.config["simulation_frequency"],
+        extras=policy.episode_extras() if hasattr(policy, "episode_extras") else {},
     )
 
 

@@ -1,0 +1,344 @@
+"""Behavioural cloning: maximum-likelihood training of the SB3 policy object itself on a LeRobot dataset.
+
+Loss = negative log-likelihood of the expert's actions + a small entropy bonus (as imitation's
+`algorithms/bc.py`), on PPO's `ActorCriticPolicy` (discrete or continuous) or SAC's actor. The result is
+an SB3 zip that `PPO.load` / `SAC.load` open. `fit_policy` is the training loop DAgger reuses.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from drive.dataset import DatasetError, Demonstrations, load_demonstrations
+from drive.envs import ScenarioConfig, make_env
+from drive.policies import Algorithm, PolicyError, new_model, save_policy
+from drive.runs import provenance
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_FILE = "bc-checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """How the policy is fitted to (observation, action) pairs."""
+
+    n_epochs: int = 200
+    """Most passes over the training episodes; early stopping usually ends sooner."""
+    batch_size: int = 256
+    """Samples per gradient step."""
+    learning_rate: float = 1e-3
+    """Adam step size."""
+    ent_weight: float = 1e-3
+    """Weight of the entropy bonus (imitation's default)."""
+    l2_weight: float = 0.0
+    """Weight of the L2 penalty on the weights."""
+    val_fraction: float = 0.1
+    """Share of episodes held out for validation (split by episode, never by frame)."""
+    patience: int = 10
+    """Epochs without a better validation loss before stopping; the best weights are kept."""
+    augment: bool = True
+    """Image observations only: random shifts of up to 4 pixels and brightness jitter."""
+    seed: int = 0
+    """Seed of the initial weights, the split, the shuffling and the augmentation."""
+
+    def __post_init__(self) -> None:
+        if self.n_epochs < 1 or self.batch_size < 1 or self.patience < 1:
+            raise ValueError("epochs, batch size and patience must be at least 1")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val fraction is {self.val_fraction}: use a value between 0 and 1, e.g. 0.1")
+        if self.learning_rate <= 0:
+            raise ValueError(f"learning rate is {self.learning_rate}: use a positive value, e.g. 1e-3")
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Which dataset trains which kind of policy, and where it goes."""
+
+    dataset: Path = Path("datasets/highway-fast-rule")
+    """LeRobot dataset written by `drive collect` (or DAgger)."""
+    out: Path = Path("policies/highway-fast-bc")
+    """Policy folder: model.zip, model_card.json, logs/ (CSV, TensorBoard)."""
+    algorithm: Algorithm = "ppo"
+    """Policy class to train: ppo (ActorCriticPolicy, discrete or continuous) or sac (actor; continuous)."""
+    fit: FitConfig = field(default_factory=FitConfig)
+    overwrite: bool = False
+    """Replace an existing policy at `out`."""
+    resume: bool = False
+    """Continue an interrupted training from its last epoch checkpoint."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ("ppo", "sac"):
+            raise ValueError(f"--for {self.algorithm!r}: use ppo or sac")
+        if self.overwrite and self.resume:
+            raise ValueError("--resume and --overwrite contradict each other: pick one")
+
+
+@dataclass(frozen=True)
+class FitResult:
+    epochs: int
+    best_epoch: int
+    best_val_loss: float
+    val_accuracy: float | None
+    val_action_mse: float | None
+    samples_per_s: float
+    seconds: float
+    history: list[dict[str, float]]
+
+
+@dataclass(frozen=True)
+class BCResult:
+    out: Path
+    fit: FitResult
+
+
+def check_demonstrations(demos: Demonstrations, scenario: ScenarioConfig, env: Any, algorithm: Algorithm, what: str) -> None:
+    """Raise DatasetError naming the mismatch when the data cannot train this policy."""
+    if len(demos.actions) == 0:
+        raise DatasetError(f"{what} holds no frames: collect episodes into it first (drive collect)")
+    if tuple(demos.observations.shape[1:]) != tuple(env.observation_space.shape):
+        raise DatasetError(f"{what} has observations of shape {tuple(demos.observations.shape[1:])} but the scenario's are "
+                           f"{tuple(env.observation_space.shape)}: the dataset's scenario settings do not match")
+    discrete = scenario.action == "discrete"
+    if discrete != (demos.actions.ndim == 1):
+        raise DatasetError(f"{what} holds {'continuous' if demos.actions.ndim > 1 else 'discrete'} actions but the scenario "
+                           f"is {scenario.action}: collect with a matching expert or --action")
+    if algorithm == "sac" and discrete:
+        raise PolicyError(f"{what} holds discrete meta-actions and SAC needs continuous ones: train --for ppo, "
+                          "or collect with --action continuous (pursuit)")
+    for name, values in (("observations", demos.observations), ("actions", demos.actions)):
+        if np.issubdtype(values.dtype, np.floating) and not np.isfinite(values).all():
+            bad = int((~np.isfinite(values)).reshape(len(values), -1).any(axis=1).sum())
+            raise DatasetError(f"{what} has NaN or infinite {name} in {bad} frames: re-collect those episodes")
+
+
+def _split(episode_index: np.ndarray, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    episodes = np.unique(episode_index)
+    if len(episodes) < 2:
+        raise DatasetError("validation needs at least 2 episodes: collect more episodes")
+    n_val = max(1, round(val_fraction * len(episodes)))
+    val_episodes = rng.choice(episodes, size=n_val, replace=False)
+    is_val = np.isin(episode_index, val_episodes)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _augment(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Random shifts of up to 4 px (replicate padding) and a brightness change of up to 10%, per sample."""
+    n, _, w, h = images.shape
+    padded = torch.nn.functional.pad(images.float(), (4, 4, 4, 4), mode="replicate")
+    dx = torch.randint(0, 9, (n,), generator=generator)
+    dy = torch.randint(0, 9, (n,), generator=generator)
+    shifted = torch.stack([padded[i, :, dx[i] : dx[i] + w, dy[i] : dy[i] + h] for i in range(n)])
+    gain = 1.0 + (torch.rand((n, 1, 1, 1), generator=generator) - 0.5) * 0.2
+    return (shifted * gain).clamp(0, 255).to(torch.uint8)
+
+
+def _nll_terms(model: Any, algorithm: Algorithm, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample log-likelihood of the actions and the policy's entropy (estimate, for SAC's squashed Gaussian)."""
+    if algorithm == "ppo":
+        _, log_prob, entropy = model.policy.evaluate_actions(obs, actions)
+        return log_prob, entropy
+    actor = model.actor
+    mean, log_std, kwargs = actor.get_action_dist_params(obs)
+    distribution = actor.action_dist.proba_distribution(mean, log_std, **kwargs)
+    log_prob = distribution.log_prob(actions.clamp(-1 + 1e-6, 1 - 1e-6))  # tanh-squashed: +-1 has zero density
+    _, sample_log_prob = distribution.log_prob_from_params(mean, log_std, **kwargs)
+    return log_prob, -sample_log_prob
+
+
+def _deterministic_actions(model: Any, algorithm: Algorithm, obs: torch.Tensor) -> torch.Tensor:
+    network = model.policy if algorithm == "ppo" else model.actor
+    return network._predict(obs, deterministic=True)
+
+
+def _network(model: Any, algorithm: Algorithm) -> torch.nn.Module:
+    return model.policy if algorithm == "ppo" else model.actor
+
+
+def fit_policy(
+    model: Any,
+    algorithm: Algorithm,
+    observations: np.ndarray,
+    actions: np.ndarray,
+    episode_index: np.ndarray,
+    config: FitConfig,
+    *,
+    sb3_logger: Any,
+    log_prefix: str = "bc",
+    checkpoint: Path | None = None,
+    progress: bool = True,
+) -> FitResult:
+    """Fit the model's policy to the actions by maximum likelihood, with early stopping on held-out episodes.
+
+    Args:
+        model: an SB3 PPO or SAC model from `drive.policies.new_model` (trained in place).
+        observations: (N, *obs_shape) float32 or uint8 images; actions: (N,) int64 or (N, A) float32.
+        episode_index: (N,) episode of each sample, for the train/validation split.
+        sb3_logger: an SB3 Logger; scalars go under `{log_prefix}/...`.
+        checkpoint: file to save after every epoch and to resume from, if it exists.
+    """
+    rng = np.random.default_rng(config.seed)
+    torch.manual_seed(config.seed)
+    train_idx, val_idx = _split(episode_index, config.val_fraction, rng)
+    network = _network(model, algorithm)
+    optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
+    image = observations.dtype == np.uint8
+    obs_all = torch.as_tensor(observations)
+    act_all = torch.as_tensor(actions)
+    discrete = actions.ndim == 1
+    state = {"epoch": 0, "best_loss": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": [], "best": None, "seconds": 0.0}
+    if checkpoint is not None and checkpoint.is_file():
+        saved = torch.load(checkpoint, weights_only=False)
+        network.load_state_dict(saved["network"])
+        optimizer.load_state_dict(saved["optimizer"])
+        state = saved["state"]
+        logger.info("resuming from epoch %d (%s)", state["epoch"], checkpoint)
+
+    def evaluate(indices: np.ndarray) -> dict[str, float]:
+        network.eval()
+        totals = {"loss": 0.0, "nll": 0.0, "correct": 0.0, "sq_error": 0.0}
+        with torch.no_grad():
+            for start in range(0, len(indices), 4096):
+                batch = indices[start : start + 4096]
+                obs, act = obs_all[batch], act_all[batch]
+                log_prob, entropy = _nll_terms(model, algorithm, obs, act)
+                totals["nll"] += float(-log_prob.sum())
+                totals["loss"] += float((-log_prob - config.ent_weight * entropy).sum())
+                predicted = _deterministic_actions(model, algorithm, obs)
+                if discrete:
+                    totals["correct"] += float((predicted.reshape(-1) == act).sum())
+                else:
+                    totals["sq_error"] += float(((predicted - act) ** 2).mean(dim=1).sum())
+        network.train()
+        n = max(len(indices), 1)
+        out = {"loss": totals["loss"] / n, "nll": totals["nll"] / n}
+        out["accuracy" if discrete else "action_mse"] = (totals["correct"] if discrete else totals["sq_error"]) / n
+        return out
+
+    bar = tqdm(total=config.n_epochs, initial=state["epoch"], desc=f"{log_prefix} epochs", unit="epoch", disable=not progress)
+    samples = 0
+    start = time.perf_counter()
+    while state["epoch"] < config.n_epochs and state["bad_epochs"] < config.patience:
+        epoch = state["epoch"]
+        order = np.random.default_rng([config.seed, epoch]).permutation(train_idx)  # same order after a resume
+        generator = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
+        for begin in range(0, len(order), config.batch_size):
+            batch = order[begin : begin + config.batch_size]
+            obs = obs_all[batch]
+            if image and config.augment:
+                obs = _augment(obs, generator)
+            log_prob, entropy = _nll_terms(model, algorithm, obs, act_all[batch])
+            loss = -log_prob.mean() - config.ent_weight * entropy.mean()
+            if config.l2_weight:
+                loss = loss + config.l2_weight * sum((p**2).sum() for p in network.parameters())
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"{log_prefix} loss became {float(loss)} at epoch {epoch}: lower --lr or check the data")
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            samples += len(batch)
+        train = evaluate(train_idx)
+        val = evaluate(val_idx)
+        state["epoch"] = epoch + 1
+        row = {"epoch": epoch + 1, **{f"train_{k}": v for k, v in train.items()}, **{f"val_{k}": v for k, v in val.items()}}
+        state["history"].append(row)
+        if val["loss"] < state["best_loss"] - 1e-6:
+            state.update(best_loss=val["loss"], best_epoch=epoch + 1, bad_epochs=0)
+            state["best"] = {k: v.clone() for k, v in network.state_dict().items()}
+        else:
+            state["bad_epochs"] += 1
+        elapsed = state["seconds"] + time.perf_counter() - start
+        for key, value in row.items():
+            sb3_logger.record(f"{log_prefix}/{key}", value)
+        sb3_logger.record(f"{log_prefix}/samples_per_s", samples / max(time.perf_counter() - start, 1e-9))
+        sb3_logger.dump(step=epoch + 1)
+        bar.set_postfix_str(f"val loss {val['loss']:.3f}, {samples / max(time.perf_counter() - start, 1e-9):.0f} samples/s")
+        bar.update(1)
+        if checkpoint is not None:
+            partial = checkpoint.with_name(checkpoint.name + ".partial")
+            torch.save({"network": network.state_dict(), "optimizer": optimizer.state_dict(),
+                        "state": {**state, "seconds": elapsed}}, partial)
+            partial.replace(checkpoint)
+    bar.close()
+    seconds = state["seconds"] + time.perf_counter() - start
+    network.load_state_dict(state["best"])
+    best = state["history"][state["best_epoch"] - 1]
+    return FitResult(
+        epochs=state["epoch"],
+        best_epoch=state["best_epoch"],
+        best_val_loss=state["best_loss"],
+        val_accuracy=best.get("val_accuracy"),
+        val_action_mse=best.get("val_action_mse"),
+        samples_per_s=samples / max(time.perf_counter() - start, 1e-9) if samples else math.nan,
+        seconds=seconds,
+        history=state["history"],
+    )
+
+
+def make_sb3_logger(folder: Path) -> Any:
+    """SB3's logger writing stdout, CSV and TensorBoard, as every training stage does."""
+    from stable_baselines3.common.logger import configure
+
+    return configure(str(folder), ["stdout", "csv", "tensorboard"])
+
+
+def _prepare(config: BCConfig) -> None:
+    out = Path(config.out)
+    if (out / "model.zip").exists() and not (config.overwrite or config.resume):
+        raise FileExistsError(f"{out} already holds a policy: pass --overwrite to replace it, or choose another --out")
+    if config.overwrite and out.exists():
+        shutil.rmtree(out)
+    if not config.resume and (out / CHECKPOINT_FILE).exists():
+        (out / CHECKPOINT_FILE).unlink()
+
+
+def train_bc(config: BCConfig) -> BCResult:
+    """Train a policy on `config.dataset` and save it to `config.out` with its model card."""
+    demos = load_demonstrations(Path(config.dataset))
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    env = make_env(scenario)
+    try:
+        check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))
+        _prepare(config)
+        out = Path(config.out)
+        out.mkdir(parents=True, exist_ok=True)
+        extra = {"buffer_size": 1_000} if config.algorithm == "sac" else {}  # BC never fills a replay buffer
+        model = new_model(scenario, config.algorithm, env, seed=config.fit.seed, **extra)
+        checkpoint = out / CHECKPOINT_FILE
+        result = fit_policy(
+            model, config.algorithm, demos.observations, demos.actions, demos.episode_index, config.fit,
+            sb3_logger=make_sb3_logger(out / "logs"), checkpoint=checkpoint, progress=config.progress,
+        )
+    finally:
+        env.close()
+    card = {
+        "kind": "bc",
+        "algorithm": config.algorithm,
+        "scenario": scenario.to_dict(),
+        "observation_space": str(model.observation_space),
+        "action_space": str(model.action_space),
+        "dataset": {"path": str(config.dataset), "expert": demos.metadata.get("expert"), "episodes": demos.n_episodes,
+                    "frames": int(len(demos.actions)), "seeds": [int(demos.seeds.min()), int(demos.seeds.max())]},
+        "training": {**asdict(config.fit), "epochs_run": result.epochs, "best_epoch": result.best_epoch,
+                     "best_val_loss": result.best_val_loss, "val_accuracy": result.val_accuracy,
+                     "val_action_mse": result.val_action_mse, "samples_per_s": result.samples_per_s,
+                     "seconds": result.seconds},
+        "history": result.history,
+        **provenance(),
+    }
+    save_policy(model, out, card)
+    checkpoint.unlink(missing_ok=True)
+    logger.info("BC policy saved to %s (best epoch %d, val loss %.4f)", out, result.best_epoch, result.best_val_loss)
+    return BCResult(out=out, fit=result)

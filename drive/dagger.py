@@ -1,0 +1,312 @@
+"""DAgger (Ross, Gordon & Bagnell 2011, arXiv 1011.0686): the learner drives, the expert labels what it sees.
+
+Each round rolls out the beta-mixture (the expert acts with probability beta, the learner otherwise),
+records the expert's label at every visited state, appends the round to the LeRobot dataset, retrains
+the policy on everything gathered so far, and evaluates it closed loop with `drive eval`'s metrics. An
+interrupted run resumes after its last completed round. imitation's `algorithms/dagger.py` served as the
+reference for the schedules.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from tqdm import tqdm
+
+from drive.bc import FitConfig, check_demonstrations, fit_policy, make_sb3_logger
+from drive.dataset import DatasetError, DatasetSpec, load_demonstrations, read_metadata, write_episodes
+from drive.envs import ScenarioConfig, make_env
+from drive.evaluate import EvalConfig, evaluate
+from drive.experts import check_expert_fits
+from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
+from drive.rollout import Episode, ExpertSource, run_episodes
+from drive.runs import provenance, write_json
+from drive.seeding import scenario_seeds
+
+logger = logging.getLogger(__name__)
+
+BetaSchedule = Literal["linear", "exponential", "constant"]
+STATE_FILE = "dagger-state.json"
+ROUNDS_FILE = "rounds.csv"
+
+
+def beta_for_round(schedule: BetaSchedule, round_number: int, n_rounds: int, value: float) -> float:
+    """Probability that the expert acts in round `round_number` (1-based; round 0 is the demonstrations).
+
+    linear: 1 - r / n_rounds, reaching 0 in the last round (imitation's LinearBetaSchedule);
+    exponential: value ** r; constant: value.
+    """
+    if schedule == "linear":
+        return max(0.0, 1.0 - round_number / n_rounds)
+    if schedule == "exponential":
+        return value**round_number
+    return value
+
+
+@dataclass(frozen=True)
+class DAggerConfig:
+    """Who labels, which policy starts, how many rounds, and where the result goes."""
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    expert: str = "rule"
+    """Expert that labels every visited state: rule, pursuit, planner or vi."""
+    init: Path = Path("policies/highway-fast-bc")
+    """Policy to start from (a drive BC policy folder); its dataset seeds the aggregate."""
+    dataset: Path | None = None
+    """Demonstrations to start the aggregate from (default: the dataset named in the init policy's card)."""
+    out: Path = Path("policies/highway-fast-dagger")
+    """Output folder: the final policy, dataset/ (LeRobot), rounds/, rounds.csv, logs/."""
+    n_rounds: int = 5
+    """DAgger rounds after the initial demonstrations."""
+    n_episodes_per_round: int = 50
+    """Mixture episodes rolled out (and labelled) per round."""
+    beta: BetaSchedule = "linear"
+    """Schedule of the expert's share: linear (1 - r/R), exponential (value^r) or constant (value)."""
+    beta_value: float = 0.5
+    """Decay factor of the exponential schedule, or the constant beta."""
+    n_eval_episodes: int = 100
+    """Held-out episodes of each round's closed-loop evaluation."""
+    fit: FitConfig = field(default_factory=FitConfig)
+    n_workers: int = 1
+    """Worker processes for rollouts and evaluation."""
+    overwrite: bool = False
+    """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        check_expert_fits(self.expert, self.scenario)
+        if self.expert in ("idle", "random"):
+            raise ValueError(f"{self.expert} is a reference policy, not an expert: label with rule, pursuit, planner or vi")
+        for name in ("n_rounds", "n_episodes_per_round", "n_eval_episodes", "n_workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name.removeprefix('n_').replace('_', ' ')} is {getattr(self, name)}: use at least 1")
+        if not 0.0 <= self.beta_value <= 1.0:
+            raise ValueError(f"beta value is {self.beta_value}: use a probability in [0, 1]")
+
+    def identity(self) -> dict[str, Any]:
+        data = asdict(self)
+        for key in ("n_workers", "overwrite", "progress"):
+            data.pop(key)
+        return json.loads(json.dumps(data, default=str))
+
+
+@dataclass(frozen=True)
+class DAggerResult:
+    out: Path
+    rounds: list[dict[str, Any]]
+
+
+class MixturePolicy:
+    """Acts as the expert with probability beta, else as the learner; always asks the expert for its label."""
+
+    def __init__(self, learner: Any, expert: Any, beta: float, round_number: int, rng: np.random.Generator) -> None:
+        self.learner, self.expert, self.beta, self.round = learner, expert, beta, round_number
+        self.rng = rng
+        self.labels: list[Any] = []
+        self.learner_acted: list[bool] = []
+        self.learner_actions: list[Any] = []
+        self._expert_state = None
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True) -> tuple[Any, Any]:
+        label, self._expert_state = self.expert.predict(obs, state=self._expert_state, deterministic=True)
+        learner_action, _ = self.learner.predict(obs, deterministic=True)
+        learner_acts = bool(self.rng.random() >= self.beta)
+        self.labels.append(np.asarray(label).copy())
+        self.learner_actions.append(np.asarray(learner_action).copy())
+        self.learner_acted.append(learner_acts)
+        return (learner_action if learner_acts else label), state
+
+    def episode_extras(self) -> dict[str, Any]:
+        return {
+            "labels": np.asarray(self.labels),
+            "learner_actions": np.asarray(self.learner_actions),
+            "learner_acted": np.asarray(self.learner_acted, dtype=bool),
+            "round": self.round,
+        }
+
+
+@dataclass(frozen=True)
+class MixtureSource:
+    """Picklable recipe for one episode's mixture, with a coin tied to the seed and round."""
+
+    learner: str
+    expert: str
+    beta: float
+    round_number: int
+
+    def build(self, scenario: ScenarioConfig, env: Any, seed: int) -> MixturePolicy:
+        learner = PolicySource(self.learner).build(scenario, env, seed)
+        expert = ExpertSource(self.expert).build(scenario, env, seed)
+        return MixturePolicy(learner, expert, self.beta, self.round_number, np.random.default_rng([seed, self.round_number, 0xDA66E]))
+
+
+def _labelled(episode: Episode, discrete: bool) -> Episode:
+    """The episode as a dataset wants it: the expert's labels as actions, what was executed kept beside them."""
+    extras = episode.extras
+    labels = extras["labels"].reshape(len(episode)) if discrete else extras["labels"].reshape(len(episode), -1)
+    return Episode(
+        seed=episode.seed, observations=episode.observations,
+        actions=labels.astype(np.int64 if discrete else np.float32),
+        rewards=episode.rewards, terminated=episode.terminated, truncated=episode.truncated, ego=episode.ego,
+        fallback_acted=episode.fallback_acted, frames={}, frame_dt_s=episode.frame_dt_s,
+        extras={"executed_action": episode.actions, "learner_acted": extras["learner_acted"], "round": extras["round"]},
+    )
+
+
+def _agreement(episodes: list[Episode], discrete: bool) -> float:
+    """On the states where the learner drove: share of its actions equal to the label (discrete), or the
+    mean absolute difference to the label (continuous)."""
+    learner, labels = [], []
+    for episode in episodes:
+        acted = episode.extras["learner_acted"]
+        learner.append(episode.extras["learner_actions"].reshape(len(episode), -1)[acted])
+        labels.append(episode.extras["labels"].reshape(len(episode), -1)[acted])
+    if not learner or sum(len(x) for x in learner) == 0:
+        return float("nan")
+    a, b = np.concatenate(learner), np.concatenate(labels)
+    return float((a == b).all(axis=1).mean()) if discrete else float(np.abs(a - b).mean())
+
+
+def _dataset_spec(path: Path) -> DatasetSpec:
+    meta = read_metadata(path)
+    return DatasetSpec(
+        fps=int(meta["fps"]), observation_shape=tuple(meta["observation_shape"]),
+        image_shape=tuple(meta["image_shape"]) if meta.get("image_shape") else None,
+        action_kind=meta["action_kind"], action_dim=int(meta["action_dim"]), n_actions=meta.get("n_actions"),
+        metadata={k: v for k, v in meta.items() if k not in ("seeds",)},
+    )
+
+
+def _start(config: DAggerConfig) -> tuple[dict[str, Any], Path]:
+    """Create or resume the run folder; returns the state and the aggregate dataset's path."""
+    out = Path(config.out)
+    state_file = out / STATE_FILE
+    if config.overwrite and out.exists():
+        shutil.rmtree(out)
+    if state_file.is_file():
+        state = json.loads(state_file.read_text())
+        if state["config"] != config.identity():
+            raise ValueError(f"{out} holds a DAgger run with other settings: pass --overwrite to start again, or another --out")
+        if state["completed_round"] >= config.n_rounds:
+            raise FileExistsError(f"{out} already holds a finished DAgger run: pass --overwrite to redo it")
+        logger.info("resuming %s after round %d", out, state["completed_round"])
+        return state, out / "dataset"
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} exists and is not a DAgger run: choose another --out or pass --overwrite")
+    card = read_card(Path(config.init))
+    source = Path(config.dataset) if config.dataset else Path(card.get("dataset", {}).get("path", ""))
+    if not source or not (source / "meta").is_dir():
+        raise DatasetError(f"no initial demonstrations: the init policy's card names {source or 'none'}; pass --dataset")
+    scenario = ScenarioConfig.from_dict(read_metadata(source)["scenario"])
+    if scenario != config.scenario:
+        raise DatasetError(f"{source} was recorded on other scenario settings than --scenario asks: "
+                           f"{scenario.to_dict()} vs {config.scenario.to_dict()}")
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = out / "dataset"
+    partial = out / ".dataset.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    shutil.copytree(source, partial)  # round 0: the demonstrations, copied so the source stays untouched
+    partial.rename(dataset)
+    state = {"config": config.identity(), "completed_round": 0, "policy": str(config.init), "rounds": []}
+    write_json(state_file, state)
+    return state, dataset
+
+
+def run_dagger(config: DAggerConfig) -> DAggerResult:
+    """Run the remaining DAgger rounds; the final policy lands in `config.out` with its model card."""
+    state, dataset = _start(config)
+    out = Path(config.out)
+    env = make_env(config.scenario)
+    discrete = config.scenario.action == "discrete"
+    init_model = load_model(Path(config.init))
+    algorithm = read_card(Path(config.init)).get("algorithm", "ppo")
+    for kind in ("observation_space", "action_space"):
+        if getattr(init_model, kind) != getattr(env, kind):
+            raise PolicyError(f"{config.init} has {kind.replace('_', ' ')} {getattr(init_model, kind)} but the scenario "
+                              f"has {getattr(env, kind)}: start from a policy trained on this scenario")
+    env.close()
+    sb3_logger = make_sb3_logger(out / "logs")
+    spec = _dataset_spec(dataset)
+    bar = tqdm(total=config.n_rounds, initial=state["completed_round"], desc="dagger rounds", unit="round", disable=not config.progress)
+    for round_number in range(state["completed_round"] + 1, config.n_rounds + 1):
+        start = time.perf_counter()
+        beta = beta_for_round(config.beta, round_number, config.n_rounds, config.beta_value)
+        seeds = scenario_seeds("dagger", (round_number - 1) * config.n_episodes_per_round, config.n_episodes_per_round)
+        recorded = set(read_metadata(dataset)["seeds"])
+        source = MixtureSource(state["policy"], config.expert, beta, round_number)
+        episodes = list(run_episodes(config.scenario, source, [s for s in seeds if s not in recorded],
+                                     n_workers=config.n_workers, record_frames=False))
+        agreement = _agreement(episodes, discrete)
+        learner_share = float(np.mean(np.concatenate([e.extras["learner_acted"] for e in episodes]))) if episodes else float("nan")
+        write_episodes(dataset, spec, [_labelled(e, discrete) for e in episodes],
+                       task=f"drive {config.scenario.name}: DAgger round {round_number}, {config.expert} labels")
+        rollout_s = time.perf_counter() - start
+        demos = load_demonstrations(dataset)
+        model = load_model(Path(state["policy"]))
+        check_demonstrations(demos, config.scenario, model, algorithm, str(dataset))
+        fit = fit_policy(model, algorithm, demos.observations, demos.actions, demos.episode_index, config.fit,
+                         sb3_logger=sb3_logger, log_prefix=f"dagger/round_{round_number}", progress=False)
+        round_dir = out / "rounds" / f"round-{round_number}"
+        card = {
+            "kind": "dagger", "algorithm": algorithm, "scenario": config.scenario.to_dict(), "round": round_number,
+            "beta": beta, "expert": config.expert, "init": str(config.init),
+            "observation_space": str(model.observation_space), "action_space": str(model.action_space),
+            "dataset": {"path": str(dataset), "episodes": demos.n_episodes, "frames": int(len(demos.actions))},
+            "training": {**asdict(config.fit), "epochs_run": fit.epochs, "best_val_loss": fit.best_val_loss,
+                         "val_accuracy": fit.val_accuracy, "val_action_mse": fit.val_action_mse},
+            **provenance(),
+        }
+        save_policy(model, round_dir, card)
+        eval_dir = round_dir / "eval"
+        summary = evaluate(EvalConfig(
+            scenario=config.scenario, policies=(str(round_dir),), n_episodes=config.n_eval_episodes, out=eval_dir,
+            n_workers=config.n_workers, autonomy_mode="counting", n_videos=0, overwrite=True, progress=False,
+        )).summary["policies"][round_dir.name]
+        row = {
+            "round": round_number, "beta": beta, "episodes_added": len(episodes), "dataset_episodes": demos.n_episodes,
+            "dataset_frames": int(len(demos.actions)), "learner_share": learner_share,
+            "expert_agreement" if discrete else "expert_action_mae": agreement,
+            "val_loss": fit.best_val_loss, "collision_rate": summary["collision_rate"],
+            "collision_rate_ci_low": summary["collision_rate_ci"][0], "collision_rate_ci_high": summary["collision_rate_ci"][1],
+            "return_mean": summary["return_mean"], "return_ci_low": summary["return_ci"][0],
+            "return_ci_high": summary["return_ci"][1], "score": summary["score"],
+            "rollout_s": rollout_s, "round_s": time.perf_counter() - start,
+        }
+        for key, value in row.items():
+            if isinstance(value, (int, float)):
+                sb3_logger.record(f"dagger/{key}", value)
+        sb3_logger.dump(step=round_number)
+        state["rounds"].append(row)
+        state["completed_round"] = round_number
+        state["policy"] = str(round_dir)
+        _write_rounds(out / ROUNDS_FILE, state["rounds"])
+        write_json(out / STATE_FILE, state)
+        bar.set_postfix_str(f"collisions {100 * row['collision_rate']:.1f}%, return {row['return_mean']:.2f}")
+        bar.update(1)
+        logger.info("round %d: beta %.2f, collisions %.1f%%, return %.2f, %.0f s", round_number, beta,
+                    100 * row["collision_rate"], row["return_mean"], row["round_s"])
+    bar.close()
+    final = Path(state["policy"])
+    for name in ("model.zip", "model_card.json"):
+        shutil.copy2(final / name, out / f".{name}.partial")
+        (out / f".{name}.partial").replace(out / name)
+    return DAggerResult(out=out, rounds=state["rounds"])
+
+
+def _write_rounds(path: Path, rows: list[dict[str, Any]]) -> None:
+    partial = path.with_name(path.name + ".partial")
+    with partial.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    partial.replace(path)
