@@ -1,0 +1,148 @@
+"""Behavioural cloning: SB3 policies that PPO.load / SAC.load open, determinism, resume, bad input."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from drive.bc import BCConfig, FitConfig, check_demonstrations, fit_policy, train_bc
+from drive.collect import CollectConfig, collect
+from drive.dataset import DatasetError, load_demonstrations
+from drive.envs import ScenarioConfig, make_env
+from drive.policies import PolicyError, new_model
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+QUICK = FitConfig(n_epochs=3, batch_size=64, patience=3)
+
+
+def _dataset(root: Path, name: str, scenario: ScenarioConfig, expert: str, n: int = 6) -> Path:
+    out = root / name
+    collect(CollectConfig(scenario=scenario, expert=expert, n_episodes=n, out=out, progress=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory, request):
+    root = tmp_path_factory.mktemp("bc-data")
+    tiny = ScenarioConfig(name="highway-fast", duration_s=8)
+    return {
+        "discrete": _dataset(root, "rule", tiny, "rule"),
+        "continuous": _dataset(root, "pursuit", tiny.replace(action="continuous"), "pursuit", n=4),
+        "image": _dataset(root, "image", tiny.replace(observation="image", duration_s=4), "idle", n=3),
+    }
+
+
+def _weights(path: Path, algorithm: str = "ppo"):
+    from stable_baselines3 import PPO, SAC
+
+    model = (PPO if algorithm == "ppo" else SAC).load(path / "model.zip", device="cpu")
+    network = model.policy
+    return model, {k: v.clone() for k, v in network.state_dict().items()}
+
+
+def test_bc_trains_a_ppo_policy_that_ppo_load_opens(datasets, tmp_path):
+    result = train_bc(BCConfig(dataset=datasets["discrete"], out=tmp_path / "bc", fit=QUICK, progress=False))
+    model, _ = _weights(result.out)
+    env = make_env(ScenarioConfig(name="highway-fast", duration_s=8))
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(int(action))
+    card = json.loads((result.out / "model_card.json").read_text())
+    assert card["algorithm"] == "ppo" and card["dataset"]["episodes"] == 6 and card["scenario"]["name"] == "highway-fast"
+    assert card["training"]["epochs_run"] == 3 and len(card["history"]) == 3
+    assert (result.out / "logs" / "progress.csv").is_file()
+    assert any(p.name.startswith("events.out.tfevents") for p in (result.out / "logs").iterdir())
+    assert "bc/val_loss" in (result.out / "logs" / "progress.csv").read_text().splitlines()[0]
+
+
+def test_bc_is_deterministic_for_a_seed(datasets, tmp_path):
+    a = train_bc(BCConfig(dataset=datasets["discrete"], out=tmp_path / "a", fit=QUICK, progress=False))
+    b = train_bc(BCConfig(dataset=datasets["discrete"], out=tmp_path / "b", fit=QUICK, progress=False))
+    _, wa = _weights(a.out)
+    _, wb = _weights(b.out)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    c = train_bc(BCConfig(dataset=datasets["discrete"], out=tmp_path / "c", fit=FitConfig(n_epochs=3, batch_size=64, seed=1), progress=False))
+    _, wc = _weights(c.out)
+    assert not all(torch.equal(wa[k], wc[k]) for k in wa)
+
+
+def test_a_resumed_fit_equals_an_uninterrupted_one(datasets, tmp_path):
+    demos = load_demonstrations(datasets["discrete"])
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    env = make_env(scenario)
+    from stable_baselines3.common.logger import configure
+
+    def fit(n_epochs: int, checkpoint: Path | None, model=None):
+        model = model or new_model(scenario, "ppo", env, seed=0)
+        config = FitConfig(n_epochs=n_epochs, batch_size=64, patience=10)
+        fit_policy(model, "ppo", demos.observations, demos.actions, demos.episode_index, config,
+                   sb3_logger=configure(None, []), checkpoint=checkpoint, progress=False)
+        return model
+
+    straight = fit(4, None)
+    checkpoint = tmp_path / "ckpt.pt"
+    fit(2, checkpoint)  # "interrupted" after two epochs
+    resumed = fit(4, checkpoint)
+    a, b = straight.policy.state_dict(), resumed.policy.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_bc_for_sac_trains_the_actor_that_sac_load_opens(datasets, tmp_path):
+    result = train_bc(BCConfig(dataset=datasets["continuous"], out=tmp_path / "sac", algorithm="sac", fit=QUICK, progress=False))
+    model, _ = _weights(result.out, "sac")
+    env = make_env(ScenarioConfig(name="highway-fast", duration_s=8, action="continuous"))
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert action.shape == (2,) and np.all(np.abs(action) <= 1)
+    assert result.fit.val_action_mse is not None
+
+
+def test_bc_continuous_ppo(datasets, tmp_path):
+    result = train_bc(BCConfig(dataset=datasets["continuous"], out=tmp_path / "ppo-cont", fit=QUICK, progress=False))
+    _weights(result.out)
+
+
+def test_image_bc_uses_pilotnet_and_loads(datasets, tmp_path):
+    result = train_bc(BCConfig(dataset=datasets["image"], out=tmp_path / "img", fit=FitConfig(n_epochs=1, batch_size=8), progress=False))
+    model, _ = _weights(result.out)
+    assert type(model.policy.features_extractor).__name__ == "PilotNet"
+    convs = [m for m in model.policy.features_extractor.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 5
+
+
+def test_bad_input_is_named(datasets, tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(datasets["discrete"]), "--for", "sac",
+         "--out", str(tmp_path / "x")], capture_output=True, text=True, env=ENV,
+    )
+    assert result.returncode == 2 and "SAC needs continuous" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    result = subprocess.run(
+        [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(tmp_path / "missing"), "--out", str(tmp_path / "y")],
+        capture_output=True, text=True, env=ENV,
+    )
+    assert result.returncode == 2 and "missing" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_check_demonstrations_names_the_mismatch(datasets):
+    demos = load_demonstrations(datasets["discrete"])
+    scenario = ScenarioConfig(name="highway-fast", duration_s=8)
+    env = make_env(scenario)
+    check_demonstrations(demos, scenario, env, "ppo", "data")
+    with pytest.raises(PolicyError, match="SAC needs continuous"):
+        check_demonstrations(demos, scenario, env, "sac", "data")
+    with pytest.raises(DatasetError, match="continuous"):
+        check_demonstrations(demos, scenario.replace(action="continuous"), make_env(scenario.replace(action="continuous")), "ppo", "data")
+    with pytest.raises(DatasetError, match="shape"):
+        check_demonstrations(demos, scenario.replace(observed_vehicles=10), make_env(scenario.replace(observed_vehicles=10)), "ppo", "data")
+    poisoned = type(demos)(**{**demos.__dict__, "observations": demos.observations.copy()})
+    poisoned.observations[3, 0, 0] = np.nan
+    with pytest.raises(DatasetError, match="NaN"):
+        check_demonstrations(poisoned, scenario, env, "ppo", "data")
+    empty = type(demos)(**{**demos.__dict__, "observations": demos.observations[:0], "actions": demos.actions[:0]})
+    with pytest.raises(DatasetError, match="no frames"):
+        check_demonstrations(empty, scenario, env, "ppo", "data")
