@@ -12,6 +12,11 @@ Examples:
     drive train bc --dataset datasets/highway-fast-pursuit --for sac --out policies/highway-fast-cont-bc
     drive train dagger --scenario highway-fast --expert rule --init policies/highway-fast-bc --rounds 5 \
         --episodes-per-round 50 --beta linear --out policies/highway-fast-dagger
+    drive finetune ppo --init policies/highway-fast-bc --scenario highway-fast --timesteps 100000 \
+        --out policies/highway-fast-ppo-ft
+    drive finetune sac --init policies/highway-fast-cont-bc --scenario highway-fast --action continuous \
+        --timesteps 100000 --out policies/highway-fast-sac-ft
+    drive finetune ppo --init none --critic-warmup 0 --timesteps 100000 --out policies/highway-fast-ppo-scratch
     drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast --episodes 1000 \
         --out reports/highway-fast --workers 2 --fail-above collision_rate=0.05
     drive report compare reports/highway-fast reports/highway-fast-ppo --out reports/merged
@@ -203,6 +208,31 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_finetune(args: argparse.Namespace) -> int:
+    from drive.finetune import FinetuneConfig, finetune
+
+    init = None if args.init == "none" else Path(args.init)
+    action, observation = _policy_kinds([args.init] if init else [])
+    if args.algorithm == "sac" and not args.action and init is None:
+        action = "continuous"
+    config = FinetuneConfig(
+        algorithm=args.algorithm,
+        scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
+        init=init, out=Path(args.out), total_timesteps=args.timesteps, n_envs=args.envs, seed=args.seed,
+        learning_rate=args.lr, gamma=args.gamma, critic_warmup_steps=args.critic_warmup, kl_weight=args.kl_weight,
+        kl_decay_steps=args.kl_decay_steps, demo_dataset=Path(args.demo_dataset) if args.demo_dataset else None,
+        demo_ratio=args.demo_ratio if args.algorithm == "sac" else 0.0, n_steps=args.n_steps, batch_size=args.batch_size,
+        eval_every=args.eval_every, n_eval_episodes=args.eval_episodes, n_eval_workers=args.eval_workers,
+        overwrite=args.overwrite, progress=not args.no_progress,
+    )
+    result = finetune(config)
+    for row in result.curve:
+        print(f"step {row['step']:>7}: return {row['return_mean']:.2f} [{row['return_ci_low']:.2f}, {row['return_ci_high']:.2f}], "
+              f"collisions {100 * row['collision_rate']:.1f}%, score {row['score']:.3f}")
+    print(f"{result.out}: best model (model.zip, model_card.json), curve.csv, checkpoints/, logs/")
+    return 0
+
+
 def _metric_bounds(items: list[str], flag: str) -> dict[str, float]:
     bounds = {}
     for item in items:
@@ -330,6 +360,33 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fit_options(dagger)
     _add_scenario_options(dagger)
     dagger.set_defaults(func=_cmd_train_dagger)
+
+    from drive.finetune import FinetuneConfig
+
+    docs = _field_docs(FinetuneConfig)
+    ft = commands.add_parser("finetune", help="fine-tune a pretrained policy with PPO or SAC (or train from scratch)")
+    ft.add_argument("algorithm", choices=("ppo", "sac"), help=docs["algorithm"])
+    ft.add_argument("--init", required=True, help=docs["init"] + " Pass 'none' for from scratch.")
+    ft.add_argument("--out", required=True, help=docs["out"])
+    ft.add_argument("--timesteps", type=int, default=FinetuneConfig.total_timesteps, help=docs["total_timesteps"] + " (default: %(default)s)")
+    ft.add_argument("--envs", type=int, default=FinetuneConfig.n_envs, help=docs["n_envs"] + " (default: %(default)s)")
+    ft.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
+    ft.add_argument("--lr", type=float, default=FinetuneConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
+    ft.add_argument("--gamma", type=float, default=FinetuneConfig.gamma, help=docs["gamma"] + " (default: %(default)s)")
+    ft.add_argument("--critic-warmup", type=int, default=FinetuneConfig.critic_warmup_steps, help=docs["critic_warmup_steps"] + " (default: %(default)s)")
+    ft.add_argument("--kl-weight", type=float, default=FinetuneConfig.kl_weight, help=docs["kl_weight"] + " (default: %(default)s)")
+    ft.add_argument("--kl-decay-steps", type=int, default=FinetuneConfig.kl_decay_steps, help=docs["kl_decay_steps"] + " (default: %(default)s)")
+    ft.add_argument("--demo-dataset", help=docs["demo_dataset"])
+    ft.add_argument("--demo-ratio", type=float, default=FinetuneConfig.demo_ratio, help=docs["demo_ratio"] + " (default: %(default)s)")
+    ft.add_argument("--n-steps", type=int, default=FinetuneConfig.n_steps, help=docs["n_steps"] + " (default: %(default)s)")
+    ft.add_argument("--batch-size", type=int, default=FinetuneConfig.batch_size, help=docs["batch_size"] + " (default: %(default)s)")
+    ft.add_argument("--eval-every", type=int, default=FinetuneConfig.eval_every, help=docs["eval_every"] + " (default: %(default)s)")
+    ft.add_argument("--eval-episodes", type=int, default=FinetuneConfig.n_eval_episodes, help=docs["n_eval_episodes"] + " (default: %(default)s)")
+    ft.add_argument("--eval-workers", type=int, default=FinetuneConfig.n_eval_workers, help=docs["n_eval_workers"] + " (default: %(default)s)")
+    ft.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    ft.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_scenario_options(ft)
+    ft.set_defaults(func=_cmd_finetune)
 
     docs = _field_docs(EvalConfig)
     evaluation = commands.add_parser("eval", help="safety and comfort of policies on held-out seeds, as a report")

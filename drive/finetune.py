@@ -1,0 +1,412 @@
+"""Fine-tuning pretrained policies with SB3's PPO and SAC, guarded against the collapse at the start.
+
+A random critic can drag a good pretrained actor down in the first updates (HumanCompatibleAI/imitation#862,
+DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an option:
+- critic warm-up: the value (PPO) or Q (SAC) function learns from rollouts of the frozen pretrained actor
+  before the actor moves; those steps count against the budget;
+- a KL regulariser toward the pretrained policy on the states just visited (PPO), with a weight that decays
+  linearly to zero, applied as extra gradient steps after each PPO update;
+- for SAC, a replay buffer seeded with the demonstrations and sampled at a fixed demo/online ratio (RLPD,
+  Ball et al. 2023).
+Training evaluates on held-out seeds with `drive eval`'s metrics every `eval_every` steps, keeps the best
+model, checkpoints, and resumes from the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from drive.bc import make_sb3_logger
+from drive.dataset import DatasetError, load_demonstrations
+from drive.envs import ScenarioConfig, make_env
+from drive.evaluate import EvalConfig, evaluate
+from drive.policies import Algorithm, PolicyError, load_model, new_model, read_card, save_policy, MODEL_FILE
+from drive.runs import provenance, write_json
+from drive.seeding import SEED_RANGES
+
+logger = logging.getLogger(__name__)
+
+CURVE_FILE = "curve.csv"
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """What to fine-tune, with which algorithm and guards, for how many environment steps."""
+
+    algorithm: Algorithm = "ppo"
+    """ppo (discrete or continuous) or sac (continuous)."""
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    init: Path | None = Path("policies/highway-fast-bc")
+    """Pretrained policy folder (BC or DAgger), or None to train from scratch with the same settings."""
+    out: Path = Path("policies/highway-fast-ppo-ft")
+    """Output folder: model.zip (the best evaluated model), model_card.json, curve.csv, checkpoints/, logs/."""
+    total_timesteps: int = 100_000
+    """Environment steps (policy decisions, summed over parallel envs), warm-up included."""
+    n_envs: int = 2
+    """Parallel environments, each in its own process."""
+    seed: int = 0
+    """Training seed: network initialisation, sampling, and the RL traffic seeds (2,000,000 + 1,000 x seed)."""
+    learning_rate: float = 1e-4
+    """Adam step size for actor and critic."""
+    gamma: float = 0.8
+    """Discount factor (highway-env's examples use 0.8: rewards are dense and the horizon short)."""
+    critic_warmup_steps: int = 5_000
+    """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off)."""
+    kl_weight: float = 0.0
+    """Initial weight of the KL regulariser toward the pretrained policy (PPO; 0: off)."""
+    kl_decay_steps: int = 50_000
+    """Steps over which the KL weight decays linearly to zero."""
+    demo_dataset: Path | None = None
+    """SAC: demonstrations (LeRobot dataset) that seed the replay buffer (None: the init policy's dataset)."""
+    demo_ratio: float = 0.5
+    """SAC: share of each batch drawn from the demonstrations (RLPD's symmetric sampling; 0: off)."""
+    n_steps: int = 256
+    """PPO: steps per env per rollout."""
+    batch_size: int = 64
+    """Minibatch size (PPO) or batch size (SAC)."""
+    eval_every: int = 10_000
+    """Evaluate (and checkpoint) every this many environment steps."""
+    n_eval_episodes: int = 50
+    """Held-out episodes per evaluation."""
+    n_eval_workers: int = 2
+    """Worker processes for the evaluations."""
+    overwrite: bool = False
+    """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ("ppo", "sac"):
+            raise ValueError(f"algorithm {self.algorithm!r}: use ppo or sac")
+        if self.algorithm == "sac" and self.scenario.action != "continuous":
+            raise ValueError("SAC needs continuous actions: pass --action continuous")
+        for name in ("total_timesteps", "n_envs", "eval_every", "n_eval_episodes", "n_steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} is {getattr(self, name)}: use at least 1")
+        if self.critic_warmup_steps < 0 or self.critic_warmup_steps >= self.total_timesteps:
+            raise ValueError(f"critic warm-up of {self.critic_warmup_steps} steps must be >= 0 and below the {self.total_timesteps}-step budget")
+        if self.critic_warmup_steps and self.init is None:
+            raise ValueError("critic warm-up needs a pretrained actor: pass --critic-warmup 0 with --init none")
+        if not 0.0 <= self.demo_ratio < 1.0:
+            raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
+
+    def identity(self) -> dict[str, Any]:
+        data = asdict(self)
+        for key in ("overwrite", "progress", "n_eval_workers"):
+            data.pop(key)
+        return json.loads(json.dumps(data, default=str))
+
+
+@dataclass(frozen=True)
+class FinetuneResult:
+    out: Path
+    curve: list[dict[str, Any]]
+
+
+# ------------------------------------------------------------------------------------------ SAC + demos
+
+
+def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndarray]:
+    """(obs, action, reward, next_obs, done) of every demonstration step whose next observation is known."""
+    demos = load_demonstrations(path)
+    if demos.actions.ndim != 2:
+        raise DatasetError(f"{path} holds discrete actions; SAC's demonstrations must be continuous (collect with pursuit)")
+    same_episode = demos.episode_index[1:] == demos.episode_index[:-1]
+    keep = np.flatnonzero(same_episode)  # steps followed by another step of the same episode
+    crashed_last = np.flatnonzero(demos.crashed & demos.dones)  # terminal steps: no bootstrap needed
+    obs = np.concatenate([demos.observations[keep], demos.observations[crashed_last]])
+    next_obs = np.concatenate([demos.observations[keep + 1], demos.observations[crashed_last]])
+    return {
+        "observations": obs,
+        "next_observations": next_obs,
+        "actions": np.concatenate([demos.actions[keep], demos.actions[crashed_last]]).astype(np.float32),
+        "rewards": np.concatenate([demos.rewards[keep], demos.rewards[crashed_last]]).astype(np.float32),
+        "dones": np.concatenate([np.zeros(len(keep)), np.ones(len(crashed_last))]).astype(np.float32),
+    }
+
+
+def _demo_mix_buffer_class() -> type:
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+    class DemoMixReplayBuffer(ReplayBuffer):
+        """SB3's replay buffer, with a fixed share of every batch drawn from demonstrations."""
+
+        demos: dict[str, np.ndarray] | None = None
+        demo_ratio: float = 0.0
+
+        def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
+            online_size = self.buffer_size if self.full else self.pos
+            if self.demos is None or self.demo_ratio == 0.0:
+                return super().sample(batch_size, env)
+            n_demo = batch_size if online_size == 0 else int(round(self.demo_ratio * batch_size))
+            index = np.random.randint(0, len(self.demos["actions"]), size=n_demo)  # SB3 seeds numpy's global RNG
+            demo = ReplayBufferSamples(
+                observations=self.to_torch(self.demos["observations"][index]),
+                actions=self.to_torch(self.demos["actions"][index]),
+                next_observations=self.to_torch(self.demos["next_observations"][index]),
+                dones=self.to_torch(self.demos["dones"][index, None]),
+                rewards=self.to_torch(self.demos["rewards"][index, None]),
+            )
+            if n_demo == batch_size:
+                return demo
+            online = super().sample(batch_size - n_demo, env)
+            return ReplayBufferSamples(*(
+                torch.cat([a, b]) if a is not None else None for a, b in zip(demo, online)
+            ))
+
+    return DemoMixReplayBuffer
+
+
+# --------------------------------------------------------------------------------------------- guards
+
+
+def _actor_parameters(model: Any, algorithm: Algorithm) -> list[torch.nn.Parameter]:
+    if algorithm == "sac":
+        return list(model.actor.parameters())
+    policy = model.policy
+    params = list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters())
+    if hasattr(policy, "log_std"):
+        params.append(policy.log_std)
+    if policy.share_features_extractor:
+        params += list(policy.features_extractor.parameters())
+    else:
+        params += list(policy.pi_features_extractor.parameters())
+    return params
+
+
+def _set_actor_frozen(model: Any, algorithm: Algorithm, frozen: bool) -> None:
+    for parameter in _actor_parameters(model, algorithm):
+        parameter.requires_grad_(not frozen)
+
+
+def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], bar: Any) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Guard(BaseCallback):
+        """Progress, the KL regulariser (PPO), and the periodic evaluations with checkpoints."""
+
+        def _on_step(self) -> bool:
+            bar.update(self.num_timesteps - bar.n)
+            if self.num_timesteps >= state["next_eval"]:
+                _evaluate_now(config, self.model, state)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if config.algorithm == "ppo" and reference is not None and _kl_weight(config, self.num_timesteps) > 0:
+                self._states = self.model.rollout_buffer.observations.copy()
+
+        def _on_rollout_start(self) -> None:
+            states = getattr(self, "_states", None)
+            if states is None:
+                return
+            weight = _kl_weight(config, self.num_timesteps)
+            policy = self.model.policy
+            flat = torch.as_tensor(states.reshape(-1, *states.shape[2:]))
+            order = torch.randperm(len(flat))
+            losses = []
+            for begin in range(0, len(flat), config.batch_size):
+                batch = flat[order[begin : begin + config.batch_size]]
+                with torch.no_grad():
+                    target = reference.policy.get_distribution(batch).distribution
+                current = policy.get_distribution(batch).distribution
+                loss = weight * torch.distributions.kl_divergence(target, current).reshape(len(batch), -1).sum(1).mean()
+                policy.optimizer.zero_grad()
+                loss.backward()
+                policy.optimizer.step()
+                losses.append(float(loss))
+            self.logger.record("finetune/kl_weight", weight)
+            self.logger.record("finetune/kl_loss", float(np.mean(losses)))
+            self._states = None
+
+    return Guard()
+
+
+def _kl_weight(config: FinetuneConfig, step: int) -> float:
+    return config.kl_weight * max(0.0, 1.0 - step / config.kl_decay_steps)
+
+
+# ----------------------------------------------------------------------------------------- evaluation
+
+
+def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> None:
+    """Evaluate the current model on held-out seeds; checkpoint it; keep it if it is the best so far."""
+    out = Path(config.out)
+    step = int(model.num_timesteps)
+    checkpoint = out / "checkpoints" / f"step-{step}"
+    card = {"kind": "finetune-checkpoint", "algorithm": config.algorithm, "scenario": config.scenario.to_dict(), "step": step}
+    save_policy(model, checkpoint, card)
+    summary = evaluate(EvalConfig(
+        scenario=config.scenario, policies=(str(checkpoint),), n_episodes=config.n_eval_episodes,
+        out=checkpoint / "eval", n_workers=config.n_eval_workers, autonomy_mode="counting", n_videos=0,
+        overwrite=True, progress=False,
+    )).summary["policies"][checkpoint.name]
+    row = {
+        "step": step, "return_mean": summary["return_mean"], "return_ci_low": summary["return_ci"][0],
+        "return_ci_high": summary["return_ci"][1], "collision_rate": summary["collision_rate"],
+        "collision_rate_ci_low": summary["collision_rate_ci"][0], "collision_rate_ci_high": summary["collision_rate_ci"][1],
+        "score": summary["score"], "mean_speed_mps": summary["mean_speed_mps"],
+    }
+    for key in ("return_mean", "collision_rate", "score", "mean_speed_mps"):
+        model.logger.record(f"eval/{key}", row[key])
+    model.logger.dump(step=step)
+    state["curve"].append(row)
+    best = state.get("best")
+    if best is None or (row["return_mean"], -row["collision_rate"]) > (best["return_mean"], -best["collision_rate"]):
+        state["best"] = row
+        target = out / "best"
+        if target.exists():
+            shutil.rmtree(target)
+        shutil.copytree(checkpoint, target, ignore=shutil.ignore_patterns("eval"))
+    state["next_eval"] = step + config.eval_every
+    state["last_checkpoint"] = str(checkpoint)
+    if config.algorithm == "sac":
+        model.save_replay_buffer(out / "checkpoints" / "replay_buffer.pkl")
+    _write_curve(out / CURVE_FILE, state["curve"])
+    write_json(out / "finetune-state.json", state)
+    logger.info("step %d: return %.2f, collisions %.1f%%", step, row["return_mean"], 100 * row["collision_rate"])
+
+
+def _write_curve(path: Path, rows: list[dict[str, Any]]) -> None:
+    partial = path.with_name(path.name + ".partial")
+    with partial.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    partial.replace(path)
+
+
+# ------------------------------------------------------------------------------------------- training
+
+
+def _vec_env(config: FinetuneConfig) -> Any:
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    first_seed = SEED_RANGES["rl"].start + 1_000 * config.seed
+    return make_vec_env(
+        functools.partial(make_env, config.scenario), n_envs=config.n_envs, seed=first_seed,
+        vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
+        vec_env_kwargs={"start_method": "spawn"} if config.n_envs > 1 else None,
+    )
+
+
+def _algorithm_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+    if config.algorithm == "ppo":
+        return {"learning_rate": config.learning_rate, "gamma": config.gamma, "n_steps": config.n_steps,
+                "batch_size": config.batch_size, "n_epochs": 10, "ent_coef": 0.0}
+    return {
+        "learning_rate": config.learning_rate, "gamma": config.gamma, "batch_size": config.batch_size,
+        "buffer_size": max(config.total_timesteps, 1_000),
+        # From scratch SAC explores with 1,000 random steps; a pretrained actor drives from the first step
+        # and the critic warm-up takes the place of those random steps.
+        "learning_starts": 0 if config.init is not None else 1_000,
+        "ent_coef": "auto_0.01" if config.init is not None else "auto",
+        "replay_buffer_class": _demo_mix_buffer_class(),
+    }
+
+
+def _check_init(config: FinetuneConfig, pretrained: Any, env: Any) -> None:
+    card = read_card(Path(config.init))
+    trained_for = card.get("algorithm", "ppo")
+    if trained_for != config.algorithm:
+        raise PolicyError(f"{config.init} is a {trained_for.upper()} policy ({pretrained.action_space}) and cannot start "
+                          f"{config.algorithm.upper()} on {env.action_space}: train BC --for {config.algorithm}")
+    for kind in ("observation_space", "action_space"):
+        if getattr(pretrained, kind) != getattr(env, kind):
+            raise PolicyError(f"{config.init} has {kind.replace('_', ' ')} {getattr(pretrained, kind)} but the scenario "
+                              f"has {getattr(env, kind)}: fine-tune it on the scenario it was trained for")
+
+
+def finetune(config: FinetuneConfig) -> FinetuneResult:
+    """Fine-tune (or train from scratch) and save the best evaluated model to `config.out`."""
+    from stable_baselines3 import PPO, SAC
+
+    out = Path(config.out)
+    state_file = out / "finetune-state.json"
+    if config.overwrite and out.exists():
+        shutil.rmtree(out)
+    state: dict[str, Any] = {"config": config.identity(), "curve": [], "next_eval": 0, "best": None, "last_checkpoint": None}
+    if state_file.is_file():
+        saved = json.loads(state_file.read_text())
+        if saved["config"] != config.identity():
+            raise ValueError(f"{out} holds a fine-tuning run with other settings: pass --overwrite or another --out")
+        if saved.get("finished"):
+            raise FileExistsError(f"{out} already holds a finished run: pass --overwrite to redo it")
+        state = saved
+    elif out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} exists and is not a fine-tuning run: choose another --out or pass --overwrite")
+    probe = make_env(config.scenario)
+    pretrained = None
+    if config.init is not None:
+        pretrained = load_model(Path(config.init))
+        _check_init(config, pretrained, probe)
+    probe.close()
+    env = _vec_env(config)
+    classes = {"ppo": PPO, "sac": SAC}
+    if state["last_checkpoint"]:
+        model = classes[config.algorithm].load(Path(state["last_checkpoint"]) / MODEL_FILE, env=env, device="cpu")
+        if config.algorithm == "sac" and (out / "checkpoints" / "replay_buffer.pkl").is_file():
+            model.load_replay_buffer(out / "checkpoints" / "replay_buffer.pkl")
+        logger.info("resuming %s at step %d", out, model.num_timesteps)
+    else:
+        model = new_model(config.scenario, config.algorithm, env, seed=config.seed, **_algorithm_kwargs(config))
+        if pretrained is not None:
+            if config.algorithm == "ppo":
+                model.policy.load_state_dict(pretrained.policy.state_dict())
+            else:
+                model.actor.load_state_dict(pretrained.actor.state_dict())
+    if config.algorithm == "sac" and config.demo_ratio > 0:
+        source = config.demo_dataset or (Path(read_card(Path(config.init)).get("dataset", {}).get("path", "")) if config.init else None)
+        if not source or not Path(source).is_dir():
+            raise DatasetError("SAC's demo buffer needs demonstrations: pass --demo-dataset, or --demo-ratio 0")
+        model.replay_buffer.demos = _demo_transitions(Path(source), config.scenario)
+        model.replay_buffer.demo_ratio = config.demo_ratio
+    model.set_logger(make_sb3_logger(out / "logs"))
+    reference = load_model(Path(config.init)) if config.init is not None and config.kl_weight > 0 else None
+    bar = tqdm(total=config.total_timesteps, initial=int(model.num_timesteps), desc=f"{config.algorithm} steps",
+               unit="step", disable=not config.progress, dynamic_ncols=True)
+    callback = _callbacks(config, reference, state, bar)
+    start = time.perf_counter()
+    if model.num_timesteps == 0:
+        _evaluate_now(config, model, state)  # step 0: the pretrained policy's own level, the no-collapse baseline
+    warmup_left = max(0, config.critic_warmup_steps - int(model.num_timesteps)) if config.init is not None else 0
+    if warmup_left:
+        _set_actor_frozen(model, config.algorithm, True)
+        model.learn(warmup_left, callback=callback, reset_num_timesteps=False)
+        _set_actor_frozen(model, config.algorithm, False)
+    remaining = config.total_timesteps - int(model.num_timesteps)
+    if remaining > 0:
+        model.learn(remaining, callback=callback, reset_num_timesteps=False)
+    if state["curve"][-1]["step"] != model.num_timesteps:
+        _evaluate_now(config, model, state)
+    bar.close()
+    env.close()
+    seconds = time.perf_counter() - start
+    best = Path(out / "best")
+    card = {
+        "kind": "finetune", "algorithm": config.algorithm, "scenario": config.scenario.to_dict(),
+        "init": str(config.init) if config.init else None, "observation_space": str(model.observation_space),
+        "action_space": str(model.action_space), "best": state["best"], "curve": state["curve"],
+        "training": {**config.identity(), "seconds_this_session": seconds},
+        "dataset": read_card(Path(config.init)).get("dataset") if config.init else None,
+        **provenance(),
+    }
+    shutil.copy2(best / MODEL_FILE, out / f".{MODEL_FILE}.partial")
+    (out / f".{MODEL_FILE}.partial").replace(out / MODEL_FILE)
+    write_json(out / "model_card.json", card)
+    state["finished"] = True
+    write_json(state_file, state)
+    return FinetuneResult(out=out, curve=state["curve"])
