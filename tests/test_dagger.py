@@ -1,0 +1,102 @@
+"""DAgger: schedules, the mixture's labels, the aggregate dataset, the per-round table, a real kill and resume."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drive.dagger import MixturePolicy, beta_for_round
+from drive.dataset import load_demonstrations
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+DRIVE = [sys.executable, "-m", "drive"]
+
+
+def run(*args: str, rc: int = 0) -> subprocess.CompletedProcess:
+    result = subprocess.run([*DRIVE, *args], capture_output=True, text=True, env=ENV, timeout=600)
+    assert result.returncode == rc, result.stdout[-2000:] + result.stderr[-2000:]
+    return result
+
+
+def test_beta_schedules():
+    assert [beta_for_round("linear", r, 4, 0.5) for r in range(1, 5)] == [0.75, 0.5, 0.25, 0.0]
+    assert [beta_for_round("exponential", r, 4, 0.5) for r in range(1, 4)] == [0.5, 0.25, 0.125]
+    assert beta_for_round("constant", 3, 4, 0.3) == 0.3
+
+
+class _Constant:
+    def __init__(self, action):
+        self.action = action
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.int64(self.action), state
+
+
+def test_mixture_acts_by_beta_and_always_records_the_expert_label():
+    mixture = MixturePolicy(_Constant(0), _Constant(4), beta=0.3, round_number=2, rng=np.random.default_rng(0))
+    executed = [int(mixture.predict(None)[0]) for _ in range(2000)]
+    extras = mixture.episode_extras()
+    assert (extras["labels"] == 4).all() and extras["round"] == 2
+    learner_share = extras["learner_acted"].mean()
+    assert learner_share == pytest.approx(0.7, abs=0.04)
+    assert all((a == 0) == acted for a, acted in zip(executed, extras["learner_acted"]))
+
+
+@pytest.fixture(scope="module")
+def bc_policy(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("dagger")
+    run("collect", "--expert", "rule", "--episodes", "6", "--duration", "8", "--out", str(root / "demos"), "--no-progress")
+    run("train", "bc", "--dataset", str(root / "demos"), "--out", str(root / "bc"), "--epochs", "3", "--no-progress")
+    return root / "bc"
+
+
+DAGGER = ["--duration", "8", "--rounds", "2", "--episodes-per-round", "3", "--eval-episodes", "3", "--epochs", "2", "--no-progress"]
+
+
+def test_dagger_aggregates_labelled_rounds_and_tables_them(bc_policy, tmp_path):
+    out = tmp_path / "dagger"
+    run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(out))
+    rows = list(csv.DictReader((out / "rounds.csv").open()))
+    assert [int(r["round"]) for r in rows] == [1, 2]
+    assert [float(r["beta"]) for r in rows] == [0.5, 0.0]
+    for key in ("collision_rate", "return_mean", "expert_agreement", "learner_share"):
+        assert key in rows[0]
+    assert float(rows[1]["learner_share"]) == 1.0  # beta 0: the learner drives every step
+    demos = load_demonstrations(out / "dataset")
+    assert demos.n_episodes == 6 + 3 + 3
+    assert sorted(set(demos.rounds.tolist())) == [0, 1, 2]
+    assert not demos.learner_acted[demos.rounds == 0].any() and demos.learner_acted[demos.rounds == 2].all()
+    assert (out / "model.zip").is_file() and (out / "rounds" / "round-2" / "model.zip").is_file()
+
+
+def test_an_interrupted_dagger_run_resumes_from_its_last_round(bc_policy, tmp_path):
+    out = tmp_path / "killed"
+    process = subprocess.Popen([*DRIVE, "train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(out)],
+                               env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not (out / "rounds.csv").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert len(list(csv.DictReader((out / "rounds.csv").open()))) == 1
+    result = run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(out))
+    assert "resuming" in result.stderr
+    rows = list(csv.DictReader((out / "rounds.csv").open()))
+    assert [int(r["round"]) for r in rows] == [1, 2]
+    assert load_demonstrations(out / "dataset").n_episodes == 12
+    clean = tmp_path / "clean"
+    run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(clean))
+    clean_rows = list(csv.DictReader((clean / "rounds.csv").open()))
+    for key in ("collision_rate", "return_mean", "dataset_frames", "val_loss"):
+        assert [r[key] for r in rows] == [r[key] for r in clean_rows], key
+
+
+def test_dagger_rejects_a_reference_policy_as_expert(bc_policy, tmp_path):
+    result = run("train", "dagger", "--init", str(bc_policy), "--expert", "idle", "--out", str(tmp_path / "x"), rc=2)
+    assert "not an expert" in result.stderr
