@@ -17,6 +17,7 @@ Examples:
     drive finetune sac --init policies/highway-fast-cont-bc --scenario highway-fast --action continuous \
         --timesteps 100000 --out policies/highway-fast-sac-ft
     drive finetune ppo --init none --critic-warmup 0 --timesteps 100000 --out policies/highway-fast-ppo-scratch
+    drive pipeline --config configs/quick.toml
     drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast --episodes 1000 \
         --out reports/highway-fast --workers 2 --fail-above collision_rate=0.05
     drive report compare reports/highway-fast reports/highway-fast-ppo --out reports/merged
@@ -233,6 +234,21 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_pipeline(args: argparse.Namespace) -> int:
+    from drive.pipeline import PipelineConfig, run_pipeline
+
+    config = PipelineConfig.from_toml(Path(args.config))
+    report = run_pipeline(config, Path(args.run_dir) if args.run_dir else None, progress=not args.no_progress)
+    summary = json.loads((report / "summary.json").read_text())
+    print(f"{'policy':>16}  {'collisions':>20}  {'return':>7}  {'score':>6}  {'autonomy':>8}")
+    for label, values in summary["policies"].items():
+        low, high = values["collision_rate_ci"]
+        print(f"{label:>16}  {100 * values['collision_rate']:5.1f}% [{100 * low:4.1f}, {100 * high:5.1f}]  "
+              f"{values['return_mean']:7.2f}  {values['score']:6.3f}  {values['autonomy_pct']:7.1f}%")
+    print(f"report: {report / 'report.html'} (summary.md, summary.json)")
+    return 0
+
+
 def _metric_bounds(items: list[str], flag: str) -> dict[str, float]:
     bounds = {}
     for item in items:
@@ -250,6 +266,7 @@ def _policy_kinds(specs: list[str]) -> tuple[str, str]:
     from drive.policies import read_card
 
     for spec in specs:
+        spec = spec.split("=", 1)[-1]  # LABEL=PATH
         if spec in EXPERTS:
             return EXPERTS[spec].actions[0], "kinematics"
         scenario = read_card(Path(spec)).get("scenario")
@@ -406,6 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_scenario_options(evaluation)
     evaluation.set_defaults(func=_cmd_eval)
+
+    pipeline = commands.add_parser("pipeline", help="collect, BC, DAgger, fine-tuning, baselines and the report, cached")
+    pipeline.add_argument("--config", required=True, help="pipeline TOML, e.g. configs/quick.toml or configs/full.toml")
+    pipeline.add_argument("--run-dir", help="run directory (default: runs/NAME from the config)")
+    pipeline.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    pipeline.set_defaults(func=_cmd_pipeline)
 
     report = commands.add_parser("report", help="work with evaluation reports")
     report_commands = report.add_subparsers(dest="report_command", required=True, metavar="ACTION")

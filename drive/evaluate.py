@@ -46,7 +46,7 @@ class EvalConfig:
 
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     policies: tuple[str, ...] = ("rule",)
-    """Policies: expert names (rule, pursuit, planner, vi, idle, random), drive policy folders or SB3 zips."""
+    """Policies: expert names (rule, pursuit, planner, vi, idle, random), drive policy folders or SB3 zips; LABEL=PATH names one."""
     n_episodes: int = 1000
     """Held-out episodes per policy (about 1,000 tell a 1% from a 3% collision rate apart)."""
     first_seed: int = 0

@@ -8,6 +8,7 @@ that knows SB3's save format; every stage loads policies through `load_model` / 
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import zipfile
@@ -31,10 +32,42 @@ class PolicyError(ValueError):
     """A policy that cannot be loaded or does not fit the scenario; the message says what to do."""
 
 
-# Hidden layers of the kinematics MLP (policy and value/Q networks alike).
+# Hidden layers of the policy and value/Q heads for the kinematics observation.
 MLP_LAYERS = (256, 256)
+Network = Literal["attention", "mlp"]
 
 
+@functools.cache
+def _ego_attention_class() -> type:
+    """Ego-attention over the vehicle rows of the kinematics observation (Leurent & Mercat 2019,
+    arXiv 1911.12250, highway-env's own architecture for it).
+
+    Every row is embedded by one shared MLP; the ego's embedding queries all present vehicles with
+    multi-head attention. The result does not depend on the order of the rows, so the network need not
+    learn, from a few thousand samples, which row holds the leader.
+    """
+    import torch
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class EgoAttention(BaseFeaturesExtractor):
+        def __init__(self, observation_space: gym.spaces.Box, embed_dim: int = 64, n_heads: int = 4) -> None:
+            super().__init__(observation_space, features_dim=2 * embed_dim)
+            n_features = observation_space.shape[-1]
+            self.embed = torch.nn.Sequential(
+                torch.nn.Linear(n_features, 64), torch.nn.ReLU(), torch.nn.Linear(64, embed_dim), torch.nn.ReLU()
+            )
+            self.attention = torch.nn.MultiheadAttention(embed_dim, n_heads, batch_first=True)
+
+        def forward(self, observations: torch.Tensor) -> torch.Tensor:
+            rows = self.embed(observations)  # (B, rows, embed)
+            absent = observations[..., 0] < 0.5  # the "presence" feature; the ego row is always present
+            attended, _ = self.attention(rows[:, :1], rows, rows, key_padding_mask=absent)
+            return torch.cat([rows[:, 0], attended[:, 0]], dim=1)
+
+    return EgoAttention
+
+
+@functools.cache
 def _pilotnet_class() -> type:
     """PilotNet (Bojarski et al. 2016, arXiv 1604.07316) as an SB3 features extractor, sized to drive's images.
 
@@ -67,14 +100,18 @@ def _pilotnet_class() -> type:
     return PilotNet
 
 
-def policy_kwargs(scenario: ScenarioConfig, algorithm: Algorithm) -> dict[str, Any]:
-    """The network spec shared by BC, DAgger and fine-tuning for a scenario and algorithm."""
+def policy_kwargs(scenario: ScenarioConfig, algorithm: Algorithm, network: Network = "attention") -> dict[str, Any]:
+    """The network spec shared by BC, DAgger and fine-tuning for a scenario and algorithm.
+
+    Images get PilotNet; kinematics get ego-attention ("attention") or a plain MLP on the flattened rows ("mlp").
+    """
+    head = list(MLP_LAYERS)
+    kwargs: dict[str, Any] = {}
     if scenario.observation == "image":
         head = [10]
-        kwargs: dict[str, Any] = {"features_extractor_class": _pilotnet_class(), "normalize_images": True}
-    else:
-        head = list(MLP_LAYERS)
-        kwargs = {}
+        kwargs = {"features_extractor_class": _pilotnet_class(), "normalize_images": True}
+    elif network == "attention":
+        kwargs = {"features_extractor_class": _ego_attention_class()}
     if algorithm == "ppo":
         kwargs["net_arch"] = {"pi": head, "vf": head}
     else:
@@ -82,13 +119,16 @@ def policy_kwargs(scenario: ScenarioConfig, algorithm: Algorithm) -> dict[str, A
     return kwargs
 
 
-def new_model(scenario: ScenarioConfig, algorithm: Algorithm, env: gym.Env, *, seed: int, **algorithm_kwargs: Any) -> Any:
+def new_model(
+    scenario: ScenarioConfig, algorithm: Algorithm, env: gym.Env, *, seed: int, network: Network = "attention",
+    **algorithm_kwargs: Any,
+) -> Any:
     """A fresh SB3 PPO or SAC model with drive's network for `scenario`, on the CPU."""
     if algorithm == "sac" and scenario.action != "continuous":
         raise PolicyError("SAC needs continuous actions: use --action continuous, or PPO for meta-actions")
     classes = _algorithm_classes()
     policy = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
-    return classes[algorithm](policy, env, policy_kwargs=policy_kwargs(scenario, algorithm), seed=seed, device="cpu",
+    return classes[algorithm](policy, env, policy_kwargs=policy_kwargs(scenario, algorithm, network), seed=seed, device="cpu",
                               verbose=0, **algorithm_kwargs)
 
 
@@ -170,19 +210,28 @@ def check_fits(model: Any, env: gym.Env, what: str) -> None:
 
 @dataclass(frozen=True)
 class PolicySource:
-    """Picklable description of a policy to drive: a scripted expert by name, or a saved model by path."""
+    """Picklable description of a policy to drive: a scripted expert by name, or a saved model by path.
+
+    `spec` is NAME, PATH, or LABEL=PATH to give the policy a name in reports.
+    """
 
     spec: str
+
+    @property
+    def path(self) -> str:
+        return self.spec.split("=", 1)[1] if "=" in self.spec else self.spec
 
     @property
     def is_expert(self) -> bool:
         from drive.experts import EXPERTS
 
-        return self.spec in EXPERTS
+        return self.path in EXPERTS
 
     @property
     def label(self) -> str:
-        return self.spec if self.is_expert else Path(self.spec).stem if self.spec.endswith(".zip") else Path(self.spec).name
+        if "=" in self.spec:
+            return self.spec.split("=", 1)[0]
+        return self.path if self.is_expert else Path(self.path).stem if self.path.endswith(".zip") else Path(self.path).name
 
     def validate(self, scenario: ScenarioConfig) -> None:
         """Fail early, in the main process, with a one-line error."""
@@ -190,24 +239,24 @@ class PolicySource:
         from drive.experts import check_expert_fits
 
         if self.is_expert:
-            check_expert_fits(self.spec, scenario)
+            check_expert_fits(self.path, scenario)
             return
-        if not Path(self.spec).exists():
+        if not Path(self.path).exists():
             from drive.experts import EXPERTS
 
-            raise PolicyError(f"{self.spec} is neither an expert ({', '.join(EXPERTS)}) nor a policy path")
+            raise PolicyError(f"{self.path} is neither an expert ({', '.join(EXPERTS)}) nor a policy path")
         env = make_env(scenario)
         try:
-            check_fits(load_model(Path(self.spec)), env, self.spec)
+            check_fits(load_model(Path(self.path)), env, self.path)
         finally:
             env.close()
 
     def build(self, scenario: ScenarioConfig, env: gym.Env, seed: int) -> Any:
         if self.is_expert:
-            return ExpertSource(self.spec).build(scenario, env, seed)
-        cached = _loaded.get(self.spec)
+            return ExpertSource(self.path).build(scenario, env, seed)
+        cached = _loaded.get(self.path)
         if cached is None:
-            cached = _loaded[self.spec] = load_model(Path(self.spec))
+            cached = _loaded[self.path] = load_model(Path(self.path))
         return cached
 
 

@@ -280,8 +280,20 @@ class ReportError(ValueError):
     """Reports that cannot be merged; the message says why."""
 
 
-def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False) -> dict[str, Any]:
-    """Merge earlier evaluations on the same scenario and seeds into one report at `out`."""
+# Settings that may differ between reports merged with across_action_kinds: how the policy acts, not the traffic.
+_ACTION_KEYS = ("action", "policy_frequency")
+
+
+def _traffic(scenario_config: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in scenario_config.items() if k not in _ACTION_KEYS}
+
+
+def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False, across_action_kinds: bool = False) -> dict[str, Any]:
+    """Merge earlier evaluations on the same scenario and seeds into one report at `out`.
+
+    With `across_action_kinds`, reports whose policies act differently (meta-actions and continuous control)
+    merge too, as long as the traffic, the seeds and the thresholds are the same.
+    """
     import pandas as pd
 
     if len(folders) < 2:
@@ -295,9 +307,10 @@ def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False) 
         summaries.append(json.loads((folder / "summary.json").read_text()))
         tables.append(pd.read_parquet(folder / "episodes.parquet"))
     first = summaries[0]
+    same = lambda key, s: (_traffic(s[key]) == _traffic(first[key])) if key == "scenario_config" and across_action_kinds else s.get(key) == first.get(key)  # noqa: E731
     for folder, summary in zip(folders[1:], summaries[1:]):
         for key in ("scenario_config", "seeds", "metrics_config"):
-            if summary.get(key) != first.get(key):
+            if not same(key, summary):
                 raise ReportError(f"{folder} and {folders[0]} differ in {key}: compare reports of the same scenario, seeds and thresholds")
     work = out.parent / f".{out.name}.partial"
     if work.exists():
@@ -332,6 +345,8 @@ def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False) 
     meta = {k: v for k, v in first.items() if k not in ("policies", "videos", "policy_specs", "elapsed_s")}
     meta["policy_specs"] = specs
     meta["compared"] = [str(f) for f in folders]
+    if across_action_kinds:
+        meta["scenario_configs"] = [s["scenario_config"] for s in summaries]
     metrics = MetricsConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in first["metrics_config"].items()})
     summary = summarize_report(meta, parts, metrics)
     rows = [r for modes in parts.values() for mode_rows in modes.values() for r in mode_rows]

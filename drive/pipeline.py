@@ -1,0 +1,202 @@
+"""`drive pipeline`: demonstrations to a safety report in one command, with stages cached by content.
+
+collect -> BC -> DAgger -> PPO fine-tuning, the continuous track (pursuit -> BC -> SAC fine-tuning), the
+from-scratch baselines, then `drive eval` of every policy on the same held-out seeds and one comparison
+report. Each stage's output folder records a key (a hash of its settings and of its inputs' keys): a rerun
+skips every stage whose key matches, and a killed run resumes inside the first unfinished stage.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import drive
+from drive.envs import ScenarioConfig
+from drive.runs import provenance, write_json
+
+logger = logging.getLogger(__name__)
+
+STAGE_FILE = "stage.json"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The whole recipe, read from a TOML file (see configs/quick.toml and configs/full.toml)."""
+
+    name: str
+    scenario: dict[str, Any]
+    seed: int = 0
+    workers: int = 2
+    collect: dict[str, Any] = field(default_factory=dict)
+    bc: dict[str, Any] = field(default_factory=dict)
+    dagger: dict[str, Any] = field(default_factory=dict)
+    ppo: dict[str, Any] = field(default_factory=dict)
+    continuous: dict[str, Any] = field(default_factory=dict)
+    sac: dict[str, Any] = field(default_factory=dict)
+    scratch: dict[str, Any] = field(default_factory=dict)
+    eval: dict[str, Any] = field(default_factory=dict)
+    source: Path | None = None
+
+    @classmethod
+    def from_toml(cls, path: Path) -> PipelineConfig:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"no pipeline config at {path}: see configs/ for quick.toml and full.toml") from None
+        except tomllib.TOMLDecodeError as error:
+            raise ValueError(f"{path} is not valid TOML ({error})") from None
+        known = {f for f in cls.__dataclass_fields__ if f != "source"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown section or key {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        if "name" not in data or "scenario" not in data:
+            raise ValueError(f"{path} needs a name and a [scenario] table")
+        ScenarioConfig(**data["scenario"])  # validates the scenario now, with its own message
+        return cls(**data, source=Path(path))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "source"}
+
+
+def _key(settings: dict[str, Any], inputs: list[str]) -> str:
+    blob = json.dumps({"settings": settings, "inputs": inputs, "drive": drive.__version__}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+class _Runner:
+    """Runs stages in order, skipping those whose recorded key matches."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.keys: dict[str, str] = {}
+        self.timings: dict[str, float] = {}
+        self.skipped: list[str] = []
+
+    def stage(self, name: str, settings: dict[str, Any], inputs: list[str], run: Callable[[Path, bool], None]) -> Path:
+        out = self.root / "stages" / name
+        key = _key(settings, [self.keys[i] for i in inputs])
+        self.keys[name] = key
+        record = out / STAGE_FILE
+        if record.is_file() and json.loads(record.read_text()).get("key") == key:
+            logger.info("stage %s: up to date (key %s), skipped", name, key)
+            self.skipped.append(name)
+            return out
+        started = self.root / "stages" / f".{name}.key"
+        resume = started.is_file() and started.read_text() == key  # same stage, killed part-way: let it resume
+        if not resume and out.exists():
+            shutil.rmtree(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        started.write_text(key)
+        logger.info("stage %s: %s (key %s)", name, "resuming" if resume else "running", key)
+        start = time.perf_counter()
+        run(out, resume)
+        self.timings[name] = time.perf_counter() - start
+        write_json(record, {"key": key, "settings": settings, "inputs": inputs, "seconds": self.timings[name]})
+        started.unlink()
+        return out
+
+
+def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: bool = True) -> Path:
+    """Run (or resume) every stage of `config` under `root` (default runs/NAME); returns the report folder."""
+    from drive.bc import BCConfig, FitConfig, train_bc
+    from drive.collect import CollectConfig, collect
+    from drive.dagger import DAggerConfig, run_dagger
+    from drive.evaluate import EvalConfig, evaluate
+    from drive.finetune import FinetuneConfig, finetune
+    from drive.report import compare_reports
+
+    root = Path(root or Path("runs") / config.name)
+    root.mkdir(parents=True, exist_ok=True)
+    write_json(root / "config.json", {"config": config.to_dict(), "source": str(config.source), **provenance()})
+    scenario = ScenarioConfig(**config.scenario)
+    continuous = scenario.replace(action="continuous")
+    runner = _Runner(root)
+    workers = config.workers
+    fit = lambda section: FitConfig(seed=config.seed, **section)  # noqa: E731
+
+    def collect_stage(expert: str, on: ScenarioConfig, settings: dict[str, Any]) -> Callable[[Path, bool], None]:
+        def run(out: Path, resume: bool) -> None:
+            collect(CollectConfig(scenario=on, expert=expert, n_episodes=settings["episodes"], seed=config.seed,
+                                  out=out / "dataset", n_workers=workers, resume=resume and (out / "dataset").exists(),
+                                  progress=progress))
+        return run
+
+    demos = runner.stage("collect", {"scenario": scenario.to_dict(), **config.collect}, [],
+                         collect_stage(config.collect.get("expert", "rule"), scenario, config.collect))
+    bc = runner.stage("bc", config.bc, ["collect"], lambda out, resume: train_bc(BCConfig(
+        dataset=demos / "dataset", out=out / "policy", fit=fit(config.bc), resume=resume, progress=progress)))
+    dagger = runner.stage("dagger", config.dagger, ["bc"], lambda out, resume: run_dagger(DAggerConfig(
+        scenario=scenario, expert=config.collect.get("expert", "rule"), init=bc / "policy", out=out / "policy",
+        fit=fit(config.bc), n_workers=workers, progress=progress, **config.dagger)))
+    ppo_settings = dict(config.ppo)
+    ppo_init = {"bc": bc, "dagger": dagger}[ppo_settings.pop("init", "dagger")]
+
+    def finetune_stage(algorithm: str, on: ScenarioConfig, init: Path | None, settings: dict[str, Any]) -> Callable[[Path, bool], None]:
+        def run(out: Path, resume: bool) -> None:
+            extra = {} if init is not None else {"critic_warmup_steps": 0, "kl_weight": 0.0}
+            finetune(FinetuneConfig(algorithm=algorithm, scenario=on, init=init, out=out / "policy", seed=config.seed,
+                                    n_eval_workers=workers, progress=progress, **{**settings, **extra}))
+        return run
+
+    ppo_inputs = ["dagger" if ppo_init == dagger else "bc"]
+    ppo = runner.stage("ppo-finetune", ppo_settings, ppo_inputs, finetune_stage("ppo", scenario, ppo_init / "policy", ppo_settings))
+    # Evaluated as LABEL=PATH, so reports name policies by their role.
+    policies: dict[str, list[str]] = {"discrete": [
+        config.collect.get("expert", "rule"), f"bc={bc / 'policy'}", f"dagger={dagger / 'policy'}",
+        f"ppo-finetuned={ppo / 'policy'}",
+    ]}
+    if config.scratch.get("ppo", True):
+        scratch = runner.stage("ppo-scratch", ppo_settings, [], finetune_stage("ppo", scenario, None, ppo_settings))
+        policies["discrete"].append(f"ppo-scratch={scratch / 'policy'}")
+    if config.continuous.get("enabled", True):
+        expert = config.continuous.get("expert", "pursuit")
+        settings = {"episodes": config.continuous.get("episodes", config.collect["episodes"])}
+        cont_demos = runner.stage("collect-continuous", {"scenario": continuous.to_dict(), "expert": expert, **settings}, [],
+                                  collect_stage(expert, continuous, settings))
+        cont_bc = runner.stage("bc-continuous", config.bc, ["collect-continuous"], lambda out, resume: train_bc(BCConfig(
+            dataset=cont_demos / "dataset", out=out / "policy", algorithm="sac", fit=fit(config.bc), resume=resume,
+            progress=progress)))
+        sac = runner.stage("sac-finetune", config.sac, ["bc-continuous"],
+                           finetune_stage("sac", continuous, cont_bc / "policy", config.sac))
+        policies["continuous"] = [expert, f"bc-continuous={cont_bc / 'policy'}", f"sac-finetuned={sac / 'policy'}"]
+        if config.scratch.get("sac", True):
+            sac_scratch_settings = {**config.sac, "demo_ratio": 0.0}
+            sac_scratch = runner.stage("sac-scratch", sac_scratch_settings, [],
+                                       finetune_stage("sac", continuous, None, sac_scratch_settings))
+            policies["continuous"].append(f"sac-scratch={sac_scratch / 'policy'}")
+
+    reports = []
+    for track, specs in policies.items():
+        on = scenario if track == "discrete" else continuous
+        inputs = [name for name in runner.keys if name not in ("collect", "collect-continuous")]
+        report = runner.stage(f"eval-{track}", {"eval": config.eval, "policies": specs, "scenario": on.to_dict()}, inputs,
+                              lambda out, resume, specs=specs, on=on: evaluate(EvalConfig(
+                                  scenario=on, policies=tuple(specs), out=out / "report", n_workers=workers,
+                                  overwrite=not resume, progress=progress, **config.eval)))
+        reports.append(report / "report")
+    final = root / "report"
+    if len(reports) > 1:
+        compare_reports(reports, final, overwrite=True, across_action_kinds=True)
+    else:
+        _copy_report(reports[0], final)
+    write_json(root / "pipeline.json", {"stages": runner.keys, "seconds": runner.timings, "skipped": runner.skipped,
+                                        "report": str(final)})
+    return final
+
+
+def _copy_report(source: Path, target: Path) -> None:
+    partial = target.with_name(f".{target.name}.partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    shutil.copytree(source, partial)
+    if target.exists():
+        shutil.rmtree(target)
+    partial.replace(target)

@@ -1,0 +1,116 @@
+"""`drive pipeline` on a tiny config: every stage runs, a rerun skips them all, a changed stage reruns alone."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+
+TINY = """
+name = "tiny"
+seed = 0
+workers = 2
+
+[scenario]
+name = "highway-fast"
+duration_s = 6
+
+[collect]
+expert = "rule"
+episodes = 4
+
+[bc]
+n_epochs = 2
+
+[dagger]
+n_rounds = 1
+n_episodes_per_round = 2
+n_eval_episodes = 2
+
+[ppo]
+init = "dagger"
+total_timesteps = 128
+critic_warmup_steps = 64
+n_steps = 32
+batch_size = 32
+eval_every = 128
+n_eval_episodes = 2
+
+[continuous]
+enabled = true
+expert = "pursuit"
+episodes = 3
+
+[sac]
+total_timesteps = 60
+critic_warmup_steps = 30
+batch_size = 32
+eval_every = 60
+n_eval_episodes = 2
+
+[scratch]
+ppo = true
+sac = true
+
+[eval]
+n_episodes = 3
+autonomy_mode = "counting"
+n_videos = 0
+"""
+
+
+def run(config: Path, run_dir: Path, rc: int = 0) -> subprocess.CompletedProcess:
+    result = subprocess.run(
+        [sys.executable, "-m", "drive", "pipeline", "--config", str(config), "--run-dir", str(run_dir), "--no-progress"],
+        capture_output=True, text=True, env=ENV, timeout=900,
+    )
+    assert result.returncode == rc, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    config = root / "tiny.toml"
+    config.write_text(TINY)
+    run(config, root / "run")
+    return config, root / "run"
+
+
+def test_the_pipeline_produces_one_report_of_every_policy(pipeline):
+    _, run_dir = pipeline
+    summary = json.loads((run_dir / "report" / "summary.json").read_text())
+    assert list(summary["policies"]) == ["rule", "bc", "dagger", "ppo-finetuned", "ppo-scratch",
+                                         "pursuit", "bc-continuous", "sac-finetuned", "sac-scratch"]
+    assert (run_dir / "report" / "report.html").is_file() and (run_dir / "report" / "summary.md").is_file()
+    recorded = json.loads((run_dir / "config.json").read_text())
+    assert recorded["config"]["name"] == "tiny" and "versions" in recorded and "git_commit" in recorded
+
+
+def test_a_rerun_skips_every_stage(pipeline):
+    config, run_dir = pipeline
+    result = run(config, run_dir)
+    stages = json.loads((run_dir / "pipeline.json").read_text())
+    assert set(stages["skipped"]) == set(stages["stages"])
+    assert "running" not in result.stderr
+
+
+def test_a_changed_setting_reruns_its_stage_and_those_downstream(pipeline, tmp_path):
+    config, run_dir = pipeline
+    changed = tmp_path / "changed.toml"
+    changed.write_text(TINY.replace("[eval]\nn_episodes = 3", "[eval]\nn_episodes = 2"))
+    run(changed, run_dir)
+    stages = json.loads((run_dir / "pipeline.json").read_text())
+    assert "eval-discrete" not in stages["skipped"] and "eval-continuous" not in stages["skipped"]
+    assert {"collect", "bc", "dagger", "ppo-finetune", "sac-finetune"} <= set(stages["skipped"])
+
+
+def test_a_bad_config_is_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.replace("[scratch]", "[scratchh]"))
+    result = run(bad, tmp_path / "run", rc=2)
+    assert "unknown section or key scratchh" in result.stderr and len(result.stderr.strip().splitlines()) == 1
