@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from drive.dataset import DatasetError, Demonstrations, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
-from drive.policies import Algorithm, PolicyError, new_model, save_policy
+from drive.policies import Algorithm, Network, PolicyError, new_model, save_policy
 from drive.runs import provenance
 
 logger = logging.getLogger(__name__)
@@ -71,6 +71,8 @@ class BCConfig:
     """Policy folder: model.zip, model_card.json, logs/ (CSV, TensorBoard)."""
     algorithm: Algorithm = "ppo"
     """Policy class to train: ppo (ActorCriticPolicy, discrete or continuous) or sac (actor; continuous)."""
+    network: Network = "attention"
+    """Kinematics network: attention (ego-attention over vehicle rows) or mlp (flattened rows); images use PilotNet."""
     fit: FitConfig = field(default_factory=FitConfig)
     overwrite: bool = False
     """Replace an existing policy at `out`."""
@@ -315,7 +317,7 @@ def train_bc(config: BCConfig) -> BCResult:
         out = Path(config.out)
         out.mkdir(parents=True, exist_ok=True)
         extra = {"buffer_size": 1_000} if config.algorithm == "sac" else {}  # BC never fills a replay buffer
-        model = new_model(scenario, config.algorithm, env, seed=config.fit.seed, **extra)
+        model = new_model(scenario, config.algorithm, env, seed=config.fit.seed, network=config.network, **extra)
         checkpoint = out / CHECKPOINT_FILE
         result = fit_policy(
             model, config.algorithm, demos.observations, demos.actions, demos.episode_index, config.fit,
@@ -326,6 +328,7 @@ def train_bc(config: BCConfig) -> BCResult:
     card = {
         "kind": "bc",
         "algorithm": config.algorithm,
+        "network": config.network if scenario.observation == "kinematics" else "pilotnet",
         "scenario": scenario.to_dict(),
         "observation_space": str(model.observation_space),
         "action_space": str(model.action_space),

@@ -178,7 +178,7 @@ def _cmd_train_bc(args: argparse.Namespace) -> int:
     from drive.bc import BCConfig, train_bc
 
     config = BCConfig(
-        dataset=Path(args.dataset), out=Path(args.out), algorithm=args.algorithm, fit=_fit_from_args(args),
+        dataset=Path(args.dataset), out=Path(args.out), algorithm=args.algorithm, network=args.network, fit=_fit_from_args(args),
         overwrite=args.overwrite, resume=args.resume, progress=not args.no_progress,
     )
     result = train_bc(config)
@@ -220,7 +220,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         algorithm=args.algorithm,
         scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
         init=init, out=Path(args.out), total_timesteps=args.timesteps, n_envs=args.envs, seed=args.seed,
-        learning_rate=args.lr, gamma=args.gamma, critic_warmup_steps=args.critic_warmup, kl_weight=args.kl_weight,
+        network=args.network, learning_rate=args.lr, gamma=args.gamma, critic_warmup_steps=args.critic_warmup, kl_weight=args.kl_weight,
         kl_decay_steps=args.kl_decay_steps, demo_dataset=Path(args.demo_dataset) if args.demo_dataset else None,
         demo_ratio=args.demo_ratio if args.algorithm == "sac" else 0.0, n_steps=args.n_steps, batch_size=args.batch_size,
         eval_every=args.eval_every, n_eval_episodes=args.eval_episodes, n_eval_workers=args.eval_workers,
@@ -352,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     bc.add_argument("--dataset", required=True, help=docs["dataset"])
     bc.add_argument("--out", required=True, help=docs["out"])
     bc.add_argument("--for", dest="algorithm", choices=("ppo", "sac"), default="ppo", help=docs["algorithm"] + " (default: %(default)s)")
+    bc.add_argument("--network", choices=("attention", "mlp"), default="attention", help=docs["network"] + " (default: %(default)s)")
     bc.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
     bc.add_argument("--resume", action="store_true", help=docs["resume"])
     bc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -388,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--timesteps", type=int, default=FinetuneConfig.total_timesteps, help=docs["total_timesteps"] + " (default: %(default)s)")
     ft.add_argument("--envs", type=int, default=FinetuneConfig.n_envs, help=docs["n_envs"] + " (default: %(default)s)")
     ft.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
+    ft.add_argument("--network", choices=("attention", "mlp"), default="attention", help=docs["network"] + " (default: %(default)s)")
     ft.add_argument("--lr", type=float, default=FinetuneConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
     ft.add_argument("--gamma", type=float, default=FinetuneConfig.gamma, help=docs["gamma"] + " (default: %(default)s)")
     ft.add_argument("--critic-warmup", type=int, default=FinetuneConfig.critic_warmup_steps, help=docs["critic_warmup_steps"] + " (default: %(default)s)")

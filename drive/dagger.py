@@ -258,7 +258,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
                          sb3_logger=sb3_logger, log_prefix=f"dagger/round_{round_number}", progress=False)
         round_dir = out / "rounds" / f"round-{round_number}"
         card = {
-            "kind": "dagger", "algorithm": algorithm, "scenario": config.scenario.to_dict(), "round": round_number,
+            "kind": "dagger", "algorithm": algorithm, "network": read_card(Path(config.init)).get("network"), "scenario": config.scenario.to_dict(), "round": round_number,
             "beta": beta, "expert": config.expert, "init": str(config.init),
             "observation_space": str(model.observation_space), "action_space": str(model.action_space),
             "dataset": {"path": str(dataset), "episodes": demos.n_episodes, "frames": int(len(demos.actions))},

@@ -32,7 +32,7 @@ from drive.bc import make_sb3_logger
 from drive.dataset import DatasetError, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import EvalConfig, evaluate
-from drive.policies import Algorithm, PolicyError, load_model, new_model, read_card, save_policy, MODEL_FILE
+from drive.policies import MODEL_FILE, Algorithm, Network, PolicyError, load_model, new_model, read_card, save_policy
 from drive.runs import provenance, write_json
 from drive.seeding import SEED_RANGES
 
@@ -58,6 +58,8 @@ class FinetuneConfig:
     """Parallel environments, each in its own process."""
     seed: int = 0
     """Training seed: network initialisation, sampling, and the RL traffic seeds (2,000,000 + 1,000 x seed)."""
+    network: Network = "attention"
+    """From scratch on kinematics: attention or mlp (a pretrained policy keeps its own network)."""
     learning_rate: float = 1e-4
     """Adam step size for actor and critic."""
     gamma: float = 0.8
@@ -362,7 +364,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             model.load_replay_buffer(out / "checkpoints" / "replay_buffer.pkl")
         logger.info("resuming %s at step %d", out, model.num_timesteps)
     else:
-        model = new_model(config.scenario, config.algorithm, env, seed=config.seed, **_algorithm_kwargs(config))
+        network = (read_card(Path(config.init)).get("network") or "attention") if config.init is not None else config.network
+        model = new_model(config.scenario, config.algorithm, env, seed=config.seed, network=network, **_algorithm_kwargs(config))
         if pretrained is not None:
             if config.algorithm == "ppo":
                 model.policy.load_state_dict(pretrained.policy.state_dict())
@@ -398,6 +401,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     best = Path(out / "best")
     card = {
         "kind": "finetune", "algorithm": config.algorithm, "scenario": config.scenario.to_dict(),
+        "network": read_card(Path(config.init)).get("network") if config.init else config.network,
         "init": str(config.init) if config.init else None, "observation_space": str(model.observation_space),
         "action_space": str(model.action_space), "best": state["best"], "curve": state["curve"],
         "training": {**config.identity(), "seconds_this_session": seconds},
