@@ -29,9 +29,7 @@ sysdeps:
 install: sysdeps $(VENV)/.installed
 
 demo: install
-	$(VENV)/bin/drive collect --scenario highway-fast --expert rule --episodes 20 --workers 2 \
-		--out datasets/demo-highway-fast-rule --overwrite
-	$(VENV)/bin/drive dataset info datasets/demo-highway-fast-rule
+	HF_HUB_OFFLINE=1 $(VENV)/bin/drive pipeline --config configs/quick.toml
 
 test: install
 	$(PY) -m pytest -q
@@ -41,6 +39,7 @@ test-slow: install
 
 bench: install
 	$(PY) tools/bench/experts.py
+	$(PY) tools/bench/eval_cost.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

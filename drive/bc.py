@@ -333,7 +333,7 @@ def train_bc(config: BCConfig) -> BCResult:
         "observation_space": str(model.observation_space),
         "action_space": str(model.action_space),
         "dataset": {"path": str(config.dataset), "expert": demos.metadata.get("expert"), "episodes": demos.n_episodes,
-                    "frames": int(len(demos.actions)), "seeds": [int(demos.seeds.min()), int(demos.seeds.max())]},
+                    "frames": len(demos.actions), "seeds": [int(demos.seeds.min()), int(demos.seeds.max())]},
         "training": {**asdict(config.fit), "epochs_run": result.epochs, "best_epoch": result.best_epoch,
                      "best_val_loss": result.best_val_loss, "val_accuracy": result.val_accuracy,
                      "val_action_mse": result.val_action_mse, "samples_per_s": result.samples_per_s,

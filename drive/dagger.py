@@ -261,7 +261,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             "kind": "dagger", "algorithm": algorithm, "network": read_card(Path(config.init)).get("network"), "scenario": config.scenario.to_dict(), "round": round_number,
             "beta": beta, "expert": config.expert, "init": str(config.init),
             "observation_space": str(model.observation_space), "action_space": str(model.action_space),
-            "dataset": {"path": str(dataset), "episodes": demos.n_episodes, "frames": int(len(demos.actions))},
+            "dataset": {"path": str(dataset), "episodes": demos.n_episodes, "frames": len(demos.actions)},
             "training": {**asdict(config.fit), "epochs_run": fit.epochs, "best_val_loss": fit.best_val_loss,
                          "val_accuracy": fit.val_accuracy, "val_action_mse": fit.val_action_mse},
             **provenance(),
@@ -274,7 +274,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         )).summary["policies"][round_dir.name]
         row = {
             "round": round_number, "beta": beta, "episodes_added": len(episodes), "dataset_episodes": demos.n_episodes,
-            "dataset_frames": int(len(demos.actions)), "learner_share": learner_share,
+            "dataset_frames": len(demos.actions), "learner_share": learner_share,
             "expert_agreement" if discrete else "expert_action_mae": agreement,
             "val_loss": fit.best_val_loss, "collision_rate": summary["collision_rate"],
             "collision_rate_ci_low": summary["collision_rate_ci"][0], "collision_rate_ci_high": summary["collision_rate_ci"][1],

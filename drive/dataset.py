@@ -282,7 +282,7 @@ def load_demonstrations(path: Path) -> Demonstrations:
         observations = np.asarray(table["observation.state"], dtype=np.float32).reshape((-1, *obs_shape))
     actions = np.asarray(table["action"])
     actions = actions.reshape(-1).astype(np.int64) if meta["action_kind"] == "discrete" else actions.astype(np.float32)
-    flat = lambda key: np.asarray(table[key]).reshape(-1)  # noqa: E731
+    flat = lambda key: np.asarray(table[key]).reshape(-1)
     return Demonstrations(
         observations=observations,
         actions=actions,
@@ -323,8 +323,8 @@ def summarize(demos: Demonstrations) -> dict[str, Any]:
     summary: dict[str, Any] = {
         "expert": demos.metadata.get("expert"),
         "scenario": demos.metadata.get("scenario", {}).get("name"),
-        "episodes": int(len(episodes)),
-        "frames": int(len(demos.actions)),
+        "episodes": len(episodes),
+        "frames": len(demos.actions),
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "return_min": float(returns.min()),

@@ -25,10 +25,19 @@ from tqdm import tqdm
 
 import drive
 from drive.envs import ScenarioConfig, make_env
-from drive.metrics import HIGHER_IS_BETTER, MetricsConfig, autonomy_triggers, comfort_signals, episode_metrics, summarize_report, time_to_collision
+from drive.frames import hook_road_step
+from drive.metrics import (
+    HIGHER_IS_BETTER,
+    MetricsConfig,
+    autonomy_triggers,
+    comfort_signals,
+    episode_metrics,
+    summarize_report,
+    time_to_collision,
+)
 from drive.policies import PolicySource
-from drive.rollout import Episode, ExpertSource, run_episodes
 from drive.report import write_report
+from drive.rollout import Episode, ExpertSource, run_episodes
 from drive.runs import provenance, write_json
 from drive.seeding import scenario_seeds
 
@@ -227,10 +236,17 @@ def evaluate(config: EvalConfig) -> EvalResult:
     work = _prepare(config)
     seeds = scenario_seeds("eval", config.first_seed, config.n_episodes)
     start = time.monotonic()
-    references = _reference_distances(config, seeds, work)
     modes = ["counting", "takeover"] if config.autonomy_mode == "both" else [config.autonomy_mode]
     taken: set[str] = set()
     labels = {spec: _label(spec, taken) for spec in config.policies}
+    reference = next((s for s in config.policies if PolicySource(s).path == REFERENCE_DRIVER), None)
+    if reference is not None and "counting" in modes and config.scenario.action == "discrete":
+        # The reference driver is being evaluated anyway: its own run gives the distances (its progress
+        # ratio is 1 either way), which saves a third of the simulation.
+        rows = _evaluate_part(config, reference, labels[reference], "counting", seeds, {}, work)
+        references = {row["seed"]: row["distance_m"] for row in rows}
+    else:
+        references = _reference_distances(config, seeds, work)
     parts = {
         labels[spec]: {mode: _evaluate_part(config, spec, labels[spec], mode, seeds, references, work) for mode in modes}
         for spec in config.policies
@@ -292,14 +308,7 @@ def render_video(scenario: ScenarioConfig, spec: str, seed: int, path: Path) -> 
         policy = PolicySource(spec).build(scenario, env, seed)
         obs, _ = env.reset(seed=seed)
         images.append(env.render())
-        road = env.unwrapped.road
-        step = road.step
-
-        def step_and_render(dt: float) -> None:
-            step(dt)
-            images.append(env.render())
-
-        road.step = step_and_render  # this episode's road only, as drive.frames records
+        hook_road_step(env.unwrapped.road, lambda dt: images.append(env.render()))
         done, state = False, None
         while not done:
             action, state = policy.predict(obs, state=state, deterministic=True)

@@ -32,7 +32,16 @@ from drive.bc import make_sb3_logger
 from drive.dataset import DatasetError, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import EvalConfig, evaluate
-from drive.policies import MODEL_FILE, Algorithm, Network, PolicyError, load_model, new_model, read_card, save_policy
+from drive.policies import (
+    MODEL_FILE,
+    Algorithm,
+    Network,
+    PolicyError,
+    load_model,
+    new_model,
+    read_card,
+    save_policy,
+)
 from drive.runs import provenance, write_json
 from drive.seeding import SEED_RANGES
 

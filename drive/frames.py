@@ -8,6 +8,8 @@ never the simulator. `FrameRecorder` hooks the road's `step` of one episode and 
 from __future__ import annotations
 
 import math
+import types
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -67,6 +69,21 @@ def _on_some_lane(road: Any, point: np.ndarray, first: Any) -> bool:
     return any(lane.on_lane(point, margin=DRIVABLE_TOLERANCE_M) for lane in road.network.lanes_list())
 
 
+def hook_road_step(road: Any, after: Callable[[float], None]) -> None:
+    """Call `after(dt)` once each simulation frame of this road has been stepped.
+
+    The hook is a method bound to `road`, so a deep copy of the simulator (the planner's look-ahead) gets a
+    hook bound to the copy, which steps normally and calls nothing: only the real road is recorded.
+    """
+
+    def step_then_call(this_road: Any, dt: float) -> None:
+        type(this_road).step(this_road, dt)
+        if this_road is road:
+            after(dt)
+
+    road.step = types.MethodType(step_then_call, road)
+
+
 class FrameRecorder:
     """Records one row per simulation frame of one episode: call `start(env)` after each reset.
 
@@ -87,15 +104,11 @@ class FrameRecorder:
         self._t = 0.0
         self._previous_lane = None
         self._segments: dict[tuple[str, str], int] = {}
-        road = base.road
-        step = road.step
+        hook_road_step(base.road, self._after_step)
+        self._record()
 
-        def recording_step(dt: float) -> None:
-            step(dt)
-            self._t += dt
-            self._record()
-
-        road.step = recording_step  # instance attribute: this episode's road only
+    def _after_step(self, dt: float) -> None:
+        self._t += dt
         self._record()
 
     def _record(self) -> None:

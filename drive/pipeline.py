@@ -14,9 +14,10 @@ import logging
 import shutil
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import drive
 from drive.envs import ScenarioConfig
@@ -120,7 +121,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     continuous = scenario.replace(action="continuous")
     runner = _Runner(root)
     workers = config.workers
-    fit = lambda section: FitConfig(seed=config.seed, **section)  # noqa: E731
+    fit = lambda section: FitConfig(seed=config.seed, **section)
 
     def collect_stage(expert: str, on: ScenarioConfig, settings: dict[str, Any]) -> Callable[[Path, bool], None]:
         def run(out: Path, resume: bool) -> None:

@@ -307,7 +307,7 @@ def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False, 
         summaries.append(json.loads((folder / "summary.json").read_text()))
         tables.append(pd.read_parquet(folder / "episodes.parquet"))
     first = summaries[0]
-    same = lambda key, s: (_traffic(s[key]) == _traffic(first[key])) if key == "scenario_config" and across_action_kinds else s.get(key) == first.get(key)  # noqa: E731
+    same = lambda key, s: (_traffic(s[key]) == _traffic(first[key])) if key == "scenario_config" and across_action_kinds else s.get(key) == first.get(key)
     for folder, summary in zip(folders[1:], summaries[1:]):
         for key in ("scenario_config", "seeds", "metrics_config"):
             if not same(key, summary):

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import multiprocessing as mp
+import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, Protocol

@@ -11,7 +11,7 @@ from typing import Literal
 SeedUse = Literal["train", "dagger", "rl", "eval"]
 
 SEED_RANGES: dict[str, range] = {
-    "train": range(0, 1_000_000),
+    "train": range(1_000_000),
     "dagger": range(1_000_000, 2_000_000),
     "rl": range(2_000_000, 3_000_000),
     "eval": range(9_000_000, 10_000_000),

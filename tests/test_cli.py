@@ -3,10 +3,8 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
-
 from conftest import frames_digest
 
 DRIVE = [sys.executable, "-m", "drive"]

@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 
 from drive.collect import CollectConfig, collect
-from drive.dataset import DatasetError, _retired, _staging, load_demonstrations, open_lerobot, read_metadata, recover
+from drive.dataset import (
+    DatasetError,
+    _retired,
+    _staging,
+    load_demonstrations,
+    open_lerobot,
+    read_metadata,
+    recover,
+)
 from drive.envs import ScenarioConfig
 
 

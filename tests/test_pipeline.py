@@ -100,7 +100,7 @@ def test_a_rerun_skips_every_stage(pipeline):
 
 
 def test_a_changed_setting_reruns_its_stage_and_those_downstream(pipeline, tmp_path):
-    config, run_dir = pipeline
+    _, run_dir = pipeline
     changed = tmp_path / "changed.toml"
     changed.write_text(TINY.replace("[eval]\nn_episodes = 3", "[eval]\nn_episodes = 2"))
     run(changed, run_dir)

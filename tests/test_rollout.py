@@ -17,14 +17,33 @@ def test_two_workers_give_the_same_episodes_in_seed_order(tiny_scenario):
 
 
 def test_episode_record_is_validated():
-    good = dict(
-        seed=0, observations=np.zeros((3, 2)), actions=np.zeros(3, dtype=np.int64), rewards=np.zeros(3),
-        terminated=np.array([False, False, True]), truncated=np.zeros(3, dtype=bool),
-        ego={"speed_mps": np.zeros(3), "crashed": np.array([False, False, True])},
-    )
+    good = {
+        "seed": 0, "observations": np.zeros((3, 2)), "actions": np.zeros(3, dtype=np.int64), "rewards": np.zeros(3),
+        "terminated": np.array([False, False, True]), "truncated": np.zeros(3, dtype=bool),
+        "ego": {"speed_mps": np.zeros(3), "crashed": np.array([False, False, True])},
+        "fallback_acted": np.zeros(3, dtype=bool), "frames": {"t_s": np.zeros(4), "x_m": np.zeros(4)}, "frame_dt_s": 0.2,
+    }
     episode = Episode(**good)
     assert len(episode) == 3 and episode.crashed
     with pytest.raises(ValueError, match="rows"):
         Episode(**{**good, "rewards": np.zeros(2)})
+    with pytest.raises(ValueError, match="frame signals have different lengths"):
+        Episode(**{**good, "frames": {"t_s": np.zeros(4), "x_m": np.zeros(5)}})
     with pytest.raises(ValueError, match="continues after it ended"):
         Episode(**{**good, "terminated": np.array([True, False, True])})
+
+
+def test_recording_frames_does_not_change_a_look_ahead_expert():
+    # The planner steps deep copies of the simulator; the recorder must neither record nor drive them.
+    from drive.envs import ScenarioConfig, make_env
+    from drive.experts import make_expert
+    from drive.rollout import run_episode
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=4)
+    env = make_env(scenario)
+    bare = run_episode(env, make_expert("planner", scenario, env, rng=np.random.default_rng(0)), 5, record_frames=False)
+    recorded = run_episode(env, make_expert("planner", scenario, env, rng=np.random.default_rng(0)), 5, record_frames=True)
+    assert np.array_equal(bare.actions, recorded.actions)
+    assert np.array_equal(bare.ego["x_m"], recorded.ego["x_m"])
+    frames_per_step = 5  # highway-fast: 5 Hz simulation, 1 Hz decisions
+    assert len(recorded.frames["t_s"]) == len(recorded) * frames_per_step + 1 or recorded.crashed

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drive.experts.lane_choice import LaneChoiceConfig, choose_lane, lane_change_is_safe
-from drive.experts.scene import Neighbour, Scene, idm_acceleration, time_to_collision_s
+from drive.experts.scene import Scene, time_to_collision_s
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
 
