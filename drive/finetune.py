@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from tqdm import tqdm
 
 from drive.bc import make_sb3_logger
@@ -148,37 +150,29 @@ def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndar
     }
 
 
-def _demo_mix_buffer_class() -> type:
-    from stable_baselines3.common.buffers import ReplayBuffer
-    from stable_baselines3.common.type_aliases import ReplayBufferSamples
+class DemoMixReplayBuffer(ReplayBuffer):
+    """SB3's replay buffer, with a fixed share of every batch drawn from demonstrations (RLPD)."""
 
-    class DemoMixReplayBuffer(ReplayBuffer):
-        """SB3's replay buffer, with a fixed share of every batch drawn from demonstrations."""
+    demos: dict[str, np.ndarray] | None = None
+    demo_ratio: float = 0.0
 
-        demos: dict[str, np.ndarray] | None = None
-        demo_ratio: float = 0.0
-
-        def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
-            online_size = self.buffer_size if self.full else self.pos
-            if self.demos is None or self.demo_ratio == 0.0:
-                return super().sample(batch_size, env)
-            n_demo = batch_size if online_size == 0 else int(round(self.demo_ratio * batch_size))
-            index = np.random.randint(0, len(self.demos["actions"]), size=n_demo)  # SB3 seeds numpy's global RNG
-            demo = ReplayBufferSamples(
-                observations=self.to_torch(self.demos["observations"][index]),
-                actions=self.to_torch(self.demos["actions"][index]),
-                next_observations=self.to_torch(self.demos["next_observations"][index]),
-                dones=self.to_torch(self.demos["dones"][index, None]),
-                rewards=self.to_torch(self.demos["rewards"][index, None]),
-            )
-            if n_demo == batch_size:
-                return demo
-            online = super().sample(batch_size - n_demo, env)
-            return ReplayBufferSamples(*(
-                torch.cat([a, b]) if a is not None else None for a, b in zip(demo, online)
-            ))
-
-    return DemoMixReplayBuffer
+    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
+        online_size = self.buffer_size if self.full else self.pos
+        if self.demos is None or self.demo_ratio == 0.0:
+            return super().sample(batch_size, env)
+        n_demo = batch_size if online_size == 0 else round(self.demo_ratio * batch_size)
+        index = np.random.randint(0, len(self.demos["actions"]), size=n_demo)  # SB3 seeds numpy's global RNG
+        demo = ReplayBufferSamples(
+            observations=self.to_torch(self.demos["observations"][index]),
+            actions=self.to_torch(self.demos["actions"][index]),
+            next_observations=self.to_torch(self.demos["next_observations"][index]),
+            dones=self.to_torch(self.demos["dones"][index, None]),
+            rewards=self.to_torch(self.demos["rewards"][index, None]),
+        )
+        if n_demo == batch_size:
+            return demo
+        online = super().sample(batch_size - n_demo, env)
+        return ReplayBufferSamples(*(torch.cat([a, b]) if a is not None else None for a, b in zip(demo, online, strict=True)))
 
 
 # --------------------------------------------------------------------------------------------- guards
@@ -237,7 +231,7 @@ def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], ba
                 policy.optimizer.zero_grad()
                 loss.backward()
                 policy.optimizer.step()
-                losses.append(float(loss))
+                losses.append(float(loss.detach()))
             self.logger.record("finetune/kl_weight", weight)
             self.logger.record("finetune/kl_loss", float(np.mean(losses)))
             self._states = None
@@ -325,7 +319,7 @@ def _algorithm_kwargs(config: FinetuneConfig) -> dict[str, Any]:
         # and the critic warm-up takes the place of those random steps.
         "learning_starts": 0 if config.init is not None else 1_000,
         "ent_coef": "auto_0.01" if config.init is not None else "auto",
-        "replay_buffer_class": _demo_mix_buffer_class(),
+        "replay_buffer_class": DemoMixReplayBuffer,
     }
 
 

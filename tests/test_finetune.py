@@ -1,0 +1,101 @@
+"""Fine-tuning: BC weights in, the guards, the demo buffer, periodic evaluation, bad input."""
+
+import csv
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from drive.bc import BCConfig, FitConfig, train_bc
+from drive.collect import CollectConfig, collect
+from drive.envs import ScenarioConfig
+from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _set_actor_frozen, finetune
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+TINY = ScenarioConfig(name="highway-fast", duration_s=6)
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("ft")
+    collect(CollectConfig(scenario=TINY, expert="rule", n_episodes=4, out=root / "rule", progress=False))
+    collect(CollectConfig(scenario=TINY.replace(action="continuous"), expert="pursuit", n_episodes=3, out=root / "pursuit", progress=False))
+    quick = FitConfig(n_epochs=2, batch_size=32)
+    train_bc(BCConfig(dataset=root / "rule", out=root / "bc", fit=quick, progress=False))
+    train_bc(BCConfig(dataset=root / "pursuit", out=root / "sac-bc", algorithm="sac", fit=quick, progress=False))
+    return {"bc": root / "bc", "sac-bc": root / "sac-bc", "pursuit": root / "pursuit"}
+
+
+def _small(**changes) -> FinetuneConfig:
+    base = {"scenario": TINY, "total_timesteps": 96, "n_envs": 1, "n_steps": 32, "batch_size": 16,
+            "critic_warmup_steps": 32, "eval_every": 64, "n_eval_episodes": 2, "n_eval_workers": 1, "progress": False}
+    return FinetuneConfig(**{**base, **changes})
+
+
+def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_path):
+    from stable_baselines3 import PPO
+
+    result = finetune(_small(algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo", kl_weight=0.5, kl_decay_steps=96))
+    start = PPO.load(tmp_path / "ppo" / "checkpoints" / "step-0" / "model.zip").policy.state_dict()
+    bc = PPO.load(policies["bc"] / "model.zip").policy.state_dict()
+    assert all(torch.equal(start[k], bc[k]) for k in bc)
+    steps = [row["step"] for row in result.curve]
+    assert steps[0] == 0 and steps == sorted(steps) and steps[-1] >= 96
+    rows = list(csv.DictReader((tmp_path / "ppo" / "curve.csv").open()))
+    assert len(rows) == len(steps) and "collision_rate" in rows[0]
+    PPO.load(tmp_path / "ppo" / "model.zip")
+    logged = (tmp_path / "ppo" / "logs" / "progress.csv").read_text().splitlines()[0]
+    assert "eval/return_mean" in logged and "finetune/kl_weight" in logged
+
+
+def test_critic_warmup_freezes_only_the_actor(policies):
+    from stable_baselines3 import PPO
+
+    model = PPO.load(policies["bc"] / "model.zip")
+    _set_actor_frozen(model, "ppo", True)
+    frozen = {name for name, p in model.policy.named_parameters() if not p.requires_grad}
+    assert any("action_net" in n for n in frozen) and not any("value_net" in n for n in frozen)
+    _set_actor_frozen(model, "ppo", False)
+    assert all(p.requires_grad for p in model.policy.parameters())
+
+
+def test_sac_starts_from_the_bc_actor_with_demonstrations(policies, tmp_path):
+    from stable_baselines3 import SAC
+
+    out = tmp_path / "sac"
+    finetune(_small(algorithm="sac", scenario=TINY.replace(action="continuous"), init=policies["sac-bc"], out=out,
+                    demo_dataset=policies["pursuit"], total_timesteps=64, critic_warmup_steps=16, eval_every=64))
+    start = SAC.load(out / "checkpoints" / "step-0" / "model.zip").actor.state_dict()
+    bc = SAC.load(policies["sac-bc"] / "model.zip").actor.state_dict()
+    assert all(torch.equal(start[k], bc[k]) for k in bc)
+    SAC.load(out / "model.zip")
+
+
+def test_demo_buffer_mixes_at_the_fixed_ratio():
+    space = gym.spaces.Box(-1, 1, (3,))
+    buffer = DemoMixReplayBuffer(100, space, gym.spaces.Box(-1, 1, (2,)), device="cpu")
+    buffer.demos = {"observations": np.ones((10, 3), np.float32), "next_observations": np.ones((10, 3), np.float32),
+                    "actions": np.zeros((10, 2), np.float32), "rewards": np.ones(10, np.float32), "dones": np.zeros(10, np.float32)}
+    buffer.demo_ratio = 0.25
+    assert float(buffer.sample(8).observations.mean()) == 1.0  # no online data yet: all demonstrations
+    for _ in range(5):
+        buffer.add(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
+    batch = buffer.sample(16)
+    assert batch.observations.shape == (16, 3) and float(batch.observations.mean()) == 0.25
+    pickle.loads(pickle.dumps(buffer))  # checkpoints save the buffer
+
+
+def test_a_discrete_policy_into_sac_names_both(policies, tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "drive", "finetune", "sac", "--init", str(policies["bc"]), "--action", "continuous",
+         "--duration", "6", "--out", str(tmp_path / "x")], capture_output=True, text=True, env=ENV, check=False,
+    )
+    assert result.returncode == 2, result.stderr
+    assert "PPO policy" in result.stderr and "Discrete" in result.stderr and "Box" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
