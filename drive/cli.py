@@ -75,6 +75,15 @@ def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--target-speeds", dest="target_speeds_mps", help=docs["target_speeds_mps"] + "; comma-separated, e.g. 10,15,20,25,30")
 
 
+def _add_engine_options(parser: argparse.ArgumentParser) -> None:
+    from drive.collect import CollectConfig
+
+    docs = _field_docs(CollectConfig)
+    group = parser.add_argument_group("where episodes run")
+    group.add_argument("--backend", choices=("local", "ray"), default="local", help=docs["backend"] + " (default: %(default)s)")
+    group.add_argument("--ray-address", help=docs["ray_address"])
+
+
 def _scenario_from_args(
     args: argparse.Namespace, default_action: str = "discrete", default_observation: str = "kinematics"
 ) -> ScenarioConfig:
@@ -111,6 +120,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         out=Path(args.out) if args.out else Path("datasets") / f"{args.scenario}-{args.expert}",
         n_workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
         resume=args.resume,
         overwrite=args.overwrite,
         commit_every=args.commit_every,
@@ -196,7 +207,8 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
         scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
         expert=args.expert, init=Path(args.init), dataset=Path(args.dataset) if args.dataset else None, out=Path(args.out),
         n_rounds=args.rounds, n_episodes_per_round=args.episodes_per_round, beta=args.beta, beta_value=args.beta_value,
-        n_eval_episodes=args.eval_episodes, fit=_fit_from_args(args), n_workers=args.workers, overwrite=args.overwrite,
+        n_eval_episodes=args.eval_episodes, fit=_fit_from_args(args), n_workers=args.workers, backend=args.backend,
+        ray_address=args.ray_address, overwrite=args.overwrite,
         progress=not args.no_progress,
     )
     result = run_dagger(config)
@@ -289,6 +301,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         first_seed=args.first_seed,
         out=Path(args.out) if args.out else Path("reports") / args.scenario,
         n_workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
         autonomy_mode=args.autonomy_mode,
         n_videos=args.videos,
         overwrite=args.overwrite,
@@ -340,6 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--commit-every", type=int, default=25, help=docs["commit_every"] + " (default: %(default)s)")
     collect.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_scenario_options(collect)
+    _add_engine_options(collect)
     collect.set_defaults(func=_cmd_collect)
 
     from drive.bc import BCConfig
@@ -376,6 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     dagger.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_fit_options(dagger)
     _add_scenario_options(dagger)
+    _add_engine_options(dagger)
     dagger.set_defaults(func=_cmd_train_dagger)
 
     from drive.finetune import FinetuneConfig
@@ -423,6 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
     evaluation.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_scenario_options(evaluation)
+    _add_engine_options(evaluation)
     evaluation.set_defaults(func=_cmd_eval)
 
     pipeline = commands.add_parser("pipeline", help="collect, BC, DAgger, fine-tuning, baselines and the report, cached")

@@ -14,7 +14,7 @@ import drive
 from drive.dataset import DatasetError, DatasetSpec, read_metadata, recover, write_episodes
 from drive.envs import ScenarioConfig, make_env
 from drive.experts import check_expert_fits
-from drive.rollout import Episode, ExpertSource, run_episodes
+from drive.rollout import Backend, Episode, ExpertSource, run_episodes
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -35,6 +35,10 @@ class CollectConfig:
     """Dataset directory (a LeRobot v3 dataset)."""
     n_workers: int = 1
     """Worker processes running episodes; the dataset is the same for any count."""
+    backend: Backend = "local"
+    """Where episodes run: local (worker processes here) or ray (Ray tasks, local or on a cluster)."""
+    ray_address: str | None = None
+    """Ray cluster to join with --backend ray (e.g. auto or ray://HEAD:10001); unset starts a local Ray."""
     resume: bool = False
     """Add the missing episodes to an existing dataset, skipping seeds already recorded."""
     overwrite: bool = False
@@ -128,7 +132,8 @@ def collect(config: CollectConfig) -> CollectResult:
     pending: list[Episode] = []
     frames = 0
     bar = tqdm(total=len(seeds), unit="ep", desc=f"collect {config.expert}", disable=not config.progress)
-    for episode in run_episodes(config.scenario, ExpertSource(config.expert), seeds, n_workers=config.n_workers, record_frames=False):
+    for episode in run_episodes(config.scenario, ExpertSource(config.expert), seeds, n_workers=config.n_workers, record_frames=False,
+                                backend=config.backend, ray_address=config.ray_address):
         pending.append(episode)
         frames += len(episode)
         elapsed = max(time.perf_counter() - start, 1e-9)

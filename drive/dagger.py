@@ -27,7 +27,7 @@ from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import EvalConfig, evaluate
 from drive.experts import check_expert_fits
 from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
-from drive.rollout import Episode, ExpertSource, run_episodes
+from drive.rollout import Backend, Episode, ExpertSource, run_episodes
 from drive.runs import provenance, write_json
 from drive.seeding import scenario_seeds
 
@@ -77,6 +77,10 @@ class DAggerConfig:
     fit: FitConfig = field(default_factory=FitConfig)
     n_workers: int = 1
     """Worker processes for rollouts and evaluation."""
+    backend: Backend = "local"
+    """Where episodes run: local (worker processes here) or ray (Ray tasks, local or on a cluster)."""
+    ray_address: str | None = None
+    """Ray cluster to join with --backend ray (e.g. auto or ray://HEAD:10001); unset starts a local Ray."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
     progress: bool = True
@@ -94,7 +98,7 @@ class DAggerConfig:
 
     def identity(self) -> dict[str, Any]:
         data = asdict(self)
-        for key in ("n_workers", "overwrite", "progress"):
+        for key in ("n_workers", "overwrite", "progress", "backend", "ray_address"):
             data.pop(key)
         return json.loads(json.dumps(data, default=str))
 
@@ -245,7 +249,8 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         recorded = set(read_metadata(dataset)["seeds"])
         source = MixtureSource(state["policy"], config.expert, beta, round_number)
         episodes = list(run_episodes(config.scenario, source, [s for s in seeds if s not in recorded],
-                                     n_workers=config.n_workers, record_frames=False))
+                                     n_workers=config.n_workers, record_frames=False, backend=config.backend,
+                                     ray_address=config.ray_address))
         agreement = _agreement(episodes, discrete)
         learner_share = float(np.mean(np.concatenate([e.extras["learner_acted"] for e in episodes]))) if episodes else float("nan")
         write_episodes(dataset, spec, [_labelled(e, discrete) for e in episodes],
@@ -271,6 +276,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         summary = evaluate(EvalConfig(
             scenario=config.scenario, policies=(str(round_dir),), n_episodes=config.n_eval_episodes, out=eval_dir,
             n_workers=config.n_workers, autonomy_mode="counting", n_videos=0, overwrite=True, progress=False,
+            backend=config.backend, ray_address=config.ray_address,
         )).summary["policies"][round_dir.name]
         row = {
             "round": round_number, "beta": beta, "episodes_added": len(episodes), "dataset_episodes": demos.n_episodes,

@@ -37,7 +37,7 @@ from drive.metrics import (
 )
 from drive.policies import PolicySource
 from drive.report import write_report
-from drive.rollout import Episode, ExpertSource, run_episodes
+from drive.rollout import Backend, Episode, ExpertSource, run_episodes
 from drive.runs import provenance, write_json
 from drive.seeding import scenario_seeds
 
@@ -64,6 +64,10 @@ class EvalConfig:
     """Report folder."""
     n_workers: int = 1
     """Worker processes running episodes; results do not depend on the count."""
+    backend: Backend = "local"
+    """Where episodes run: local (worker processes here) or ray (Ray tasks, local or on a cluster)."""
+    ray_address: str | None = None
+    """Ray cluster to join with --backend ray (e.g. auto or ray://HEAD:10001); unset starts a local Ray."""
     autonomy_mode: AutonomyMode = "both"
     """Autonomy: counting (policy keeps driving), takeover (a fallback drives 6 s after each trigger), or both."""
     n_videos: int = 2
@@ -150,7 +154,7 @@ def _episodes(config: EvalConfig, source: Any, seeds: list[int], desc: str, scen
     try:
         yield from run_episodes(
             scenario or config.scenario, source, seeds, n_workers=config.n_workers, supervisor=supervisor,
-            on_episode=lambda _: bar.update(1),
+            on_episode=lambda _: bar.update(1), backend=config.backend, ray_address=config.ray_address,
         )
     finally:
         bar.close()

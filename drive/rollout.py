@@ -13,7 +13,7 @@ import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +22,8 @@ from drive.envs import ScenarioConfig, make_env
 from drive.frames import FrameRecorder
 
 logger = logging.getLogger(__name__)
+
+Backend = Literal["local", "ray"]
 
 # Ego signals recorded at every policy step, with their units.
 EGO_SIGNALS: dict[str, str] = {
@@ -232,6 +234,34 @@ def _run_in_worker(task: tuple[Any, Any, bool, int]) -> Episode:
     return _run_one(_worker_env["env"], _worker_env["scenario"], task)
 
 
+class _RayWorker:
+    """One Ray actor: an environment kept across episodes, like a local worker process."""
+
+    def __init__(self, scenario: ScenarioConfig) -> None:
+        _init_worker(scenario)
+
+    def run(self, task: tuple[Any, Any, bool, int]) -> Episode:
+        return _run_in_worker(task)
+
+
+def _ray_episodes(scenario: ScenarioConfig, tasks: list, n_workers: int, address: str | None) -> Iterator[Episode]:
+    try:
+        import ray
+        from ray.util import ActorPool
+    except ImportError:
+        raise ValueError("the Ray backend needs Ray: pip install 'drive[ray]' (or use --backend local)") from None
+    if not ray.is_initialized():
+        # A cluster address joins it; without one, Ray starts a local instance with one CPU per worker.
+        ray.init(address=address, num_cpus=None if address else n_workers, include_dashboard=False,
+                 log_to_driver=False, logging_level=logging.WARNING)
+    actors = [ray.remote(num_cpus=1)(_RayWorker).remote(scenario) for _ in range(n_workers)]
+    try:
+        yield from ActorPool(actors).map(lambda actor, task: actor.run.remote(task), tasks)  # in task order
+    finally:
+        for actor in actors:
+            ray.kill(actor)
+
+
 def run_episodes(
     scenario: ScenarioConfig,
     source: Any,
@@ -241,6 +271,8 @@ def run_episodes(
     record_frames: bool = True,
     supervisor: Any = None,
     on_episode: Callable[[Episode], None] | None = None,
+    backend: Backend = "local",
+    ray_address: str | None = None,
 ) -> Iterator[Episode]:
     """Run one episode per seed and yield them in seed order.
 
@@ -252,10 +284,18 @@ def run_episodes(
         record_frames: keep the per-simulation-frame recording that the metrics read.
         supervisor: picklable object whose `build(scenario, env, seed)` returns a `Supervisor`, or None.
         on_episode: called with each episode as it is yielded (progress bars).
+        backend: "local" (processes on this machine) or "ray" (Ray tasks, local or on a cluster).
+        ray_address: Ray cluster to join (e.g. "ray://head:10001" or "auto"); None starts a local instance.
     """
     if n_workers < 1:
         raise ValueError(f"n_workers is {n_workers}: use at least 1")
     tasks = [(source, supervisor, record_frames, seed) for seed in seeds]
+    if backend == "ray":
+        for episode in _ray_episodes(scenario, tasks, n_workers, ray_address):
+            if on_episode:
+                on_episode(episode)
+            yield episode
+        return
     if n_workers == 1 or len(seeds) <= 1:
         env = make_env(scenario)
         try:

@@ -47,3 +47,17 @@ def test_recording_frames_does_not_change_a_look_ahead_expert():
     assert np.array_equal(bare.ego["x_m"], recorded.ego["x_m"])
     frames_per_step = 5  # highway-fast: 5 Hz simulation, 1 Hz decisions
     assert len(recorded.frames["t_s"]) == len(recorded) * frames_per_step + 1 or recorded.crashed
+
+
+def test_the_ray_backend_returns_what_the_local_one_does(tiny_scenario):
+    ray = pytest.importorskip("ray", reason="install drive[ray] to test the Ray backend")
+    seeds = [40, 41, 42]
+    local = list(run_episodes(tiny_scenario, ExpertSource("random"), seeds, n_workers=1))
+    try:
+        remote = list(run_episodes(tiny_scenario, ExpertSource("random"), seeds, n_workers=2, backend="ray"))
+    finally:
+        ray.shutdown()
+    assert [e.seed for e in remote] == seeds
+    assert _digest(local) == _digest(remote)
+    for a, b in zip(local, remote, strict=True):
+        assert all(np.array_equal(a.frames[k], b.frames[k], equal_nan=True) for k in a.frames)
