@@ -40,6 +40,7 @@ test-slow: install
 bench: install
 	$(PY) tools/bench/experts.py
 	$(PY) tools/bench/eval_cost.py
+	$(PY) tools/bench/engine.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache
