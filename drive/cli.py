@@ -73,6 +73,7 @@ def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--policy-frequency", type=int, dest="policy_frequency_hz", help=docs["policy_frequency_hz"])
     group.add_argument("--simulation-frequency", type=int, dest="simulation_frequency_hz", help=docs["simulation_frequency_hz"])
     group.add_argument("--target-speeds", dest="target_speeds_mps", help=docs["target_speeds_mps"] + "; comma-separated, e.g. 10,15,20,25,30")
+    group.add_argument("--sim", choices=("fast", "stock"), default="fast", help=docs["sim"] + " (default: %(default)s)")
 
 
 def _add_engine_options(parser: argparse.ArgumentParser) -> None:
@@ -105,6 +106,7 @@ def _scenario_from_args(
         policy_frequency_hz=args.policy_frequency_hz,
         simulation_frequency_hz=args.simulation_frequency_hz,
         target_speeds_mps=speeds,
+        sim=args.sim,
     )
 
 

@@ -104,7 +104,7 @@ def _prepare_output(config: CollectConfig) -> list[int]:
         if not config.resume:
             raise DatasetError(f"{out} already holds a dataset: pass --resume to add to it or --overwrite to replace it")
         meta = read_metadata(out)
-        if meta["scenario"] != config.scenario.to_dict() or meta["expert"] != config.expert:
+        if ScenarioConfig.from_dict(meta["scenario"]) != config.scenario or meta["expert"] != config.expert:
             raise DatasetError(
                 f"{out} was recorded with expert {meta['expert']!r} on {meta['scenario']['name']!r} with other "
                 "settings: resume with the same options, or use --overwrite or another --out"

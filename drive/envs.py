@@ -18,6 +18,8 @@ import numpy as np
 ScenarioName = Literal["highway", "highway-fast", "merge", "roundabout"]
 ObservationKind = Literal["kinematics", "image"]
 ActionKind = Literal["discrete", "continuous"]
+# The two cores simulate the same world bit for bit, so configs that differ only in `sim` compare equal.
+SimCore = Literal["fast", "stock"]
 
 SCENARIOS: tuple[str, ...] = get_args(ScenarioName)
 OBSERVATIONS: tuple[str, ...] = get_args(ObservationKind)
@@ -80,12 +82,16 @@ class ScenarioConfig:
     """Simulation frames per second (default 15 highway, 5 highway-fast)."""
     target_speeds_mps: tuple[float, ...] | None = None
     """Cruise set-points of the discrete meta-actions in m/s (default highway-env's 20, 25, 30)."""
+    sim: SimCore = dataclasses.field(default="fast", compare=False)
+    """Simulation core: fast (drive's exact accelerated core, bitwise identical results) or stock (highway-env's own)."""
 
     def __post_init__(self) -> None:
         if self.name not in SCENARIOS:
             raise ValueError(f"unknown scenario {self.name!r}: choose one of {', '.join(SCENARIOS)}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation {self.observation!r}: choose one of {', '.join(OBSERVATIONS)}")
+        if self.sim not in ("fast", "stock"):
+            raise ValueError(f"unknown simulation core {self.sim!r}: choose fast or stock")
         if self.action not in ACTIONS:
             raise ValueError(f"unknown action {self.action!r}: choose one of {', '.join(ACTIONS)}")
         if self.observed_vehicles < 10:
@@ -238,6 +244,10 @@ def _make_highway_env(render_mode: str | None = None, **scenario_fields: Any) ->
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     scenario = ScenarioConfig.from_dict(scenario_fields)
     env_class = _highway_env_class(scenario.name)
+    if scenario.sim == "fast":
+        from drive.sim import fast_env_class
+
+        env_class = fast_env_class(env_class)
     return env_class(config=scenario.to_highway_config(), render_mode=render_mode)
 
 

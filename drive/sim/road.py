@@ -1,0 +1,184 @@
+"""`FastRoad`: highway-env's Road with per-frame caches and pruned collision checks, exact to the bit.
+
+Within one simulation frame no vehicle moves between `Road.act` and `Road.step`, nor between `Road.step`
+and the observation, so a lane coordinate, a lane's member list or a neighbour search computed once holds
+for the whole frame. The caches are cleared whenever vehicles may have moved (each `act` and `step`), and
+the cached values come from the stock functions themselves. Collision checks: a vectorised distance test,
+with a 1 m safety margin over stock's own spherical pre-check, discards pairs that cannot touch; the
+stock `handle_collisions` then runs, in stock order, on the pairs that remain. Discarded pairs are
+exactly those stock would have rejected without side effects.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from highway_env.road.road import Road
+from highway_env.vehicle.objects import Landmark, RoadObject
+
+
+# Added to stock's pre-check radius before a pair is discarded, so rounding can never discard a pair stock
+# would examine.
+_PRUNE_MARGIN_M = 1.0
+
+
+def _stock_collisions(cls: type) -> bool:
+    return cls.handle_collisions is RoadObject.handle_collisions and cls._is_colliding is RoadObject._is_colliding
+
+
+class FastRoad(Road):
+    def _coordinates(self, lane: Any, obj: Any) -> tuple[float, float]:
+        cache = self.__dict__.setdefault("_lane_coordinates", {})
+        key = (id(lane), id(obj))
+        found = cache.get(key)
+        if found is None:
+            found = cache[key] = lane.local_coordinates(obj.position)
+        return found
+
+    def _forget(self) -> None:
+        self.__dict__["_lane_coordinates"] = {}
+        self.__dict__["_neighbours"] = {}
+        self.__dict__["_members"] = {}
+
+    def act(self) -> None:
+        self._forget()
+        super().act()
+        self._forget()  # acting may have created vehicles or changed lanes; be safe for the frame's step
+
+    def step(self, dt: float) -> None:
+        vehicles = self.vehicles
+        if not all(_stock_collisions(type(v)) for v in vehicles):
+            super().step(dt)
+            self._forget()
+            return
+        for vehicle in vehicles:
+            vehicle.step(dt)
+        if vehicles:
+            positions = np.array([v.position for v in vehicles], dtype=float)
+            diagonals = np.array([v.diagonal for v in vehicles], dtype=float)
+            speeds = np.abs(np.array([v.speed for v in vehicles], dtype=float))
+            distance = np.sqrt(((positions[:, None, :] - positions[None, :, :]) ** 2).sum(axis=-1))
+            reach = (diagonals[:, None] + diagonals[None, :]) / 2 + speeds[:, None] * dt + _PRUNE_MARGIN_M
+            candidates = np.triu(distance <= reach, k=1)
+            for i, vehicle in enumerate(vehicles):
+                for j in np.flatnonzero(candidates[i]):
+                    vehicle.handle_collisions(vehicles[j], dt)
+                for other in self.objects:
+                    vehicle.handle_collisions(other, dt)
+        self._forget()
+
+    def _lane_members(self, lane: Any) -> list[tuple[Any, float]]:
+        """(object, longitudinal coordinate) of every road object on `lane` (1 m margin), in road order."""
+        cache = self.__dict__.setdefault("_members", {})
+        found = cache.get(id(lane))
+        if found is None:
+            found = []
+            for v in self.vehicles + self.objects:
+                if isinstance(v, Landmark):
+                    continue
+                s_v, lat_v = self._coordinates(lane, v)
+                if lane.on_lane(v.position, s_v, lat_v, margin=1):
+                    found.append((v, s_v))
+            cache[id(lane)] = found
+        return found
+
+    def close_objects_to(
+        self,
+        vehicle: Any,
+        distance: float,
+        count: int | None = None,
+        see_behind: bool = True,
+        sort: bool = True,
+        vehicles_only: bool = False,
+    ) -> object:
+        # Stock: vehicle.lane_distance_to(o) = lane.local_coordinates(o)[0] - lane.local_coordinates(vehicle)[0].
+        lane = vehicle.lane
+
+        def lane_distance(o: Any) -> float:
+            if not o:
+                return np.nan
+            return self._coordinates(lane, o)[0] - self._coordinates(lane, vehicle)[0]
+
+        vehicles = [
+            v
+            for v in self.vehicles
+            if np.linalg.norm(v.position - vehicle.position) < distance
+            and v is not vehicle
+            and (see_behind or -2 * vehicle.LENGTH < lane_distance(v))
+        ]
+        obstacles = [
+            o
+            for o in self.objects
+            if np.linalg.norm(o.position - vehicle.position) < distance and -2 * vehicle.LENGTH < lane_distance(o)
+        ]
+        objects_ = vehicles if vehicles_only else vehicles + obstacles
+        if sort:
+            objects_ = sorted(objects_, key=lambda o: abs(lane_distance(o)))
+        if count:
+            objects_ = objects_[:count]
+        return objects_
+
+    def neighbour_vehicles(self, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]:
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        cache = self.__dict__.setdefault("_neighbours", {})
+        key = (id(vehicle), lane_index, self.neighbour_vehicles_connected_lanes)
+        found = cache.get(key)
+        if found is None:
+            found = cache[key] = self._search_neighbours(vehicle, lane_index)
+        return found
+
+    def _search_neighbours(self, vehicle: Any, lane_index: Any) -> tuple[Any, Any]:
+        """Stock `Road.neighbour_vehicles`, with lane coordinates from the frame's cache."""
+        lane = self.network.get_lane(lane_index)
+        s = self._coordinates(lane, vehicle)[0]
+        s_front = s_rear = None
+        v_front = v_rear = None
+        lanes_offsets: list[tuple[Any, float]] = [(lane, 0)]
+        if self.neighbour_vehicles_connected_lanes:
+            _from, _to, _id = lane_index
+            for next_lanes in self.network.graph.get(_to, {}).values():
+                if _id < len(next_lanes):
+                    lanes_offsets.append((next_lanes[_id], lane.length))
+                elif next_lanes:
+                    lanes_offsets.append((next_lanes[0], lane.length))
+            for to_dict in self.network.graph.values():
+                if _from in to_dict:
+                    prev_lanes = to_dict[_from]
+                    if _id < len(prev_lanes):
+                        prev_lane = prev_lanes[_id]
+                    elif prev_lanes:
+                        prev_lane = prev_lanes[0]
+                    else:
+                        continue
+                    lanes_offsets.append((prev_lane, -prev_lane.length))
+        if len(lanes_offsets) == 1:
+            # One lane: the same candidates, in the same order, as stock's loop below would visit.
+            for v, s_v in self._lane_members(lane):
+                if v is vehicle:
+                    continue
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front = s_v
+                    v_front = v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear = s_v
+                    v_rear = v
+            return v_front, v_rear
+        for v in self.vehicles + self.objects:
+            if v is vehicle or isinstance(v, Landmark):
+                continue
+            for search_lane, offset in lanes_offsets:
+                s_v, lat_v = self._coordinates(search_lane, v)
+                if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
+                    continue
+                s_v += offset
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front = s_v
+                    v_front = v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear = s_v
+                    v_rear = v
+                break
+        return v_front, v_rear
