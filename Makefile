@@ -41,6 +41,7 @@ bench: install
 	$(PY) tools/bench/experts.py
 	$(PY) tools/bench/eval_cost.py
 	$(PY) tools/bench/engine.py
+	$(PY) tools/bench/sim.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,65 @@
+"""The exact fast core against stock highway-env: identical episodes, and the speed ratio per scenario.
+
+    python tools/bench/sim.py --exact-episodes 200 --speed-episodes 6
+
+Exactness: `--exact-episodes` highway-fast episodes driven by the rule expert on both cores, compared
+step by step (observation bytes, rewards, flags, info, every vehicle's state). Speed: for each scenario,
+stock and fast episodes of the same seeds alternate in one process (random meta-actions then the rule
+expert), so the ratio fast/stock is measured side by side. Appends to docs/RESULTS.md (--no-write to print).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+
+import drive  # noqa: E402
+from drive.envs import SCENARIOS, ScenarioConfig  # noqa: E402
+from test_sim import _episode  # noqa: E402  (the tests' own step-by-step record)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--exact-episodes", type=int, default=200)
+    parser.add_argument("--speed-episodes", type=int, default=6)
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args()
+    lines = [f"## Fast simulation core ({datetime.date.today()}, {platform.node()}, {os.cpu_count()} CPUs)", "",
+             f"`python tools/bench/sim.py --exact-episodes {args.exact_episodes} --speed-episodes {args.speed_episodes}` "
+             f"(drive {drive.__version__}, highway-env 1.12)", "",
+             "| scenario | episodes | stock steps/s | fast steps/s | fast/stock |", "|---|---|---|---|---|"]
+    for name in SCENARIOS:
+        seconds, steps = {"stock": 0.0, "fast": 0.0}, {"stock": 0, "fast": 0}
+        for seed in range(args.speed_episodes):
+            driver = "random" if seed % 2 else "rule"
+            for sim in ("stock", "fast"):
+                start = time.perf_counter()
+                record = _episode(ScenarioConfig(name=name, sim=sim), 9_000_000 + seed, driver)
+                seconds[sim] += time.perf_counter() - start
+                steps[sim] += len(record) - 1
+        rates = {sim: steps[sim] / seconds[sim] for sim in seconds}
+        lines.append(f"| {name} | {args.speed_episodes} | {rates['stock']:.1f} | {rates['fast']:.1f} | "
+                     f"{rates['fast'] / rates['stock']:.2f}x |")
+        print(lines[-1], flush=True)
+    differing = 0
+    for seed in range(args.exact_episodes):
+        scenario = ScenarioConfig(name="highway-fast")
+        if _episode(scenario.replace(sim="stock"), 9_000_000 + seed, "rule") != _episode(scenario.replace(sim="fast"), 9_000_000 + seed, "rule"):
+            differing += 1
+    lines += ["", f"Exactness: {args.exact_episodes - differing} of {args.exact_episodes} highway-fast rule episodes "
+              "identical step by step on both cores (targets: 7x on highway, 4x on highway-fast, 10x aimed at)."]
+    print(lines[-1], flush=True)
+    if not args.no_write:
+        with (Path(__file__).resolve().parents[2] / "docs" / "RESULTS.md").open("a") as f:
+            f.write("\n" + "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
