@@ -75,14 +75,16 @@ def _key(settings: dict[str, Any], inputs: list[str]) -> str:
 class _Runner:
     """Runs stages in order, skipping those whose recorded key matches."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, common: dict[str, Any]) -> None:
         self.root = root
+        self.common = common  # settings every stage depends on (scenario, seed)
         self.keys: dict[str, str] = {}
         self.timings: dict[str, float] = {}
         self.skipped: list[str] = []
 
     def stage(self, name: str, settings: dict[str, Any], inputs: list[str], run: Callable[[Path, bool], None]) -> Path:
         out = self.root / "stages" / name
+        settings = {**self.common, **settings}
         key = _key(settings, [self.keys[i] for i in inputs])
         self.keys[name] = key
         record = out / STAGE_FILE
@@ -119,7 +121,9 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     write_json(root / "config.json", {"config": config.to_dict(), "source": str(config.source), **provenance()})
     scenario = ScenarioConfig(**config.scenario)
     continuous = scenario.replace(action="continuous")
-    runner = _Runner(root)
+    # Every stage depends on the scenario and the seed; not on the simulation core, whose results are identical.
+    world = {k: v for k, v in scenario.to_dict().items() if k != "sim"}
+    runner = _Runner(root, {"scenario": world, "seed": config.seed})
     workers = config.workers
     fit = lambda section: FitConfig(seed=config.seed, **section)
 
