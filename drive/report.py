@@ -100,6 +100,15 @@ def _separation(values: dict[str, Any], base: dict[str, Any], key: str) -> str:
     return ""
 
 
+# Paired differences to the first policy shown in the reports.
+PAIRED = ("score", "return", "collision", "at_fault_collision", "mean_speed_mps", "min_ttc_s", "comfort_pct")
+
+
+def _paired_cell(values: dict[str, Any], metric: str) -> str:
+    diff, ci = values.get(f"paired_{metric}_diff"), values.get(f"paired_{metric}_diff_ci") or [None, None]
+    return f"{_fmt(diff)} [{_fmt(ci[0])}, {_fmt(ci[1])}]"
+
+
 def markdown_summary(summary: dict[str, Any]) -> str:
     labels = list(summary["policies"])
     base = summary["policies"][labels[0]]
@@ -121,6 +130,13 @@ def markdown_summary(summary: dict[str, Any]) -> str:
             cells.append(_cell(values, key, unit) + mark)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += ["", "| episodes | " + " | ".join(str(summary["policies"][n]["episodes"]) for n in labels) + " |", ""]
+    if len(labels) > 1:
+        lines += [f"Paired on the shared seeds, each policy minus {labels[0]} (mean difference [95% bootstrap interval]):", "",
+                  "| policy | " + " | ".join(PAIRED) + " |", "|---|" + "---|" * len(PAIRED)]
+        for name in labels[1:]:
+            values = summary["policies"][name]
+            lines.append(f"| {name} | " + " | ".join(_paired_cell(values, metric) for metric in PAIRED) + " |")
+        lines.append("")
     lines += [f"Comfort: {COMFORT_NOTE}", ""]
     return "\n".join(lines)
 
@@ -245,6 +261,7 @@ on the same seed; takeover mode hands control to {esc(str(summary.get('fallback'
 <h2>Comparison</h2>
 <table id="comparison"><thead><tr><th>metric</th>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>
 <p>{esc(COMFORT_NOTE)}</p>
+{_paired_html(summary)}
 <h2>Metrics with intervals</h2><img alt="bar charts" src="data:image/png;base64,{_bar_charts(summary)}">
 <h2>Distributions over episodes</h2><img alt="distributions" src="data:image/png;base64,{_distributions(rows, labels)}">
 <h2>Time series</h2><p>The first seed of every policy (the same traffic), and each policy's worst episodes.</p>
@@ -261,6 +278,19 @@ window.addEventListener("load", () => {{
 </script>
 </body></html>
 """
+
+
+def _paired_html(summary: dict[str, Any]) -> str:
+    labels = list(summary["policies"])
+    if len(labels) < 2:
+        return ""
+    head = "".join(f"<th>{html.escape(m)}</th>" for m in PAIRED)
+    rows = "".join(
+        f"<tr><th>{html.escape(n)}</th>" + "".join(f"<td>{html.escape(_paired_cell(summary['policies'][n], m))}</td>" for m in PAIRED) + "</tr>"
+        for n in labels[1:]
+    )
+    return (f"<h2>Paired differences</h2><p>Each policy minus {html.escape(labels[0])} on the same seeds: mean "
+            f"[95% bootstrap interval].</p><table id='paired'><thead><tr><th>policy</th>{head}</tr></thead><tbody>{rows}</tbody></table>")
 
 
 def write_report(folder: Path, summary: dict[str, Any], rows: list[dict[str, Any]], videos: dict[str, list[dict[str, Any]]]) -> None:
