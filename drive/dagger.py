@@ -276,7 +276,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         summary = evaluate(EvalConfig(
             scenario=config.scenario, policies=(str(round_dir),), n_episodes=config.n_eval_episodes, out=eval_dir,
             n_workers=config.n_workers, autonomy_mode="counting", n_videos=0, overwrite=True, progress=False,
-            backend=config.backend, ray_address=config.ray_address,
+            backend=config.backend, ray_address=config.ray_address, reference_cache=out / "reference-distances.json",
         )).summary["policies"][round_dir.name]
         row = {
             "round": round_number, "beta": beta, "episodes_added": len(episodes), "dataset_episodes": demos.n_episodes,

@@ -74,6 +74,8 @@ class EvalConfig:
     """Worst episodes (by score) per policy rendered to MP4."""
     overwrite: bool = False
     """Replace an existing report at `out`."""
+    reference_cache: Path | None = None
+    """JSON file keeping the reference driver's distances per seed, shared by repeated evaluations (training)."""
     progress: bool = True
     """Show progress bars."""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
@@ -165,11 +167,18 @@ def _reference_distances(config: EvalConfig, seeds: list[int], work: Path) -> di
     cache = work / "reference.json"
     if cache.is_file():
         return {int(k): v for k, v in json.loads(cache.read_text()).items()}
+    shared: dict[int, float] = {}
+    if config.reference_cache is not None and Path(config.reference_cache).is_file():
+        shared = {int(k): v for k, v in json.loads(Path(config.reference_cache).read_text()).items()}
+    missing = [s for s in seeds if s not in shared]
     scenario = config.scenario.replace(action="discrete", observation="kinematics")
-    distances = {
+    shared.update({
         episode.seed: float(episode.frames["ds_m"].sum())
-        for episode in _episodes(config, ExpertSource(REFERENCE_DRIVER), seeds, f"reference ({REFERENCE_DRIVER})", scenario)
-    }
+        for episode in _episodes(config, ExpertSource(REFERENCE_DRIVER), missing, f"reference ({REFERENCE_DRIVER})", scenario)
+    } if missing else {})
+    if config.reference_cache is not None and missing:
+        write_json(Path(config.reference_cache), {str(k): v for k, v in sorted(shared.items())})
+    distances = {s: shared[s] for s in seeds}
     write_json(cache, {str(k): v for k, v in distances.items()})
     return distances
 

@@ -256,7 +256,7 @@ def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> 
     summary = evaluate(EvalConfig(
         scenario=config.scenario, policies=(str(checkpoint),), n_episodes=config.n_eval_episodes,
         out=checkpoint / "eval", n_workers=config.n_eval_workers, autonomy_mode="counting", n_videos=0,
-        overwrite=True, progress=False,
+        overwrite=True, progress=False, reference_cache=out / "reference-distances.json",
     )).summary["policies"][checkpoint.name]
     row = {
         "step": step, "return_mean": summary["return_mean"], "return_ci_low": summary["return_ci"][0],
