@@ -210,7 +210,9 @@ def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], ba
             return True
 
         def _on_rollout_end(self) -> None:
-            if config.algorithm == "ppo" and reference is not None and _kl_weight(config, self.num_timesteps) > 0:
+            actor_moves = any(p.requires_grad for p in _actor_parameters(self.model, config.algorithm))
+            # During the critic warm-up the actor is frozen: nothing to regularise.
+            if config.algorithm == "ppo" and reference is not None and actor_moves and _kl_weight(config, self.num_timesteps) > 0:
                 self._states = self.model.rollout_buffer.observations.copy()
 
         def _on_rollout_start(self) -> None:

@@ -41,7 +41,9 @@ def _small(**changes) -> FinetuneConfig:
 def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_path):
     from stable_baselines3 import PPO
 
-    result = finetune(_small(algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo", kl_weight=0.5, kl_decay_steps=96))
+    # Two rollouts of warm-up, so the KL regulariser must also sit out rollouts while the actor is frozen.
+    result = finetune(_small(algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo", kl_weight=0.5, kl_decay_steps=1000,
+                             critic_warmup_steps=64, total_timesteps=128))
     start = PPO.load(tmp_path / "ppo" / "checkpoints" / "step-0" / "model.zip").policy.state_dict()
     bc = PPO.load(policies["bc"] / "model.zip").policy.state_dict()
     assert all(torch.equal(start[k], bc[k]) for k in bc)

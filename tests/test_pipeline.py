@@ -13,7 +13,7 @@ ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 TINY = """
 name = "tiny"
 seed = 0
-workers = 2
+workers = 1  # in-process: spawning worker pools would cost more than these few episodes
 
 [scenario]
 name = "highway-fast"
@@ -39,6 +39,7 @@ n_steps = 32
 batch_size = 32
 eval_every = 128
 n_eval_episodes = 2
+n_envs = 1
 
 [continuous]
 enabled = true
@@ -51,6 +52,7 @@ critic_warmup_steps = 30
 batch_size = 32
 eval_every = 60
 n_eval_episodes = 2
+n_envs = 1
 
 [scratch]
 ppo = true
@@ -99,6 +101,7 @@ def test_a_rerun_skips_every_stage(pipeline):
     assert "running" not in result.stderr
 
 
+@pytest.mark.slow
 def test_a_changed_setting_reruns_its_stage_and_those_downstream(pipeline, tmp_path):
     _, run_dir = pipeline
     changed = tmp_path / "changed.toml"
