@@ -28,7 +28,7 @@ from drive.evaluate import EvalConfig, evaluate
 from drive.experts import check_expert_fits
 from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
 from drive.rollout import Backend, Episode, ExpertSource, run_episodes
-from drive.runs import provenance, write_json
+from drive.runs import identity, provenance, write_json
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -97,10 +97,7 @@ class DAggerConfig:
             raise ValueError(f"beta value is {self.beta_value}: use a probability in [0, 1]")
 
     def identity(self) -> dict[str, Any]:
-        data = asdict(self)
-        for key in ("n_workers", "overwrite", "progress", "backend", "ray_address"):
-            data.pop(key)
-        return json.loads(json.dumps(data, default=str))
+        return identity(self, ("n_workers", "overwrite", "progress", "backend", "ray_address"))
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +44,7 @@ from drive.policies import (
     read_card,
     save_policy,
 )
-from drive.runs import provenance, write_json
+from drive.runs import identity, provenance, write_json
 from drive.seeding import SEED_RANGES
 
 logger = logging.getLogger(__name__)
@@ -116,10 +116,7 @@ class FinetuneConfig:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
 
     def identity(self) -> dict[str, Any]:
-        data = asdict(self)
-        for key in ("overwrite", "progress", "n_eval_workers"):
-            data.pop(key)
-        return json.loads(json.dumps(data, default=str))
+        return identity(self, ("overwrite", "progress", "n_eval_workers"))
 
 
 @dataclass(frozen=True)

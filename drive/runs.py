@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import platform
@@ -32,6 +33,15 @@ def _json_default(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def identity(config: Any, leave_out: tuple[str, ...]) -> dict[str, Any]:
+    """A dataclass config as plain JSON data, without the fields that do not change results (workers,
+    progress bars...): what a resumed run must share with the run it continues."""
+    data = dataclasses.asdict(config)
+    for key in leave_out:
+        data.pop(key)
+    return json.loads(json.dumps(data, default=str))
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -17,7 +17,6 @@ import numpy as np
 from highway_env.road.road import Road
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-
 # Added to stock's pre-check radius before a pair is discarded, so rounding can never discard a pair stock
 # would examine.
 _PRUNE_MARGIN_M = 1.0
