@@ -1,0 +1,49 @@
+"""Learning curves of fine-tuning runs: return and collision rate against environment steps.
+
+    python tools/plot_curves.py --run "PPO from DAgger=policies/highway-fast-ppo-ft" \
+        --run "PPO from scratch=policies/highway-fast-ppo-scratch" --line "rule expert=22.70" \
+        --line "BC=22.53" --out docs/finetune-curves.png
+
+Each run is LABEL=FOLDER with the curve.csv `drive finetune` writes; each line is LABEL=RETURN, drawn
+horizontally (the same held-out seeds as the runs' evaluations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", action="append", required=True, help="LABEL=FOLDER holding curve.csv")
+    parser.add_argument("--line", action="append", default=[], help="LABEL=RETURN, a horizontal reference")
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args()
+    figure, (returns, collisions) = plt.subplots(1, 2, figsize=(11, 3.6))
+    for item in args.run:
+        label, _, folder = item.partition("=")
+        rows = list(csv.DictReader((Path(folder) / "curve.csv").open()))
+        steps = [int(r["step"]) for r in rows]
+        returns.plot(steps, [float(r["return_mean"]) for r in rows], marker="o", label=label)
+        returns.fill_between(steps, [float(r["return_ci_low"]) for r in rows], [float(r["return_ci_high"]) for r in rows], alpha=0.15)
+        collisions.plot(steps, [100 * float(r["collision_rate"]) for r in rows], marker="o", label=label)
+    for item in args.line:
+        label, _, value = item.partition("=")
+        returns.axhline(float(value), linestyle="--", linewidth=1, color="gray")
+        returns.annotate(label, (0, float(value)), fontsize=7, color="gray", va="bottom")
+    returns.set(xlabel="environment steps", ylabel="return (held-out evaluation)")
+    collisions.set(xlabel="environment steps", ylabel="collision rate (%)")
+    returns.legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(args.out, dpi=90)
+
+
+if __name__ == "__main__":
+    main()
