@@ -176,7 +176,7 @@ def test_html_report_renders_in_a_real_browser(report):
     assert int(attributes["table-rows"]) == len(TABLE) + 1
 
 
-@pytest.mark.parametrize("policy", ["policies/highway-fast-bc", "policies/highway-fast-dagger"])
+@pytest.mark.parametrize("policy", ["policies/highway-fast-bc", "policies/highway-fast-dagger", "policies/highway-fast-ppo-ft"])
 def test_reference_policies_evaluate_after_install(policy, tmp_path):
     root = Path(__file__).resolve().parents[1]
     result = run("eval", "--policy", str(root / policy), "--episodes", "2", "--autonomy-mode", "counting", "--videos", "0",
