@@ -9,7 +9,6 @@ reference for the schedules.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import shutil
@@ -28,7 +27,7 @@ from drive.evaluate import EvalConfig, evaluate
 from drive.experts import check_expert_fits
 from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
 from drive.rollout import Backend, Episode, ExpertSource, run_episodes
-from drive.runs import identity, provenance, write_json
+from drive.runs import identity, provenance, write_csv, write_json
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -292,7 +291,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         state["rounds"].append(row)
         state["completed_round"] = round_number
         state["policy"] = str(round_dir)
-        _write_rounds(out / ROUNDS_FILE, state["rounds"])
+        write_csv(out / ROUNDS_FILE, state["rounds"])
         write_json(out / STATE_FILE, state)
         bar.set_postfix_str(f"collisions {100 * row['collision_rate']:.1f}%, return {row['return_mean']:.2f}")
         bar.update(1)
@@ -304,12 +303,3 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         shutil.copy2(final / name, out / f".{name}.partial")
         (out / f".{name}.partial").replace(out / name)
     return DAggerResult(out=out, rounds=state["rounds"])
-
-
-def _write_rounds(path: Path, rows: list[dict[str, Any]]) -> None:
-    partial = path.with_name(path.name + ".partial")
-    with partial.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    partial.replace(path)

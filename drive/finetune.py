@@ -14,7 +14,6 @@ model, checkpoints, and resumes from the last checkpoint.
 
 from __future__ import annotations
 
-import csv
 import functools
 import json
 import logging
@@ -44,7 +43,7 @@ from drive.policies import (
     read_card,
     save_policy,
 )
-from drive.runs import identity, provenance, write_json
+from drive.runs import identity, provenance, write_csv, write_json
 from drive.seeding import SEED_RANGES
 
 logger = logging.getLogger(__name__)
@@ -278,18 +277,9 @@ def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> 
     state["last_checkpoint"] = str(checkpoint)
     if config.algorithm == "sac":
         model.save_replay_buffer(out / "checkpoints" / "replay_buffer.pkl")
-    _write_curve(out / CURVE_FILE, state["curve"])
+    write_csv(out / CURVE_FILE, state["curve"])
     write_json(out / "finetune-state.json", state)
     logger.info("step %d: return %.2f, collisions %.1f%%", step, row["return_mean"], 100 * row["collision_rate"])
-
-
-def _write_curve(path: Path, rows: list[dict[str, Any]]) -> None:
-    partial = path.with_name(path.name + ".partial")
-    with partial.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    partial.replace(path)
 
 
 # ------------------------------------------------------------------------------------------- training
