@@ -1,7 +1,7 @@
 """drive's exact fast simulation core: drop-in subclasses of highway-env's road and observation code.
 
-`fast_env_class(base)` returns a subclass of a highway-env environment class that swaps in `FastRoad`
-and `FastKinematicObservation` after each reset. They compute the very same floating-point operations as
+`fast_env_class(base)` returns a subclass of a highway-env environment class that swaps in `FastRoad`,
+the fast vehicles and `FastKinematicObservation` after each reset. They compute the very same floating-point operations as
 stock highway-env 1.12, in the same order, and skip only repeated work: lane coordinates are computed
 once per object and lane per simulation frame, neighbour searches once per vehicle and lane per frame,
 and the kinematics observation is assembled with numpy instead of pandas. Trajectories stay bitwise
@@ -14,6 +14,7 @@ import functools
 
 from drive.sim.observation import FastKinematicObservation
 from drive.sim.road import FastRoad
+from drive.sim.vehicles import FAST_VEHICLE_CLASSES
 
 
 @functools.cache
@@ -27,6 +28,8 @@ def fast_env_class(base: type) -> type:
             super()._reset()
             if type(self.road) is Road:
                 self.road.__class__ = FastRoad
+            for vehicle in self.road.vehicles:
+                vehicle.__class__ = FAST_VEHICLE_CLASSES.get(type(vehicle), type(vehicle))
 
         def define_spaces(self) -> None:
             super().define_spaces()

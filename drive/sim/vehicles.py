@@ -1,0 +1,163 @@
+"""Fast vehicles: highway-env's IDM, MDP and kinematic vehicles with the same arithmetic and less overhead.
+
+Each method below is the stock highway-env 1.12 method, operation for operation, except for three kinds
+of change that cannot alter a bit:
+- `np.clip` on one float is numpy's own max-then-min comparison written out (`clip_like_numpy`); no
+  arithmetic happens in a clip, only ufunc dispatch, which costs more than the rest of the line.
+- The bicycle-model step updates the two position components as scalars: the same products and sums,
+  in the same order, as stock's two-element array expressions.
+- Lane coordinates come from the road's per-frame cache when the road is a `FastRoad`, and the lane
+  update that ends a step can be left to the road, which finds every vehicle's closest lane at once.
+Transcendental functions and dot products stay numpy calls: `math` or hand-written sums would round
+differently.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from highway_env import utils
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+_FLOATS = (float, np.float64)
+
+
+def clip_like_numpy(x: Any, low: float, high: float) -> Any:
+    """`np.clip(x, low, high)` for one float: numpy's max(x, low) then min(., high), NaN passing through."""
+    if type(x) not in _FLOATS:
+        return np.clip(x, low, high)
+    if not (x != x or x > low):
+        x = low
+    if not (x != x or x < high):
+        x = high
+    return np.float64(x)
+
+
+def _coordinates(vehicle: Vehicle, lane: Any) -> tuple[float, float]:
+    cached = getattr(vehicle.road, "_coordinates", None)
+    if cached is None:
+        return lane.local_coordinates(vehicle.position)
+    return cached(lane, vehicle)
+
+
+def integrate(vehicle: Vehicle, dt: float) -> None:
+    """Stock `Vehicle.step` up to, not including, its closing `on_state_update`."""
+    vehicle.clip_actions()
+    delta_f = vehicle.action["steering"]
+    beta = np.arctan(1 / 2 * np.tan(delta_f))
+    speed = vehicle.speed
+    # Stock: position += (speed * [cos, sin]) * dt, elementwise.
+    position = vehicle.position
+    position[0] += speed * np.cos(vehicle.heading + beta) * dt
+    position[1] += speed * np.sin(vehicle.heading + beta) * dt
+    if vehicle.impact is not None:
+        vehicle.position += vehicle.impact
+        vehicle.crashed = True
+        vehicle.impact = None
+    vehicle.heading += speed * np.sin(beta) / (vehicle.LENGTH / 2) * dt
+    vehicle.speed += vehicle.action["acceleration"] * dt
+
+
+class FastVehicle(Vehicle):
+    """The continuous-action ego."""
+
+    def integrate(self, dt: float) -> None:
+        integrate(self, dt)
+
+    def step(self, dt: float) -> None:
+        integrate(self, dt)
+        self.on_state_update()
+
+    def lane_distance_to(self, other: Any, lane: Any = None) -> float:
+        if not other:
+            return np.nan
+        if not lane:
+            lane = self.lane
+        return _coordinates(other, lane)[0] - _coordinates(self, lane)[0]
+
+
+class _FastControlledVehicle(FastVehicle, ControlledVehicle):
+    """ControlledVehicle.steering_control with the frame's cached lane coordinates and written-out clips."""
+
+    def steering_control(self, target_lane_index: Any) -> float:
+        target_lane = self.road.network.get_lane(target_lane_index)
+        lane_coords = _coordinates(self, target_lane)
+        lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
+        lane_future_heading = target_lane.heading_at(lane_next_coords)
+        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+        heading_command = np.arcsin(clip_like_numpy(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
+        heading_ref = lane_future_heading + clip_like_numpy(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip_angle = np.arcsin(
+            clip_like_numpy(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1)
+        )
+        steering_angle = np.arctan(2 * np.tan(slip_angle))
+        steering_angle = clip_like_numpy(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        return float(steering_angle)
+
+
+class FastMDPVehicle(_FastControlledVehicle, MDPVehicle):
+    """The discrete-action (meta-action) ego."""
+
+
+class FastIDMVehicle(_FastControlledVehicle, IDMVehicle):
+    """highway-env's traffic: IDM car following and MOBIL lane changes."""
+
+    def integrate(self, dt: float) -> None:
+        self.timer += dt  # stock IDMVehicle.step, before Vehicle.step
+        integrate(self, dt)
+
+    def step(self, dt: float) -> None:
+        self.integrate(dt)
+        self.on_state_update()
+
+    def act(self, action: Any = None) -> None:
+        if self.crashed:
+            return
+        action = {}
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        action["steering"] = self.steering_control(self.target_lane_index)
+        action["steering"] = clip_like_numpy(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
+        action["acceleration"] = self.acceleration(
+            ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle
+        )
+        if self.lane_index != self.target_lane_index:
+            front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.target_lane_index)
+            target_idm_acceleration = self.acceleration(
+                ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle
+            )
+            action["acceleration"] = min(action["acceleration"], target_idm_acceleration)
+        action["acceleration"] = clip_like_numpy(action["acceleration"], -self.ACC_MAX, self.ACC_MAX)
+        Vehicle.act(self, action)
+
+    def acceleration(self, ego_vehicle: Any, front_vehicle: Any = None, rear_vehicle: Any = None) -> float:
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
+        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
+            ego_target_speed = clip_like_numpy(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
+        acceleration = self.COMFORT_ACC_MAX * (
+            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA)
+        )
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            acceleration -= self.COMFORT_ACC_MAX * np.power(
+                self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2
+            )
+        return acceleration
+
+
+# Exact stock class -> its fast counterpart. Subclasses of these keep their own (unknown) code.
+FAST_VEHICLE_CLASSES: dict[type, type] = {
+    Vehicle: FastVehicle,
+    MDPVehicle: FastMDPVehicle,
+    IDMVehicle: FastIDMVehicle,
+}
+# Classes whose lane update FastRoad may do for all vehicles at once.
+DEFERRABLE = frozenset(FAST_VEHICLE_CLASSES.values())
