@@ -1,12 +1,17 @@
-"""`FastRoad`: highway-env's Road with per-frame caches and pruned collision checks, exact to the bit.
+"""`FastRoad`: highway-env's Road with per-frame caches and pruned searches, exact to the bit.
 
 Within one simulation frame no vehicle moves between `Road.act` and `Road.step`, nor between `Road.step`
 and the observation, so a lane coordinate, a lane's member list or a neighbour search computed once holds
 for the whole frame. The caches are cleared whenever vehicles may have moved (each `act` and `step`), and
-the cached values come from the stock functions themselves. Collision checks: a vectorised distance test,
-with a 1 m safety margin over stock's own spherical pre-check, discards pairs that cannot touch; the
-stock `handle_collisions` then runs, in stock order, on the pairs that remain. Discarded pairs are
-exactly those stock would have rejected without side effects.
+the cached values come from the stock functions themselves.
+
+Pruning: a vectorised approximation, computed for all vehicles at once, discards only candidates that it
+puts further than a safety margin from deciding anything; the stock arithmetic then decides among the
+rest, in stock order. Collision checks keep the pairs within stock's own spherical pre-check plus 1 m;
+lane membership keeps the vehicles within 1e-6 m of a straight lane's bounds; the closest-lane search
+keeps the lanes within 1e-6 of the approximate minimum. The approximations are elementwise products and
+sums, off from numpy's fused dot products by about 1e-12 m, so the margins cannot discard a candidate
+that stock would pick.
 """
 
 from __future__ import annotations
@@ -14,12 +19,18 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road
+from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.objects import Landmark, RoadObject
+
+from drive.sim.vehicles import DEFERRABLE
 
 # Added to stock's pre-check radius before a pair is discarded, so rounding can never discard a pair stock
 # would examine.
 _PRUNE_MARGIN_M = 1.0
+# How far the vectorised approximations may be from stock's values before a candidate is discarded.
+_APPROX_MARGIN = 1e-6
 
 
 def _stock_collisions(cls: type) -> bool:
@@ -39,6 +50,62 @@ class FastRoad(Road):
         self.__dict__["_lane_coordinates"] = {}
         self.__dict__["_neighbours"] = {}
         self.__dict__["_members"] = {}
+        self.__dict__["_positions"] = None
+
+    def _road_objects(self) -> tuple[list[Any], np.ndarray]:
+        """`self.vehicles + self.objects` and their positions (n x 2), once per frame."""
+        found = self.__dict__.get("_positions")
+        if found is None:
+            objects = self.vehicles + self.objects
+            positions = np.array([o.position for o in objects], dtype=float).reshape(-1, 2)
+            found = self.__dict__["_positions"] = (objects, positions)
+        return found
+
+    def _lane_table(self) -> tuple[list[Any], list[Any], list[int], np.ndarray]:
+        """The network's lanes and indexes in stock's search order, and the straight lanes' geometry."""
+        table = self.__dict__.get("_lanes_in_order")
+        if table is None or table[0] is not self.network:
+            indexes, lanes = [], []
+            for _from, to_dict in self.network.graph.items():
+                for _to, lanes_ in to_dict.items():
+                    for _id, lane in enumerate(lanes_):
+                        indexes.append((_from, _to, _id))
+                        lanes.append(lane)
+            straight = [i for i, lane in enumerate(lanes) if type(lane) is StraightLane]
+            geometry = np.array(
+                [[*lanes[i].start, *lanes[i].direction, *lanes[i].direction_lateral, lanes[i].length, lanes[i].heading]
+                 for i in straight],
+                dtype=float,
+            ).reshape(-1, 8)
+            table = self.__dict__["_lanes_in_order"] = (self.network, indexes, lanes, straight, geometry)
+        return table[1:]
+
+    def _update_lanes(self, vehicles: list[Any]) -> None:
+        """Stock `on_state_update` (closest lane by position and heading) for many vehicles at once."""
+        indexes, lanes, straight, geometry = self._lane_table()
+        positions = np.array([v.position for v in vehicles], dtype=float)
+        headings = np.array([v.heading for v in vehicles], dtype=float)
+        approx = np.full((len(vehicles), len(lanes)), -np.inf)  # -inf: always computed exactly
+        if straight:
+            delta = positions[:, None, :] - geometry[None, :, 0:2]
+            s = delta[..., 0] * geometry[:, 2] + delta[..., 1] * geometry[:, 3]
+            r = delta[..., 0] * geometry[:, 4] + delta[..., 1] * geometry[:, 5]
+            angle = np.abs(wrap_to_pi(headings[:, None] - geometry[:, 7]))
+            length = geometry[:, 6]
+            approx[:, straight] = np.abs(r) + np.maximum(s - length, 0) + np.maximum(-s, 0) + angle
+        finite = np.isfinite(approx)
+        bound = np.where(finite, approx, np.inf).min(axis=1, keepdims=True) + _APPROX_MARGIN
+        survives = ~finite | (approx <= bound)
+        decided = (survives.sum(axis=1) == 1) & finite[np.arange(len(vehicles)), survives.argmax(axis=1)]
+        for vehicle, survivors_k, decided_k in zip(vehicles, survives, decided, strict=True):
+            if decided_k:
+                best = int(survivors_k.argmax())
+            else:  # stock's distances and first minimum, on the survivors in stock order
+                survivors = np.flatnonzero(survivors_k)
+                distances = [lanes[i].distance_with_heading(vehicle.position, vehicle.heading) for i in survivors]
+                best = int(survivors[int(np.argmin(distances))])
+            vehicle.lane_index = indexes[best]
+            vehicle.lane = lanes[best]  # stock: network.get_lane(lane_index), the same object
 
     def act(self) -> None:
         self._forget()
@@ -51,8 +118,14 @@ class FastRoad(Road):
             super().step(dt)
             self._forget()
             return
-        for vehicle in vehicles:
-            vehicle.step(dt)
+        if not self.record_history and vehicles and all(type(v) in DEFERRABLE for v in vehicles):
+            # Stepping a vehicle reads only its own state, so the lane updates can wait for the last one.
+            for vehicle in vehicles:
+                vehicle.integrate(dt)
+            self._update_lanes(vehicles)
+        else:
+            for vehicle in vehicles:
+                vehicle.step(dt)
         if vehicles:
             positions = np.array([v.position for v in vehicles], dtype=float)
             diagonals = np.array([v.diagonal for v in vehicles], dtype=float)
@@ -73,7 +146,21 @@ class FastRoad(Road):
         found = cache.get(id(lane))
         if found is None:
             found = []
-            for v in self.vehicles + self.objects:
+            objects, positions = self._road_objects()
+            candidates = range(len(objects))
+            if type(lane) is StraightLane and len(objects):
+                delta = positions - lane.start
+                s = delta[:, 0] * lane.direction[0] + delta[:, 1] * lane.direction[1]
+                r = delta[:, 0] * lane.direction_lateral[0] + delta[:, 1] * lane.direction_lateral[1]
+                # Stock's on_lane with margin 1, widened by the approximation margin.
+                near = (
+                    (np.abs(r) <= lane.width / 2 + 1 + _APPROX_MARGIN)
+                    & (s >= -lane.VEHICLE_LENGTH - _APPROX_MARGIN)
+                    & (s < lane.length + lane.VEHICLE_LENGTH + _APPROX_MARGIN)
+                )
+                candidates = np.flatnonzero(near)
+            for k in candidates:
+                v = objects[k]
                 if isinstance(v, Landmark):
                     continue
                 s_v, lat_v = self._coordinates(lane, v)
