@@ -14,10 +14,12 @@ differently.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 from highway_env import utils
+from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -61,8 +63,37 @@ def integrate(vehicle: Vehicle, dt: float) -> None:
     vehicle.speed += vehicle.action["acceleration"] * dt
 
 
+@functools.cache
+def _np_sqrt(x: float) -> np.float64:
+    return np.sqrt(x)
+
+
 class FastVehicle(Vehicle):
-    """The continuous-action ego."""
+    """The continuous-action ego.
+
+    `direction` and `velocity` are computed once per heading (and speed) and handed out read-only: stock
+    builds a fresh array on every access, and highway-env never writes into them.
+    """
+
+    @property
+    def direction(self) -> np.ndarray:
+        heading = self.heading
+        cached = self.__dict__.get("_direction_cache")
+        if cached is None or cached[0] is not heading:
+            direction = np.array([np.cos(heading), np.sin(heading)])
+            direction.flags.writeable = False
+            cached = self.__dict__["_direction_cache"] = (heading, direction)
+        return cached[1]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        speed, heading = self.speed, self.heading
+        cached = self.__dict__.get("_velocity_cache")
+        if cached is None or cached[0] is not speed or cached[1] is not heading:
+            velocity = speed * self.direction
+            velocity.flags.writeable = False
+            cached = self.__dict__["_velocity_cache"] = (speed, heading, velocity)
+        return cached[2]
 
     def integrate(self, dt: float) -> None:
         integrate(self, dt)
@@ -80,7 +111,18 @@ class FastVehicle(Vehicle):
 
 
 class _FastControlledVehicle(FastVehicle, ControlledVehicle):
-    """ControlledVehicle.steering_control with the frame's cached lane coordinates and written-out clips."""
+    """ControlledVehicle's lane following with the frame's cached lane coordinates and written-out clips."""
+
+    def follow_road(self) -> None:
+        lane = self.road.network.get_lane(self.target_lane_index)
+        if type(lane).after_end is AbstractLane.after_end:
+            after_end = lane.after_end(self.position, *_coordinates(self, lane))
+        else:
+            after_end = lane.after_end(self.position)
+        if after_end:
+            self.target_lane_index = self.road.network.next_lane(
+                self.target_lane_index, route=self.route, position=self.position, np_random=self.road.np_random
+            )
 
     def steering_control(self, target_lane_index: Any) -> float:
         target_lane = self.road.network.get_lane(target_lane_index)
@@ -151,6 +193,17 @@ class FastIDMVehicle(_FastControlledVehicle, IDMVehicle):
                 self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2
             )
         return acceleration
+
+    def desired_gap(self, ego_vehicle: Any, front_vehicle: Any = None, projected: bool = True) -> float:
+        d0 = self.DISTANCE_WANTED
+        tau = self.TIME_WANTED
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        dv = (
+            np.dot(ego_vehicle.velocity - front_vehicle.velocity, ego_vehicle.direction)
+            if projected
+            else ego_vehicle.speed - front_vehicle.speed
+        )
+        return d0 + ego_vehicle.speed * tau + ego_vehicle.speed * dv / (2 * _np_sqrt(ab))
 
 
 # Exact stock class -> its fast counterpart. Subclasses of these keep their own (unknown) code.
