@@ -28,6 +28,7 @@ def fast_env_class(base: type) -> type:
             super()._reset()
             if type(self.road) is Road:
                 self.road.__class__ = FastRoad
+                self.road._forget()
             for vehicle in self.road.vehicles:
                 vehicle.__class__ = FAST_VEHICLE_CLASSES.get(type(vehicle), type(vehicle))
 

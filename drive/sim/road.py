@@ -39,27 +39,26 @@ def _stock_collisions(cls: type) -> bool:
 
 class FastRoad(Road):
     def _coordinates(self, lane: Any, obj: Any) -> tuple[float, float]:
-        cache = self.__dict__.setdefault("_lane_coordinates", {})
         key = (id(lane), id(obj))
-        found = cache.get(key)
-        if found is None:
-            found = cache[key] = lane.local_coordinates(obj.position)
-        return found
+        try:
+            return self._frame_coordinates[key]
+        except KeyError:
+            found = self._frame_coordinates[key] = lane.local_coordinates(obj.position)
+            return found
 
     def _forget(self) -> None:
-        self.__dict__["_lane_coordinates"] = {}
-        self.__dict__["_neighbours"] = {}
-        self.__dict__["_members"] = {}
-        self.__dict__["_positions"] = None
+        """Start a new frame's caches (the env's reset calls this first, when it installs the road)."""
+        self._frame_coordinates: dict[tuple[int, int], tuple[float, float]] = {}
+        self._frame_neighbours: dict[Any, tuple[Any, Any]] = {}
+        self._frame_members: dict[int, list[tuple[Any, float]]] = {}
+        self._frame_objects: tuple[list[Any], np.ndarray] | None = None
 
     def _road_objects(self) -> tuple[list[Any], np.ndarray]:
         """`self.vehicles + self.objects` and their positions (n x 2), once per frame."""
-        found = self.__dict__.get("_positions")
-        if found is None:
+        if self._frame_objects is None:
             objects = self.vehicles + self.objects
-            positions = np.array([o.position for o in objects], dtype=float).reshape(-1, 2)
-            found = self.__dict__["_positions"] = (objects, positions)
-        return found
+            self._frame_objects = (objects, np.array([o.position for o in objects], dtype=float).reshape(-1, 2))
+        return self._frame_objects
 
     def _lane_table(self) -> tuple[list[Any], list[Any], list[int], np.ndarray]:
         """The network's lanes and indexes in stock's search order, and the straight lanes' geometry."""
@@ -142,7 +141,7 @@ class FastRoad(Road):
 
     def _lane_members(self, lane: Any) -> list[tuple[Any, float]]:
         """(object, longitudinal coordinate) of every road object on `lane` (1 m margin), in road order."""
-        cache = self.__dict__.setdefault("_members", {})
+        cache = self._frame_members
         found = cache.get(id(lane))
         if found is None:
             found = []
@@ -209,7 +208,7 @@ class FastRoad(Road):
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
             return None, None
-        cache = self.__dict__.setdefault("_neighbours", {})
+        cache = self._frame_neighbours
         key = (id(vehicle), lane_index, self.neighbour_vehicles_connected_lanes)
         found = cache.get(key)
         if found is None:

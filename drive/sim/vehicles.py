@@ -39,10 +39,10 @@ def clip_like_numpy(x: Any, low: float, high: float) -> Any:
 
 
 def _coordinates(vehicle: Vehicle, lane: Any) -> tuple[float, float]:
-    cached = getattr(vehicle.road, "_coordinates", None)
-    if cached is None:
+    frame_cached = getattr(vehicle.road, "_coordinates", None)  # a FastRoad's per-frame cache
+    if frame_cached is None:
         return lane.local_coordinates(vehicle.position)
-    return cached(lane, vehicle)
+    return frame_cached(lane, vehicle)
 
 
 def integrate(vehicle: Vehicle, dt: float) -> None:
@@ -179,7 +179,7 @@ class FastIDMVehicle(_FastControlledVehicle, IDMVehicle):
         Vehicle.act(self, action)
 
     def acceleration(self, ego_vehicle: Any, front_vehicle: Any = None, rear_vehicle: Any = None) -> float:
-        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+        if not ego_vehicle or (type(ego_vehicle) not in _FAST_TYPES and not isinstance(ego_vehicle, Vehicle)):
             return 0
         ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
         if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
@@ -213,4 +213,4 @@ FAST_VEHICLE_CLASSES: dict[type, type] = {
     IDMVehicle: FastIDMVehicle,
 }
 # Classes whose lane update FastRoad may do for all vehicles at once.
-DEFERRABLE = frozenset(FAST_VEHICLE_CLASSES.values())
+DEFERRABLE = _FAST_TYPES = frozenset(FAST_VEHICLE_CLASSES.values())

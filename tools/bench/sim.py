@@ -4,8 +4,9 @@
 
 Exactness: `--exact-episodes` highway-fast episodes driven by the rule expert on both cores, compared
 step by step (observation bytes, rewards, flags, info, every vehicle's state). Speed: for each scenario,
-stock and fast episodes of the same seeds alternate in one process (random meta-actions then the rule
-expert), so the ratio fast/stock is measured side by side. Appends to docs/RESULTS.md (--no-write to print).
+stock and fast episodes of the same seeds alternate in one process (the rule expert, then random
+meta-actions), so the ratio fast/stock is measured side by side. The clock runs inside `reset` and
+`step` only: the simulator's time, not the driver's. Appends to docs/RESULTS.md (--no-write to print).
 """
 
 from __future__ import annotations
@@ -21,8 +22,29 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 
 import drive  # noqa: E402
-from drive.envs import SCENARIOS, ScenarioConfig  # noqa: E402
+import numpy as np  # noqa: E402
+from drive.envs import SCENARIOS, ScenarioConfig, make_env  # noqa: E402
+from drive.experts import make_expert  # noqa: E402
 from test_sim import _episode  # noqa: E402  (the tests' own step-by-step record)
+
+
+def _timed_episode(scenario: ScenarioConfig, seed: int, driver: str) -> tuple[float, int]:
+    """Seconds spent in the env's reset and step over one episode, and the number of steps."""
+    env = make_env(scenario)
+    rng = np.random.default_rng(seed)
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    seconds = time.perf_counter() - start
+    expert = make_expert(driver, scenario, env, rng=rng) if driver != "random" else None
+    steps, done = 0, False
+    while not done:
+        action = expert.predict(obs, deterministic=True)[0] if expert else int(rng.integers(env.action_space.n))
+        start = time.perf_counter()
+        obs, _, terminated, truncated, _ = env.step(action)
+        seconds += time.perf_counter() - start
+        steps, done = steps + 1, terminated or truncated
+    env.close()
+    return seconds, steps
 
 
 def main() -> None:
@@ -40,10 +62,9 @@ def main() -> None:
         for seed in range(args.speed_episodes):
             driver = "random" if seed % 2 else "rule"
             for sim in ("stock", "fast"):
-                start = time.perf_counter()
-                record = _episode(ScenarioConfig(name=name, sim=sim), 9_000_000 + seed, driver)
-                seconds[sim] += time.perf_counter() - start
-                steps[sim] += len(record) - 1
+                episode_seconds, episode_steps = _timed_episode(ScenarioConfig(name=name, sim=sim), 9_000_000 + seed, driver)
+                seconds[sim] += episode_seconds
+                steps[sim] += episode_steps
         rates = {sim: steps[sim] / seconds[sim] for sim in seconds}
         lines.append(f"| {name} | {args.speed_episodes} | {rates['stock']:.1f} | {rates['fast']:.1f} | "
                      f"{rates['fast'] / rates['stock']:.2f}x |")
