@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from drive.dataset import DatasetError, Demonstrations, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
-from drive.policies import Algorithm, Network, PolicyError, new_model, save_policy
+from drive.policies import Algorithm, Network, PolicyError, new_model, save_policy, set_training_threads
 from drive.runs import provenance
 
 logger = logging.getLogger(__name__)
@@ -191,6 +191,7 @@ def fit_policy(
         sb3_logger: an SB3 Logger; scalars go under `{log_prefix}/...`.
         checkpoint: file to save after every epoch and to resume from, if it exists.
     """
+    set_training_threads()
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
     train_idx, val_idx = _split(episode_index, config.val_fraction, rng)

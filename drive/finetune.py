@@ -42,6 +42,7 @@ from drive.policies import (
     new_model,
     read_card,
     save_policy,
+    set_training_threads,
 )
 from drive.runs import identity, provenance, write_csv, write_json
 from drive.seeding import SEED_RANGES
@@ -342,6 +343,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         state = saved
     elif out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} exists and is not a fine-tuning run: choose another --out or pass --overwrite")
+    set_training_threads()
     probe = make_env(config.scenario)
     pretrained = None
     if config.init is not None:

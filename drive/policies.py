@@ -32,6 +32,24 @@ class PolicyError(ValueError):
     """A policy that cannot be loaded or does not fit the scenario; the message says what to do."""
 
 
+# drive's networks are small: a gradient step costs per-operation overhead that more intra-op threads
+# do not shrink, and with rollout workers on the other cores they wait on each other (tools/bench/threads.py).
+TORCH_THREADS_VARIABLE = "DRIVE_TORCH_THREADS"
+
+
+def set_training_threads() -> int:
+    """Give torch one intra-op thread, or $DRIVE_TORCH_THREADS; returns the number set."""
+    import os
+
+    import torch
+
+    value = os.environ.get(TORCH_THREADS_VARIABLE, "1")
+    if not value.isdigit() or int(value) < 1:
+        raise PolicyError(f"{TORCH_THREADS_VARIABLE}={value!r} is not a thread count: set it to a whole number >= 1")
+    torch.set_num_threads(int(value))
+    return int(value)
+
+
 # Hidden layers of the policy and value/Q heads for the kinematics observation.
 MLP_LAYERS = (256, 256)
 Network = Literal["attention", "mlp"]

@@ -146,3 +146,19 @@ def test_check_demonstrations_names_the_mismatch(datasets):
     empty = type(demos)(**{**demos.__dict__, "observations": demos.observations[:0], "actions": demos.actions[:0]})
     with pytest.raises(DatasetError, match="no frames"):
         check_demonstrations(empty, scenario, env, "ppo", "data")
+
+
+def test_training_uses_one_torch_thread_unless_told(monkeypatch):
+    from drive.policies import set_training_threads
+
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.delenv("DRIVE_TORCH_THREADS", raising=False)
+        assert set_training_threads() == 1 and torch.get_num_threads() == 1
+        monkeypatch.setenv("DRIVE_TORCH_THREADS", "2")
+        assert set_training_threads() == 2 and torch.get_num_threads() == 2
+        monkeypatch.setenv("DRIVE_TORCH_THREADS", "many")
+        with pytest.raises(PolicyError, match="DRIVE_TORCH_THREADS='many'"):
+            set_training_threads()
+    finally:
+        torch.set_num_threads(before)
