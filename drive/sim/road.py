@@ -16,6 +16,7 @@ that stock would pick.
 
 from __future__ import annotations
 
+import bisect
 from typing import Any
 
 import numpy as np
@@ -51,6 +52,7 @@ class FastRoad(Road):
         self._frame_coordinates: dict[tuple[int, int], tuple[float, float]] = {}
         self._frame_neighbours: dict[Any, tuple[Any, Any]] = {}
         self._frame_members: dict[int, list[tuple[Any, float]]] = {}
+        self._frame_sorted_members: dict[int, tuple[list[float], list[Any]]] = {}
         self._frame_objects: tuple[list[Any], np.ndarray] | None = None
 
     def _road_objects(self) -> tuple[list[Any], np.ndarray]:
@@ -168,6 +170,45 @@ class FastRoad(Road):
             cache[id(lane)] = found
         return found
 
+    def _sorted_members(self, lane: Any) -> tuple[list[float], list[Any]]:
+        """The lane's members sorted by (longitudinal coordinate, road order), NaN coordinates left out."""
+        found = self._frame_sorted_members.get(id(lane))
+        if found is None:
+            ranked = sorted(
+                ((s_v, n, v) for n, (v, s_v) in enumerate(self._lane_members(lane)) if s_v == s_v),
+                key=lambda entry: (entry[0], entry[1]),
+            )
+            found = self._frame_sorted_members[id(lane)] = ([e[0] for e in ranked], [e[2] for e in ranked])
+        return found
+
+    def _sorted_neighbours(self, lane: Any, vehicle: Any, s: float) -> tuple[Any, Any]:
+        """Stock's one-lane search by bisection: the leader is the smallest coordinate >= s (ties: the last
+        in road order), the follower the largest < s (ties: the first), the vehicle itself skipped."""
+        keys, members = self._sorted_members(lane)
+        split = bisect.bisect_left(keys, s)
+        v_front = v_rear = None
+        i = split
+        while i < len(keys) and v_front is None:
+            end = i
+            while end + 1 < len(keys) and keys[end + 1] == keys[i]:
+                end += 1
+            for k in range(end, i - 1, -1):
+                if members[k] is not vehicle:
+                    v_front = members[k]
+                    break
+            i = end + 1
+        i = split - 1
+        while i >= 0 and v_rear is None:
+            start = i
+            while start - 1 >= 0 and keys[start - 1] == keys[i]:
+                start -= 1
+            for k in range(start, i + 1):
+                if members[k] is not vehicle:
+                    v_rear = members[k]
+                    break
+            i = start - 1
+        return v_front, v_rear
+
     def close_objects_to(
         self,
         vehicle: Any,
@@ -239,6 +280,8 @@ class FastRoad(Road):
                     else:
                         continue
                     lanes_offsets.append((prev_lane, -prev_lane.length))
+        if len(lanes_offsets) == 1 and s == s:
+            return self._sorted_neighbours(lane, vehicle, s)
         if len(lanes_offsets) == 1:
             # One lane: the same candidates, in the same order, as stock's loop below would visit.
             for v, s_v in self._lane_members(lane):

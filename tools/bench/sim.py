@@ -6,7 +6,8 @@ Exactness: `--exact-episodes` highway-fast episodes driven by the rule expert on
 step by step (observation bytes, rewards, flags, info, every vehicle's state). Speed: for each scenario,
 stock and fast episodes of the same seeds alternate in one process (the rule expert, then random
 meta-actions), so the ratio fast/stock is measured side by side. The clock runs inside `reset` and
-`step` only: the simulator's time, not the driver's. Appends to docs/RESULTS.md (--no-write to print).
+`step` only, the simulator's time and not the driver's, and it is this process's CPU time: on a shared
+machine, wall time also counts the moments other processes held the core. Appends to docs/RESULTS.md (--no-write to print).
 """
 
 from __future__ import annotations
@@ -32,16 +33,16 @@ def _timed_episode(scenario: ScenarioConfig, seed: int, driver: str) -> tuple[fl
     """Seconds spent in the env's reset and step over one episode, and the number of steps."""
     env = make_env(scenario)
     rng = np.random.default_rng(seed)
-    start = time.perf_counter()
+    start = time.process_time()
     obs, _ = env.reset(seed=seed)
-    seconds = time.perf_counter() - start
+    seconds = time.process_time() - start
     expert = make_expert(driver, scenario, env, rng=rng) if driver != "random" else None
     steps, done = 0, False
     while not done:
         action = expert.predict(obs, deterministic=True)[0] if expert else int(rng.integers(env.action_space.n))
-        start = time.perf_counter()
+        start = time.process_time()
         obs, _, terminated, truncated, _ = env.step(action)
-        seconds += time.perf_counter() - start
+        seconds += time.process_time() - start
         steps, done = steps + 1, terminated or truncated
     env.close()
     return seconds, steps
@@ -56,7 +57,7 @@ def main() -> None:
     lines = [f"## Fast simulation core ({datetime.date.today()}, {platform.node()}, {os.cpu_count()} CPUs)", "",
              f"`python tools/bench/sim.py --exact-episodes {args.exact_episodes} --speed-episodes {args.speed_episodes}` "
              f"(drive {drive.__version__}, highway-env 1.12)", "",
-             "| scenario | episodes | stock steps/s | fast steps/s | fast/stock |", "|---|---|---|---|---|"]
+             "| scenario | episodes | stock steps per CPU s | fast steps per CPU s | fast/stock |", "|---|---|---|---|---|"]
     for name in SCENARIOS:
         seconds, steps = {"stock": 0.0, "fast": 0.0}, {"stock": 0, "fast": 0}
         for seed in range(args.speed_episodes):
