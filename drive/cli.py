@@ -48,7 +48,8 @@ def _field_docs(cls: type) -> dict[str, str]:
     for node, following in zip(body, body[1:]):
         if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
             if isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
-                docs[node.target.id] = " ".join(str(following.value.value).split())
+                # argparse %-formats help texts: a literal "1%" must reach it as "1%%".
+                docs[node.target.id] = " ".join(str(following.value.value).split()).replace("%", "%%")
     return docs
 
 

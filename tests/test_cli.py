@@ -25,6 +25,24 @@ def test_help_explains_every_option():
     assert "m/s" in out and "default" in out
 
 
+def test_every_subcommand_help_renders():
+    import argparse
+
+    from drive.cli import build_parser
+
+    def walk(parser, name):
+        text = parser.format_help()  # argparse %-formats every help text here
+        assert "usage:" in text, name
+        yield name
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub_name, sub in action.choices.items():
+                    yield from walk(sub, f"{name} {sub_name}")
+
+    names = list(walk(build_parser(), "drive"))
+    assert {"drive eval", "drive collect", "drive train bc", "drive finetune", "drive pipeline"} <= set(names)
+
+
 def test_collect_info_refuse_resume_overwrite(tmp_path):
     out = tmp_path / "ds"
     run("collect", "--episodes", "2", "--out", str(out), *TINY)
