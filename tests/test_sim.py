@@ -67,3 +67,30 @@ def test_collect_gives_identical_frames_with_either_core(tmp_path):
     for sim in ("stock", "fast"):
         collect(CollectConfig(scenario=TINY.replace(sim=sim), expert="rule", n_episodes=3, out=tmp_path / sim, progress=False))
     assert frames_digest(tmp_path / "stock") == frames_digest(tmp_path / "fast")
+
+
+def test_the_fast_classes_are_the_ones_simulating():
+    from drive.sim.road import FastRoad
+    from drive.sim.vehicles import FastIDMVehicle, FastMDPVehicle
+
+    fast = make_env(ScenarioConfig(name="highway-fast")).unwrapped
+    assert type(fast.road) is FastRoad and type(fast.vehicle) is FastMDPVehicle
+    assert {type(v) for v in fast.road.vehicles if v is not fast.vehicle} == {FastIDMVehicle}
+    stock = make_env(ScenarioConfig(name="highway-fast", sim="stock")).unwrapped
+    assert not any(type(v).__module__.startswith("drive") for v in stock.road.vehicles)
+
+
+def test_neighbour_search_breaks_ties_as_stock_does():
+    from highway_env.road.road import Road
+
+    env = make_env(ScenarioConfig(name="highway-fast")).unwrapped
+    road = env.road
+    # Line vehicles up in threes at identical positions: every search meets ties ahead and behind.
+    for k, vehicle in enumerate(road.vehicles):
+        lane = road.network.get_lane(("0", "1", k % 2))
+        vehicle.position = lane.position(100.0 + 10.0 * (k // 3), 0.0)
+        vehicle.lane_index, vehicle.lane = ("0", "1", k % 2), lane
+    road._forget()
+    for vehicle in road.vehicles:
+        for lane_index in (("0", "1", 0), ("0", "1", 1), ("0", "1", 2)):
+            assert road.neighbour_vehicles(vehicle, lane_index) == Road.neighbour_vehicles(road, vehicle, lane_index)
