@@ -1,15 +1,17 @@
 """Fast vehicles: highway-env's IDM, MDP and kinematic vehicles with the same arithmetic and less overhead.
 
-Each method below is the stock highway-env 1.12 method, operation for operation, except for three kinds
-of change that cannot alter a bit:
+Each method below is the stock highway-env 1.12 method, operation for operation, except for changes
+that cannot alter a bit:
 - `np.clip` on one float is numpy's own max-then-min comparison written out (`clip_like_numpy`); no
   arithmetic happens in a clip, only ufunc dispatch, which costs more than the rest of the line.
 - The bicycle-model step updates the two position components as scalars: the same products and sums,
   in the same order, as stock's two-element array expressions.
-- Lane coordinates come from the road's per-frame cache when the road is a `FastRoad`, and the lane
-  update that ends a step can be left to the road, which finds every vehicle's closest lane at once.
-Transcendental functions and dot products stay numpy calls: `math` or hand-written sums would round
-differently.
+- Values recomputed from unchanged inputs are reused: `direction` and `velocity` per heading and speed,
+  the square root of a constant, lane coordinates from the road's per-frame cache when the road is a
+  `FastRoad`. The lane update that ends a step can be left to the road, which finds every vehicle's
+  closest lane at once.
+Transcendental functions and dot products stay numpy calls: `math` or hand-written sums round
+differently (numpy's two-element dot is a fused multiply-add here).
 """
 
 from __future__ import annotations
