@@ -11,11 +11,10 @@ episodes (10 s each, with frame recording, as `drive eval` does) and reads its r
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import time
 from pathlib import Path
+
+from results_file import append, heading
 
 import drive
 from drive.envs import ScenarioConfig
@@ -59,7 +58,7 @@ def main() -> None:
     parser.add_argument("--memory-episodes", type=int, default=1000)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
-    lines = [f"## Rollout engine ({datetime.date.today()}, {platform.node()}, {os.cpu_count()} CPUs)", "",
+    lines = [heading("Rollout engine"), "",
              f"`python tools/bench/engine.py --episodes {args.episodes} --repeats {args.repeats} "
              f"--memory-episodes {args.memory_episodes}` (drive {drive.__version__}, rule expert, highway-fast)", ""]
     rates = throughput(args.episodes, args.repeats)
@@ -72,8 +71,7 @@ def main() -> None:
                  + f"; growth from episode 100 to {samples[-1][0]}: {samples[-1][1] - samples[1][1]:+.0f} MiB")
     print(lines[-1], flush=True)
     if not args.no_write:
-        with (Path(__file__).resolve().parents[2] / "docs" / "RESULTS.md").open("a") as f:
-            f.write("\n" + "\n".join(lines) + "\n")
+        append(lines)
 
 
 if __name__ == "__main__":

@@ -11,14 +11,13 @@ Appends a dated section to docs/RESULTS.md (--no-write to only print).
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
+
+from results_file import append, heading
 
 import drive
 from drive.envs import ScenarioConfig, make_env
@@ -66,7 +65,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
-    lines = [f"## Evaluation cost ({datetime.date.today()}, {platform.node()}, {os.cpu_count()} CPUs)", "",
+    lines = [heading("Evaluation cost"), "",
              f"`python tools/bench/eval_cost.py --episodes {args.episodes} --full {args.full}` (drive {drive.__version__})", ""]
     for name in ("highway-fast", "highway"):
         n = args.episodes if name == "highway-fast" else max(1, args.episodes // 10)
@@ -82,9 +81,7 @@ def main() -> None:
                      "for 1,000 episodes with the fast core)")
         print(lines[-1], flush=True)
     if not args.no_write:
-        results = Path(__file__).resolve().parents[2] / "docs" / "RESULTS.md"
-        with results.open("a") as f:
-            f.write("\n" + "\n".join(lines) + "\n")
+        append(lines)
 
 
 if __name__ == "__main__":

@@ -9,14 +9,12 @@ Appends a dated section to docs/RESULTS.md (--no-write to only print).
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from results_file import append, heading
 
 import drive
 from drive.envs import ScenarioConfig, make_env
@@ -110,12 +108,9 @@ def main() -> int:
     table = "\n".join([header, *(_format(r) for r in rows)])
     if not args.no_write:
         command = "python tools/bench/experts.py " + " ".join(sys.argv[1:])
-        machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-        section = (f"\n### Expert quality ({datetime.date.today()})\n\nCommand: `{command}`  \n"
-                   f"Machine: {machine}; drive {drive.__version__}; held-out evaluation seeds from 9,000,000.\n\n{table}\n")
-        path = Path(__file__).resolve().parents[2] / "docs" / "RESULTS.md"
-        with path.open("a") as f:
-            f.write(section)
+        append([heading("Expert quality"), "", f"Command: `{command}`  ",
+                f"{platform.machine()}, Python {platform.python_version()}; drive {drive.__version__}; "
+                "held-out evaluation seeds from 9,000,000.", "", table])
     print(table)
     return 0
 

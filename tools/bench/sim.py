@@ -13,20 +13,19 @@ machine, wall time also counts the moments other processes held the core. Append
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 
-import drive  # noqa: E402
 import numpy as np  # noqa: E402
+from results_file import append, heading  # noqa: E402
+from test_sim import _episode  # noqa: E402  (the tests' own step-by-step record)
+
+import drive  # noqa: E402
 from drive.envs import SCENARIOS, ScenarioConfig, make_env  # noqa: E402
 from drive.experts import make_expert  # noqa: E402
-from test_sim import _episode  # noqa: E402  (the tests' own step-by-step record)
 
 
 def _timed_episode(scenario: ScenarioConfig, seed: int, driver: str) -> tuple[float, int]:
@@ -54,7 +53,7 @@ def main() -> None:
     parser.add_argument("--speed-episodes", type=int, default=6)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
-    lines = [f"## Fast simulation core ({datetime.date.today()}, {platform.node()}, {os.cpu_count()} CPUs)", "",
+    lines = [heading("Fast simulation core"), "",
              f"`python tools/bench/sim.py --exact-episodes {args.exact_episodes} --speed-episodes {args.speed_episodes}` "
              f"(drive {drive.__version__}, highway-env 1.12)", "",
              "| scenario | episodes | stock steps per CPU s | fast steps per CPU s | fast/stock |", "|---|---|---|---|---|"]
@@ -79,8 +78,7 @@ def main() -> None:
               "identical step by step on both cores (targets: 7x on highway, 4x on highway-fast, 10x aimed at)."]
     print(lines[-1], flush=True)
     if not args.no_write:
-        with (Path(__file__).resolve().parents[2] / "docs" / "RESULTS.md").open("a") as f:
-            f.write("\n" + "\n".join(lines) + "\n")
+        append(lines)
 
 
 if __name__ == "__main__":

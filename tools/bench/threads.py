@@ -11,14 +11,11 @@ with 1 and 2 threads, alternating in rounds, and appends a table to docs/RESULTS
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from results_file import append, heading
 
 import drive
 from drive.envs import ScenarioConfig, make_env
@@ -70,7 +67,7 @@ def main() -> None:
                     step()
                 seconds[(name, n_threads)] += time.perf_counter() - start
     per_step = {key: value / (args.rounds * args.steps) * 1e3 for key, value in seconds.items()}
-    lines = [f"## Torch threads for training ({datetime.date.today()}, {platform.node()}, {os.cpu_count()} CPUs)", "",
+    lines = [heading("Torch threads for training"), "",
              f"`python tools/bench/threads.py --steps {args.steps} --rounds {args.rounds}` (drive {drive.__version__}, "
              f"torch {torch.__version__})", "",
              "| gradient step | 1 thread ms | 2 threads ms | 2 threads / 1 thread |", "|---|---|---|---|"]
@@ -79,8 +76,7 @@ def main() -> None:
         lines.append(f"| {name} | {one:.1f} | {two:.1f} | {two / one:.2f}x |")
         print(lines[-1], flush=True)
     if not args.no_write:
-        with (Path(__file__).resolve().parents[2] / "docs" / "RESULTS.md").open("a") as f:
-            f.write("\n" + "\n".join(lines) + "\n")
+        append(lines)
 
 
 if __name__ == "__main__":
