@@ -77,8 +77,10 @@ class FinetuneConfig:
     """Discount factor (highway-env's examples use 0.8: rewards are dense and the horizon short)."""
     critic_warmup_steps: int = 5_000
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off)."""
-    kl_weight: float = 0.0
-    """Initial weight of the KL regulariser toward the pretrained policy (PPO; 0: off)."""
+    kl_weight: float = 1.0
+    """Initial weight of the KL regulariser toward the pretrained policy (PPO; 0: off). On by default: on
+    highway-fast, PPO from DAgger without it (lr 1e-4) lost 7% of its return within 5,000 steps; with it
+    (lr 3e-5) no evaluation of 3 training seeds fell more than 2.5% (docs/RESULTS.md)."""
     kl_decay_steps: int = 50_000
     """Steps over which the KL weight decays linearly to zero."""
     demo_dataset: Path | None = None
