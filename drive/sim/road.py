@@ -134,11 +134,16 @@ class FastRoad(Road):
             distance = np.sqrt(((positions[:, None, :] - positions[None, :, :]) ** 2).sum(axis=-1))
             reach = (diagonals[:, None] + diagonals[None, :]) / 2 + speeds[:, None] * dt + _PRUNE_MARGIN_M
             candidates = np.triu(distance <= reach, k=1)
-            for i, vehicle in enumerate(vehicles):
-                for j in np.flatnonzero(candidates[i]):
-                    vehicle.handle_collisions(vehicles[j], dt)
-                for other in self.objects:
-                    vehicle.handle_collisions(other, dt)
+            if not self.objects:  # the pairs in row-major order are stock's order
+                rows, columns = np.nonzero(candidates)
+                for i, j in zip(rows.tolist(), columns.tolist(), strict=True):
+                    vehicles[i].handle_collisions(vehicles[j], dt)
+            else:
+                for i, vehicle in enumerate(vehicles):
+                    for j in np.flatnonzero(candidates[i]):
+                        vehicle.handle_collisions(vehicles[j], dt)
+                    for other in self.objects:
+                        vehicle.handle_collisions(other, dt)
         self._forget()
 
     def _lane_members(self, lane: Any) -> list[tuple[Any, float]]:
