@@ -147,15 +147,37 @@ def _augment(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     return (shifted * gain).clamp(0, 255).to(torch.uint8)
 
 
-def _nll_terms(model: Any, algorithm: Algorithm, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-sample log-likelihood of the actions and the policy's entropy (estimate, for SAC's squashed Gaussian)."""
+# SAC's actor is a tanh-squashed Gaussian whose std depends on the state. Fitting it by plain likelihood
+# fails: each sample can buy down its loss by shrinking its own std, so the mean's gradient weighs the
+# samples it already fits most (Seitzer et al. 2022, arXiv 2203.09168). On 200 pursuit episodes that left
+# 40x the action error of PPO's state-independent std. drive fits SAC's actor by beta-NLL: each sample's
+# Gaussian log-likelihood in the pre-squash space, weighted by its (detached) variance to the power beta.
+_BETA_NLL = 0.5
+_BC_LOG_STD_MIN = -5.0  # a floor on the std the loss sees, so near-constant actions stay well conditioned
+# +-1 has zero density under tanh; demonstrations hold actions on the bounds (full braking).
+_SQUASH_EPS = 1e-2
+
+
+def _nll_terms(
+    model: Any, algorithm: Algorithm, obs: torch.Tensor, actions: torch.Tensor, *, for_training: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample log-likelihood of the actions and the policy's entropy (an estimate for SAC).
+
+    For SAC the likelihood is the Gaussian's in the pre-squash space (the tanh Jacobian is a constant of
+    the data): beta-weighted with `for_training`, the loss the gradient steps follow; otherwise plain, a
+    scale that does not drift as the stds shrink, so validation loss can stop training.
+    """
     if algorithm == "ppo":
         _, log_prob, entropy = model.policy.evaluate_actions(obs, actions)
         return log_prob, entropy
     actor = model.actor
     mean, log_std, kwargs = actor.get_action_dist_params(obs)
+    log_std = log_std.clamp(min=_BC_LOG_STD_MIN)
+    pre_squash = torch.atanh(actions.clamp(-1 + _SQUASH_EPS, 1 - _SQUASH_EPS))
+    gaussian = torch.distributions.Normal(mean, log_std.exp())
+    weight = log_std.detach().mul(2 * _BETA_NLL).exp() if for_training else 1.0  # variance ** beta
+    log_prob = (weight * gaussian.log_prob(pre_squash)).sum(dim=1)
     distribution = actor.action_dist.proba_distribution(mean, log_std, **kwargs)
-    log_prob = distribution.log_prob(actions.clamp(-1 + 1e-6, 1 - 1e-6))  # tanh-squashed: +-1 has zero density
     _, sample_log_prob = distribution.log_prob_from_params(mean, log_std, **kwargs)
     return log_prob, -sample_log_prob
 
@@ -242,7 +264,7 @@ def fit_policy(
             obs = obs_all[batch]
             if image and config.augment:
                 obs = _augment(obs, generator)
-            log_prob, entropy = _nll_terms(model, algorithm, obs, act_all[batch])
+            log_prob, entropy = _nll_terms(model, algorithm, obs, act_all[batch], for_training=True)
             loss = -log_prob.mean() - config.ent_weight * entropy.mean()
             if config.l2_weight:
                 loss = loss + config.l2_weight * sum((p**2).sum() for p in network.parameters())

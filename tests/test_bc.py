@@ -162,3 +162,14 @@ def test_training_uses_one_torch_thread_unless_told(monkeypatch):
             set_training_threads()
     finally:
         torch.set_num_threads(before)
+
+
+def test_sac_actor_fits_demonstrations_about_as_closely_as_ppo(datasets, tmp_path):
+    # SAC's state-dependent std must not let the fit trade the mean for shrinking stds (beta-NLL).
+    fit = FitConfig(n_epochs=25, batch_size=32, patience=25, val_fraction=0.25)
+    mse = {}
+    for algorithm in ("ppo", "sac"):
+        config = BCConfig(dataset=datasets["continuous"], out=tmp_path / algorithm, algorithm=algorithm, fit=fit, progress=False)
+        mse[algorithm] = train_bc(config).fit.val_action_mse
+    # Measured on this fixture: plain likelihood 3.0x PPO's error, beta-NLL 0.4x.
+    assert mse["sac"] <= 1.5 * mse["ppo"], mse
