@@ -78,7 +78,8 @@ class FinetuneConfig:
     critic_warmup_steps: int = 5_000
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off)."""
     kl_weight: float = 1.0
-    """Initial weight of the KL regulariser toward the pretrained policy (PPO; 0: off). On by default: on
+    """Initial weight of the regulariser toward the pretrained policy (0: off): for PPO the KL divergence,
+    for SAC the squared distance between the two actors' actions on replay states. On by default: on
     highway-fast, PPO from DAgger without it (lr 1e-4) lost 7% of its return within 5,000 steps; with it
     (lr 3e-5) no evaluation of 3 training seeds fell more than 2.5% (docs/RESULTS.md)."""
     kl_decay_steps: int = 50_000
@@ -200,13 +201,34 @@ def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], ba
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Guard(BaseCallback):
-        """Progress, the KL regulariser (PPO), and the periodic evaluations with checkpoints."""
+        """Progress, the regulariser toward the pretrained policy, and the periodic evaluations with checkpoints."""
 
         def _on_step(self) -> bool:
             bar.update(self.num_timesteps - bar.n)
+            if config.algorithm == "sac" and reference is not None:
+                self._pull_sac_actor()
             if self.num_timesteps >= state["next_eval"]:
                 _evaluate_now(config, self.model, state)
             return True
+
+        def _pull_sac_actor(self) -> None:
+            """SAC: one extra actor step on replay states toward the pretrained actor's actions (a BC term,
+            as in TD3+BC): squashed Gaussians have no closed-form KL, and a KL to a near-deterministic
+            BC actor would fight SAC's entropy target."""
+            weight = _kl_weight(config, self.num_timesteps)
+            actor = self.model.actor
+            buffer = self.model.replay_buffer
+            if weight <= 0 or buffer.size() == 0 or not any(p.requires_grad for p in actor.parameters()):
+                return
+            states = buffer.sample(config.batch_size, env=self.model._vec_normalize_env).observations
+            with torch.no_grad():
+                target = reference.actor._predict(states, deterministic=True)
+            loss = weight * ((actor._predict(states, deterministic=True) - target) ** 2).sum(dim=1).mean()
+            actor.optimizer.zero_grad()
+            loss.backward()
+            actor.optimizer.step()
+            self.logger.record("finetune/kl_weight", weight)
+            self.logger.record("finetune/bc_loss", float(loss.detach()))
 
         def _on_rollout_end(self) -> None:
             actor_moves = any(p.requires_grad for p in _actor_parameters(self.model, config.algorithm))

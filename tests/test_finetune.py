@@ -77,6 +77,9 @@ def test_sac_starts_from_the_bc_actor_with_demonstrations(policies, tmp_path):
     bc = SAC.load(policies["sac-bc"] / "model.zip").actor.state_dict()
     assert all(torch.equal(start[k], bc[k]) for k in bc)
     SAC.load(out / "model.zip")
+    # After the warm-up the actor moves, and the BC pull toward the pretrained actor with it.
+    logged = list(csv.DictReader((out / "logs" / "progress.csv").open()))
+    assert any(row.get("finetune/bc_loss") not in (None, "") for row in logged)
 
 
 def test_demo_buffer_mixes_at_the_fixed_ratio():
