@@ -32,8 +32,8 @@ class PolicyError(ValueError):
     """A policy that cannot be loaded or does not fit the scenario; the message says what to do."""
 
 
-# drive's networks are small: a gradient step costs per-operation overhead that more intra-op threads
-# do not shrink, and with rollout workers on the other cores they wait on each other (tools/bench/threads.py).
+# drive's networks are small: with rollout workers on the other cores, two intra-op threads made a gradient
+# step 3-8x slower; alone on the machine they make it 12-24% faster (tools/bench/threads.py).
 TORCH_THREADS_VARIABLE = "DRIVE_TORCH_THREADS"
 
 
