@@ -213,8 +213,7 @@ def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], ba
 
         def _pull_sac_actor(self) -> None:
             """SAC: one extra actor step on replay states toward the pretrained actor's actions (a BC term,
-            as in TD3+BC): squashed Gaussians have no closed-form KL, and a KL to a near-deterministic
-            BC actor would fight SAC's entropy target."""
+            as in TD3+BC). A KL to the BC actor, whose stds are tiny, would fight SAC's entropy target."""
             weight = _kl_weight(config, self.num_timesteps)
             actor = self.model.actor
             buffer = self.model.replay_buffer
