@@ -42,6 +42,7 @@ bench: install
 	$(PY) tools/bench/eval_cost.py
 	$(PY) tools/bench/engine.py
 	$(PY) tools/bench/sim.py
+	$(PY) tools/bench/threads.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache
