@@ -25,7 +25,7 @@ from highway_env.road.road import Road
 from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-from drive.sim.vehicles import DEFERRABLE
+from drive.sim.vehicles import FAST_TYPES
 
 # Added to stock's pre-check radius before a pair is discarded, so rounding can never discard a pair stock
 # would examine.
@@ -119,7 +119,7 @@ class FastRoad(Road):
             super().step(dt)
             self._forget()
             return
-        if not self.record_history and vehicles and all(type(v) in DEFERRABLE for v in vehicles):
+        if not self.record_history and vehicles and all(type(v) in FAST_TYPES for v in vehicles):
             # Stepping a vehicle reads only its own state, so the lane updates can wait for the last one.
             for vehicle in vehicles:
                 vehicle.integrate(dt)

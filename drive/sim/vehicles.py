@@ -181,7 +181,7 @@ class FastIDMVehicle(_FastControlledVehicle, IDMVehicle):
         Vehicle.act(self, action)
 
     def acceleration(self, ego_vehicle: Any, front_vehicle: Any = None, rear_vehicle: Any = None) -> float:
-        if not ego_vehicle or (type(ego_vehicle) not in _FAST_TYPES and not isinstance(ego_vehicle, Vehicle)):
+        if not ego_vehicle or (type(ego_vehicle) not in FAST_TYPES and not isinstance(ego_vehicle, Vehicle)):
             return 0
         ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
         if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
@@ -214,5 +214,5 @@ FAST_VEHICLE_CLASSES: dict[type, type] = {
     MDPVehicle: FastMDPVehicle,
     IDMVehicle: FastIDMVehicle,
 }
-# Classes whose lane update FastRoad may do for all vehicles at once.
-DEFERRABLE = _FAST_TYPES = frozenset(FAST_VEHICLE_CLASSES.values())
+# The fast classes: known to be vehicles, and to leave their lane update to FastRoad when it asks.
+FAST_TYPES = frozenset(FAST_VEHICLE_CLASSES.values())
