@@ -72,7 +72,7 @@ class DAggerConfig:
     beta_value: float = 0.5
     """Decay factor of the exponential schedule, or the constant beta."""
     n_eval_episodes: int = 100
-    """Held-out episodes of each round's closed-loop evaluation."""
+    """Validation episodes of each round's closed-loop evaluation (seeds no report uses)."""
     fit: FitConfig = field(default_factory=FitConfig)
     n_workers: int = 1
     """Worker processes for rollouts and evaluation."""
@@ -271,7 +271,8 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         eval_dir = round_dir / "eval"
         summary = evaluate(EvalConfig(
             scenario=config.scenario, policies=(str(round_dir),), n_episodes=config.n_eval_episodes, out=eval_dir,
-            n_workers=config.n_workers, autonomy_mode="counting", n_videos=0, overwrite=True, progress=False,
+            n_workers=config.n_workers, autonomy_mode="counting", n_videos=0, seed_range="validation", overwrite=True,
+            progress=False,
             backend=config.backend, ray_address=config.ray_address, reference_cache=out / "reference-distances.json",
         )).summary["policies"][round_dir.name]
         row = {

@@ -39,7 +39,7 @@ from drive.policies import PolicySource
 from drive.report import write_report
 from drive.rollout import Backend, Episode, ExpertSource, run_episodes
 from drive.runs import provenance, write_json
-from drive.seeding import scenario_seeds
+from drive.seeding import SeedUse, scenario_seeds
 
 logger = logging.getLogger(__name__)
 
@@ -59,7 +59,9 @@ class EvalConfig:
     n_episodes: int = 1000
     """Held-out episodes per policy (about 1,000 tell a 1% from a 3% collision rate apart)."""
     first_seed: int = 0
-    """Offset into the evaluation seed range (9,000,000 + offset); every policy drives the same seeds."""
+    """Offset into the seed range (9,000,000 + offset for eval); every policy drives the same seeds."""
+    seed_range: SeedUse = "eval"
+    """eval (held-out seeds, for reports) or validation (for choosing checkpoints while training)."""
     out: Path = Path("reports/eval")
     """Report folder."""
     n_workers: int = 1
@@ -103,6 +105,7 @@ class EvalConfig:
             "policies": list(self.policies),
             "n_episodes": self.n_episodes,
             "first_seed": self.first_seed,
+            "seed_range": self.seed_range,
             "autonomy_mode": self.autonomy_mode,
             "metrics": self.metrics.to_dict(),
             "drive_version": drive.__version__,
@@ -247,7 +250,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
     for spec in config.policies:
         PolicySource(spec).validate(config.scenario)
     work = _prepare(config)
-    seeds = scenario_seeds("eval", config.first_seed, config.n_episodes)
+    seeds = scenario_seeds(config.seed_range, config.first_seed, config.n_episodes)
     start = time.monotonic()
     modes = ["counting", "takeover"] if config.autonomy_mode == "both" else [config.autonomy_mode]
     taken: set[str] = set()

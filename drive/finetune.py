@@ -8,8 +8,8 @@ DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an 
   linearly to zero, applied as extra gradient steps after each PPO update;
 - for SAC, a replay buffer seeded with the demonstrations and sampled at a fixed demo/online ratio (RLPD,
   Ball et al. 2023).
-Training evaluates on held-out seeds with `drive eval`'s metrics every `eval_every` steps, keeps the best
-model, checkpoints, and resumes from the last checkpoint.
+Training evaluates with `drive eval`'s metrics every `eval_every` steps on validation seeds, never on the
+held-out seeds of reports; it keeps the best model, checkpoints, and resumes from the last checkpoint.
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ class FinetuneConfig:
     eval_every: int = 10_000
     """Evaluate (and checkpoint) every this many environment steps."""
     n_eval_episodes: int = 50
-    """Held-out episodes per evaluation."""
+    """Validation episodes per evaluation (seeds no report uses)."""
     n_eval_workers: int = 2
     """Worker processes for the evaluations."""
     overwrite: bool = False
@@ -269,7 +269,7 @@ def _kl_weight(config: FinetuneConfig, step: int) -> float:
 
 
 def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> None:
-    """Evaluate the current model on held-out seeds; checkpoint it; keep it if it is the best so far."""
+    """Evaluate the current model on validation seeds; checkpoint it; keep it if it is the best so far."""
     out = Path(config.out)
     step = int(model.num_timesteps)
     checkpoint = out / "checkpoints" / f"step-{step}"
@@ -278,7 +278,7 @@ def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> 
     summary = evaluate(EvalConfig(
         scenario=config.scenario, policies=(str(checkpoint),), n_episodes=config.n_eval_episodes,
         out=checkpoint / "eval", n_workers=config.n_eval_workers, autonomy_mode="counting", n_videos=0,
-        overwrite=True, progress=False, reference_cache=out / "reference-distances.json",
+        seed_range="validation", overwrite=True, progress=False, reference_cache=out / "reference-distances.json",
     )).summary["policies"][checkpoint.name]
     row = {
         "step": step, "return_mean": summary["return_mean"], "return_ci_low": summary["return_ci"][0],

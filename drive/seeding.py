@@ -1,19 +1,21 @@
 """Scenario seeds as data: fixed, disjoint ranges per use, so every stage and policy sees the traffic it should.
 
 A dataset collected with `--seed 0 --episodes 200` drives training seeds 0..199; evaluation always
-draws from the held-out range, which no demonstration, DAgger round or RL run ever touches.
+draws from the held-out range, which no demonstration, DAgger round or RL run ever touches. Training
+picks its checkpoints on the validation range, so a report on the held-out range carries no selection bias.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-SeedUse = Literal["train", "dagger", "rl", "eval"]
+SeedUse = Literal["train", "dagger", "rl", "validation", "eval"]
 
 SEED_RANGES: dict[str, range] = {
     "train": range(1_000_000),
     "dagger": range(1_000_000, 2_000_000),
     "rl": range(2_000_000, 3_000_000),
+    "validation": range(8_000_000, 9_000_000),
     "eval": range(9_000_000, 10_000_000),
 }
 

@@ -1,6 +1,7 @@
 """Fine-tuning: BC weights in, the guards, the demo buffer, periodic evaluation, bad input."""
 
 import csv
+import json
 import os
 import pickle
 import subprocess
@@ -16,6 +17,7 @@ from drive.bc import BCConfig, FitConfig, train_bc
 from drive.collect import CollectConfig, collect
 from drive.envs import ScenarioConfig
 from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _set_actor_frozen, finetune
+from drive.seeding import SEED_RANGES
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 TINY = ScenarioConfig(name="highway-fast", duration_s=6)
@@ -54,6 +56,10 @@ def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_
     PPO.load(tmp_path / "ppo" / "model.zip")
     logged = (tmp_path / "ppo" / "logs" / "progress.csv").read_text().splitlines()[0]
     assert "eval/return_mean" in logged and "finetune/kl_weight" in logged
+    # Checkpoints are chosen on validation seeds, so a report on the held-out seeds carries no selection bias.
+    chosen_on = json.loads((tmp_path / "ppo" / "checkpoints" / "step-0" / "eval" / "summary.json").read_text())["seeds"]
+    assert all(seed in SEED_RANGES["validation"] for seed in chosen_on)
+    assert not any(seed in SEED_RANGES["eval"] for seed in chosen_on)
 
 
 def test_critic_warmup_freezes_only_the_actor(policies):
