@@ -26,6 +26,7 @@ from drive.runs import provenance, write_json
 logger = logging.getLogger(__name__)
 
 STAGE_FILE = "stage.json"
+HEADLINE_FILE = "headline.md"
 
 
 @dataclass(frozen=True)
@@ -192,9 +193,52 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         compare_reports(reports, final, overwrite=True, across_action_kinds=True)
     else:
         _copy_report(reports[0], final)
+    specs = [spec for track in policies.values() for spec in track]
+    (root / HEADLINE_FILE).write_text(headline_table(json.loads((final / "summary.json").read_text()), specs))
     write_json(root / "pipeline.json", {"stages": runner.keys, "seconds": runner.timings, "skipped": runner.skipped,
-                                        "report": str(final)})
+                                        "report": str(final), "headline": str(root / HEADLINE_FILE)})
     return final
+
+
+def _environment_steps(spec: str) -> str:
+    """What a policy cost in environment steps: RL steps, and the expert-labelled frames it imitated."""
+    from drive.policies import read_card
+
+    path = Path(spec.partition("=")[2]) if "=" in spec else None
+    card = read_card(path) if path is not None else {}
+    if not card:
+        return "- (expert)"
+    labelled = (card.get("dataset") or {}).get("frames")
+    imitation = f"{labelled:,} expert-labelled" if labelled else ""
+    if card.get("kind") != "finetune":
+        return imitation
+    training = card["training"]
+    rl = f"{training['total_timesteps']:,} RL (best at {card['best']['step']:,})"
+    return f"{rl} + {imitation}" if imitation else rl
+
+
+def headline_table(summary: dict[str, Any], specs: list[str]) -> str:
+    """The headline results as Markdown: every policy on the same held-out seeds, each figure with its 95% interval."""
+    def cell(stats: dict[str, Any], key: str, scale: float = 1.0, unit: str = "", digits: int = 2) -> str:
+        low, high = stats[f"{key.removesuffix('_mean')}_ci"]
+        return f"{scale * stats[key]:.{digits}f}{unit} [{scale * low:.{digits}f}, {scale * high:.{digits}f}]"
+
+    first, last = summary["seeds"]
+    lines = [
+        f"Held-out seeds {first}-{last} ({last - first + 1} episodes per policy) on {summary['scenario']}; "
+        "95% intervals (Wilson for rates, bootstrap for means). Returns sum rewards per decision, so the "
+        "discrete track (meta-actions) and the continuous one (acceleration and steering) are compared within "
+        "their own track only.",
+        "",
+        "| policy | environment steps | collision rate | return | score | autonomy | graded comfort |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for spec, (label, stats) in zip(specs, summary["policies"].items(), strict=True):
+        lines.append(f"| {label} | {_environment_steps(spec)} | {cell(stats, 'collision_rate', 100, '%', 1)} | "
+                     f"{cell(stats, 'return_mean')} | "
+                     f"{cell(stats, 'score', digits=3)} | {cell(stats, 'autonomy_pct', unit='%', digits=1)} | "
+                     f"{cell(stats, 'comfort_pct', unit='%', digits=1)} |")
+    return "\n".join(lines) + "\n"
 
 
 def _copy_report(source: Path, target: Path) -> None:

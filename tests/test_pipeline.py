@@ -93,6 +93,17 @@ def test_the_pipeline_produces_one_report_of_every_policy(pipeline):
     assert recorded["config"]["name"] == "tiny" and "versions" in recorded and "git_commit" in recorded
 
 
+def test_the_headline_table_names_each_policy_with_what_it_cost(pipeline):
+    _, run_dir = pipeline
+    rows = [line for line in (run_dir / "headline.md").read_text().splitlines() if line.startswith("| ")][1:]
+    steps = {row.split(" | ")[0].lstrip("| "): row.split(" | ")[1] for row in rows}
+    assert list(steps) == ["rule", "bc", "dagger", "ppo-finetuned", "ppo-scratch",
+                           "pursuit", "bc-continuous", "sac-finetuned", "sac-scratch"]
+    assert steps["rule"] == "- (expert)" and steps["bc"].endswith("expert-labelled")
+    assert "RL" in steps["ppo-finetuned"] and "expert-labelled" in steps["ppo-finetuned"]
+    assert "RL" in steps["sac-scratch"] and "expert-labelled" not in steps["sac-scratch"]
+
+
 def test_a_rerun_skips_every_stage(pipeline):
     config, run_dir = pipeline
     result = run(config, run_dir)
