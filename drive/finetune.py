@@ -389,9 +389,13 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             else:
                 model.actor.load_state_dict(pretrained.actor.state_dict())
     if config.algorithm == "sac" and config.demo_ratio > 0:
-        source = config.demo_dataset or (Path(read_card(Path(config.init)).get("dataset", {}).get("path", "")) if config.init else None)
+        recorded = read_card(Path(config.init)).get("dataset", {}).get("path") if config.init else None
+        source = config.demo_dataset or recorded
         if not source or not Path(source).is_dir():
-            raise DatasetError("SAC's demo buffer needs demonstrations: pass --demo-dataset, or --demo-ratio 0")
+            # A card records its dataset's path as given at training time, often relative to another folder.
+            given_by = "--demo-dataset" if config.demo_dataset else "the init card"
+            where = f" (looked for {source}, from {given_by})" if source else ""
+            raise DatasetError(f"SAC's demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0")
         model.replay_buffer.demos = _demo_transitions(Path(source), config.scenario)
         model.replay_buffer.demo_ratio = config.demo_ratio
     model.set_logger(make_sb3_logger(out / "logs"))

@@ -4,6 +4,7 @@ import csv
 import json
 import os
 import pickle
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -109,4 +110,20 @@ def test_a_discrete_policy_into_sac_names_both(policies, tmp_path):
     )
     assert result.returncode == 2, result.stderr
     assert "PPO policy" in result.stderr and "Discrete" in result.stderr and "Box" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_missing_demo_dataset_names_where_it_was_looked_for(policies, tmp_path):
+    # Cards record the dataset path as given at training time; from another folder it may not resolve.
+    moved = tmp_path / "sac-bc"
+    shutil.copytree(policies["sac-bc"], moved)
+    card = json.loads((moved / "model_card.json").read_text())
+    card["dataset"]["path"] = "datasets/not-here"
+    (moved / "model_card.json").write_text(json.dumps(card))
+    result = subprocess.run(
+        [sys.executable, "-m", "drive", "finetune", "sac", "--init", str(moved), "--action", "continuous",
+         "--duration", "6", "--out", str(tmp_path / "x")], capture_output=True, text=True, env=ENV, check=False,
+    )
+    assert result.returncode == 2, result.stderr
+    assert "datasets/not-here" in result.stderr and "--demo-dataset" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
