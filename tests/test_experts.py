@@ -102,12 +102,36 @@ def test_value_iteration_prefers_the_safe_branch():
         ("pilot", ScenarioConfig(), "unknown expert"),
         ("pursuit", ScenarioConfig(action="discrete"), "--action continuous"),
         ("rule", ScenarioConfig(action="continuous"), "--action discrete"),
-        ("rule", ScenarioConfig(observation="image"), "image"),
+        ("planner", ScenarioConfig(observation="image"), "rule, vi, idle, random for image"),
     ],
 )
 def test_expert_must_fit_the_scenario(expert, scenario, message):
     with pytest.raises(ValueError, match=message):
         check_expert_fits(expert, scenario)
+
+
+@pytest.mark.parametrize("name, action", [("rule", "discrete"), ("pursuit", "continuous")])
+def test_an_observation_expert_drives_images_as_it_drives_kinematics(name, action):
+    # On an image scenario the expert reads the kinematics observation computed from the simulator: same
+    # seed, same decisions as on the kinematics scenario (the observation kind does not change the traffic).
+    decisions, seen = {}, {}
+    for observation in ("kinematics", "image"):
+        scenario = ScenarioConfig(name="highway-fast", observation=observation, action=action, duration_s=4)
+        env = make_env(scenario)
+        expert = make_expert(name, scenario, env, rng=np.random.default_rng(0))
+        obs, _ = env.reset(seed=5)
+        state, taken, views = None, [], []
+        for _ in range(8 if action == "continuous" else 4):
+            views.append(obs if observation == "kinematics" else expert.observation.observe())
+            act, state = expert.predict(obs, state)
+            taken.append(np.asarray(act).tolist())
+            obs, _, terminated, truncated, _ = env.step(act)
+            if terminated or truncated:
+                break
+        decisions[observation], seen[observation] = taken, np.stack(views)
+        env.close()
+    assert seen["image"].shape == seen["kinematics"].shape and np.array_equal(seen["image"], seen["kinematics"])
+    assert decisions["image"] == decisions["kinematics"]
 
 
 def test_planner_skips_meta_actions_that_would_change_nothing():

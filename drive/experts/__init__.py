@@ -2,12 +2,15 @@
 
 | name     | actions    | reads               | what it is                                              |
 |----------|------------|---------------------|---------------------------------------------------------|
-| rule     | discrete   | observation         | IDM + MOBIL + gap/TTC check, mapped to meta-actions      |
-| pursuit  | continuous | observation         | IDM + MOBIL + Stanley lateral control, rate-limited      |
+| rule     | discrete   | observation (*)     | IDM + MOBIL + gap/TTC check, mapped to meta-actions      |
+| pursuit  | continuous | observation (*)     | IDM + MOBIL + Stanley lateral control, rate-limited      |
 | planner  | discrete   | simulator (copies)  | look-ahead over meta-actions, rule driver as rollout     |
 | vi       | discrete   | simulator (TTC MDP) | value iteration on highway-env's finite MDP              |
 | idle     | both       | nothing             | keeps lane and speed                                     |
 | random   | both       | nothing             | uniform random actions                                   |
+
+(*) The kinematics observation. On an image scenario they read it through `KinematicsView`, which
+computes it from the simulator: there they are privileged, since the learner sees only images.
 """
 
 from __future__ import annotations
@@ -30,8 +33,8 @@ class ExpertSpec:
 
 
 EXPERTS: dict[str, ExpertSpec] = {
-    "rule": ExpertSpec(("discrete",), ("kinematics",), False, "IDM + MOBIL + gap/TTC check (meta-actions)"),
-    "pursuit": ExpertSpec(("continuous",), ("kinematics",), False, "IDM + MOBIL + Stanley steering"),
+    "rule": ExpertSpec(("discrete",), ("kinematics", "image"), False, "IDM + MOBIL + gap/TTC check (meta-actions)"),
+    "pursuit": ExpertSpec(("continuous",), ("kinematics", "image"), False, "IDM + MOBIL + Stanley steering"),
     "planner": ExpertSpec(("discrete",), ("kinematics",), True, "look-ahead on simulator copies"),
     "vi": ExpertSpec(("discrete",), ("kinematics", "image"), True, "value iteration on the TTC MDP"),
     "idle": ExpertSpec(("discrete", "continuous"), ("kinematics", "image"), False, "keeps lane and speed"),
@@ -51,9 +54,10 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
             f"actions: pick --action {spec.actions[0]} or one of the experts {', '.join(fitting)}"
         )
     if scenario.observation not in spec.observations:
+        fitting = [n for n, s in EXPERTS.items() if scenario.observation in s.observations and scenario.action in s.actions]
         raise ValueError(
-            f"expert {name!r} decides from the kinematics observation, not from images: "
-            "use --expert vi, idle or random for image datasets"
+            f"expert {name!r} decides from the kinematics observation of simulator copies, not from images: "
+            f"use one of the experts {', '.join(fitting)} for {scenario.observation} observations"
         )
 
 
@@ -62,14 +66,13 @@ def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.ra
     check_expert_fits(name, scenario)
     resolved = scenario.resolved()
     lanes = int(resolved.get("lanes_count", 2))
-    if name == "rule":
-        from drive.experts.rule import RuleExpert
-
-        return RuleExpert(lanes, scenario.target_speeds)
-    if name == "pursuit":
+    if name in ("rule", "pursuit"):
         from drive.experts.pursuit import PursuitExpert
+        from drive.experts.rule import RuleExpert
+        from drive.experts.view import KinematicsView
 
-        return PursuitExpert(lanes, scenario.policy_dt_s)
+        expert = RuleExpert(lanes, scenario.target_speeds) if name == "rule" else PursuitExpert(lanes, scenario.policy_dt_s)
+        return KinematicsView(expert, env, scenario) if scenario.observation == "image" else expert
     if name == "planner":
         from drive.experts.planner import PlannerExpert
         from drive.experts.rule import RuleExpert

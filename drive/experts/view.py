@@ -1,0 +1,33 @@
+"""`KinematicsView`: an observation expert (rule, pursuit) driving a scenario whose observation is images.
+
+The expert decides from the kinematics observation, so on an image scenario the view computes that
+observation from the simulator at every decision, alongside the image the learner records. It READS
+SIMULATOR STATE: the learner sees only the image stack, the expert the vehicles' states behind it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from drive.envs import ScenarioConfig
+
+
+class KinematicsView:
+    """Feeds `expert` the kinematics observation of `env`'s ego, whatever `env` itself observes."""
+
+    def __init__(self, expert: Any, env: gym.Env, scenario: ScenarioConfig) -> None:
+        from highway_env.envs.common.observation import KinematicObservation
+
+        from drive.sim import FastKinematicObservation
+
+        config = scenario.replace(observation="kinematics").to_highway_config()["observation"]
+        config.pop("type")
+        observation_class = FastKinematicObservation if scenario.sim == "fast" else KinematicObservation
+        self.expert = expert
+        self.observation = observation_class(env.unwrapped, **config)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+        """SB3's PolicyPredictor interface; `observation` (the image) is not what the expert reads."""
+        return self.expert.predict(self.observation.observe(), state, episode_start, deterministic)
