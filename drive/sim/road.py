@@ -63,8 +63,10 @@ class FastRoad(Road):
         return self._frame_objects
 
     def _lane_table(self) -> tuple[list[Any], list[Any], list[int], np.ndarray]:
-        """The network's lanes and indexes in stock's search order, and the straight lanes' geometry."""
-        table = self.__dict__.get("_lanes_in_order")
+        """The network's lanes and indexes in stock's search order, and the straight lanes' geometry.
+
+        Built once per road network (it outlives the per-frame caches of `_forget`)."""
+        table = getattr(self, "_lanes_in_order", None)
         if table is None or table[0] is not self.network:
             indexes, lanes = [], []
             for _from, to_dict in self.network.graph.items():
@@ -78,7 +80,7 @@ class FastRoad(Road):
                  for i in straight],
                 dtype=float,
             ).reshape(-1, 8)
-            table = self.__dict__["_lanes_in_order"] = (self.network, indexes, lanes, straight, geometry)
+            table = self._lanes_in_order = (self.network, indexes, lanes, straight, geometry)
         return table[1:]
 
     def _update_lanes(self, vehicles: list[Any]) -> None:
