@@ -21,7 +21,14 @@ import numpy as np
 from tqdm import tqdm
 
 from drive.bc import FitConfig, check_demonstrations, fit_policy, make_sb3_logger
-from drive.dataset import DatasetError, DatasetSpec, load_demonstrations, read_metadata, write_episodes
+from drive.dataset import (
+    DatasetError,
+    DatasetSpec,
+    Demonstrations,
+    load_demonstrations,
+    read_metadata,
+    write_episodes,
+)
 from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import EvalConfig, evaluate
 from drive.experts import check_expert_fits
@@ -113,7 +120,6 @@ class MixturePolicy:
         self.rng = rng
         self.labels: list[Any] = []
         self.learner_acted: list[bool] = []
-        self.learner_actions: list[Any] = []
         self._expert_state = None
 
     def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True) -> tuple[Any, Any]:
@@ -121,14 +127,12 @@ class MixturePolicy:
         learner_action, _ = self.learner.predict(obs, deterministic=True)
         learner_acts = bool(self.rng.random() >= self.beta)
         self.labels.append(np.asarray(label).copy())
-        self.learner_actions.append(np.asarray(learner_action).copy())
         self.learner_acted.append(learner_acts)
         return (learner_action if learner_acts else label), state
 
     def episode_extras(self) -> dict[str, Any]:
         return {
             "labels": np.asarray(self.labels),
-            "learner_actions": np.asarray(self.learner_actions),
             "learner_acted": np.asarray(self.learner_acted, dtype=bool),
             "round": self.round,
         }
@@ -162,18 +166,22 @@ def _labelled(episode: Episode, discrete: bool) -> Episode:
     )
 
 
-def _agreement(episodes: list[Episode], discrete: bool) -> float:
-    """On the states where the learner drove: share of its actions equal to the label (discrete), or the
-    mean absolute difference to the label (continuous)."""
-    learner, labels = [], []
-    for episode in episodes:
-        acted = episode.extras["learner_acted"]
-        learner.append(episode.extras["learner_actions"].reshape(len(episode), -1)[acted])
-        labels.append(episode.extras["labels"].reshape(len(episode), -1)[acted])
-    if not learner or sum(len(x) for x in learner) == 0:
-        return float("nan")
-    a, b = np.concatenate(learner), np.concatenate(labels)
-    return float((a == b).all(axis=1).mean()) if discrete else float(np.abs(a - b).mean())
+def _round_figures(demos: Demonstrations, round_number: int, discrete: bool) -> tuple[float, float]:
+    """The round's learner share, and its agreement on the states where the learner drove: the share of
+    its actions equal to the label (discrete) or the mean absolute difference to it (continuous).
+
+    Read from the dataset's frames of the round, so a round resumed after its episodes were written
+    reports the same figures as one run straight through."""
+    in_round = demos.rounds == round_number
+    if not in_round.any():
+        return float("nan"), float("nan")
+    acted = in_round & demos.learner_acted
+    learner_share = float(acted.sum() / in_round.sum())
+    if not acted.any():
+        return learner_share, float("nan")
+    executed, labels = demos.executed_actions[acted], demos.actions[acted]
+    agreement = float((executed == labels).mean()) if discrete else float(np.abs(executed - labels).mean())
+    return learner_share, agreement
 
 
 def _dataset_spec(path: Path) -> DatasetSpec:
@@ -247,12 +255,11 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         episodes = list(run_episodes(config.scenario, source, [s for s in seeds if s not in recorded],
                                      n_workers=config.n_workers, record_frames=False, backend=config.backend,
                                      ray_address=config.ray_address))
-        agreement = _agreement(episodes, discrete)
-        learner_share = float(np.mean(np.concatenate([e.extras["learner_acted"] for e in episodes]))) if episodes else float("nan")
         write_episodes(dataset, spec, [_labelled(e, discrete) for e in episodes],
                        task=f"drive {config.scenario.name}: DAgger round {round_number}, {config.expert} labels")
         rollout_s = time.perf_counter() - start
         demos = load_demonstrations(dataset)
+        learner_share, agreement = _round_figures(demos, round_number, discrete)
         model = load_model(Path(state["policy"]))
         check_demonstrations(demos, config.scenario, model, algorithm, str(dataset))
         fit = fit_policy(model, algorithm, demos.observations, demos.actions, demos.episode_index, config.fit,
@@ -276,7 +283,8 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             backend=config.backend, ray_address=config.ray_address, reference_cache=out / "reference-distances.json",
         )).summary["policies"][round_dir.name]
         row = {
-            "round": round_number, "beta": beta, "episodes_added": len(episodes), "dataset_episodes": demos.n_episodes,
+            "round": round_number, "beta": beta,
+            "episodes_added": len(np.unique(demos.seeds[demos.rounds == round_number])), "dataset_episodes": demos.n_episodes,
             "dataset_frames": len(demos.actions), "learner_share": learner_share,
             "expert_agreement" if discrete else "expert_action_mae": agreement,
             "val_loss": fit.best_val_loss, "collision_rate": summary["collision_rate"],

@@ -240,6 +240,8 @@ class Demonstrations:
         episode_index: (N,) int64 LeRobot episode index of each frame.
         rounds: (N,) int64 DAgger round of each frame (0: plain demonstrations).
         learner_acted: (N,) bool, True where the learner, not the expert, drove (DAgger rounds).
+        executed_actions: what was executed at each frame, shaped like `actions` (DAgger: the learner's or
+            the expert's action, while `actions` holds the expert's label).
         seeds: (N,) int64 scenario seed of each frame's episode.
         rewards, dones, crashed: (N,) per-frame results of the action.
         ego: name -> (N,) array of ego signals.
@@ -251,6 +253,7 @@ class Demonstrations:
     episode_index: np.ndarray
     rounds: np.ndarray
     learner_acted: np.ndarray
+    executed_actions: np.ndarray
     seeds: np.ndarray
     rewards: np.ndarray
     dones: np.ndarray
@@ -281,7 +284,11 @@ def load_demonstrations(path: Path) -> Demonstrations:
     else:
         observations = np.asarray(table["observation.state"], dtype=np.float32).reshape((-1, *obs_shape))
     actions = np.asarray(table["action"])
-    actions = actions.reshape(-1).astype(np.int64) if meta["action_kind"] == "discrete" else actions.astype(np.float32)
+    executed = np.asarray(table["dagger.executed_action"])
+    if meta["action_kind"] == "discrete":
+        actions, executed = actions.reshape(-1).astype(np.int64), executed.reshape(-1).astype(np.int64)
+    else:
+        actions, executed = actions.astype(np.float32), executed.astype(np.float32)
     flat = lambda key: np.asarray(table[key]).reshape(-1)
     return Demonstrations(
         observations=observations,
@@ -289,6 +296,7 @@ def load_demonstrations(path: Path) -> Demonstrations:
         episode_index=flat("episode_index").astype(np.int64),
         rounds=flat("dagger.round").astype(np.int64),
         learner_acted=flat("dagger.learner_acted").astype(bool),
+        executed_actions=executed,
         seeds=flat("episode.seed").astype(np.int64),
         rewards=flat("next.reward").astype(np.float32),
         dones=flat("next.done").astype(bool),

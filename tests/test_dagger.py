@@ -1,6 +1,7 @@
 """DAgger: schedules, the mixture's labels, the aggregate dataset, the per-round table, a real kill and resume."""
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -93,8 +94,26 @@ def test_an_interrupted_dagger_run_resumes_from_its_last_round(bc_policy, tmp_pa
     clean = tmp_path / "clean"
     run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(clean))
     clean_rows = list(csv.DictReader((clean / "rounds.csv").open()))
-    for key in ("collision_rate", "return_mean", "dataset_frames", "val_loss"):
+    for key in ("collision_rate", "return_mean", "dataset_frames", "val_loss", "episodes_added", "learner_share"):
         assert [r[key] for r in rows] == [r[key] for r in clean_rows], key
+
+
+def test_a_round_killed_after_writing_its_episodes_reports_them(bc_policy, tmp_path):
+    # A kill between appending a round's episodes and finishing the round: the resumed round rolls out
+    # nothing new, yet its row must count and score the episodes the dataset already holds.
+    clean = tmp_path / "clean"
+    run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(clean))
+    clean_rows = list(csv.DictReader((clean / "rounds.csv").open()))
+    rewound = clean  # rewound in place: the run's settings include its folder
+    state = json.loads((rewound / "dagger-state.json").read_text())
+    state.update(completed_round=1, rounds=state["rounds"][:1], policy=str(rewound / "rounds" / "round-1"))
+    (rewound / "dagger-state.json").write_text(json.dumps(state))
+    run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound))
+    rows = list(csv.DictReader((rewound / "rounds.csv").open()))
+    assert load_demonstrations(rewound / "dataset").n_episodes == 12
+    for key in ("episodes_added", "learner_share", "expert_agreement", "dataset_frames"):
+        assert [r[key] for r in rows] == [r[key] for r in clean_rows], key
+    assert rows[1]["episodes_added"] == "3"
 
 
 def test_dagger_rejects_a_reference_policy_as_expert(bc_policy, tmp_path):
