@@ -20,6 +20,7 @@ import gymnasium as gym
 
 from drive.envs import ScenarioConfig
 from drive.rollout import ExpertSource
+from drive.seeding import global_generators_kept
 
 logger = logging.getLogger(__name__)
 
@@ -203,7 +204,8 @@ def _algorithm_of(zip_path: Path, card: dict[str, Any]) -> str:
 
 
 def load_model(path: Path, device: str = "cpu") -> Any:
-    """Open a drive policy folder or an SB3 zip with its algorithm's `load` (PPO, SAC, DQN, A2C, TD3)."""
+    """Open a drive policy folder or an SB3 zip with its algorithm's `load` (PPO, SAC, DQN, A2C, TD3), leaving
+    the caller's global random generators as they were."""
     zip_path = model_path(path)
     card = read_card(Path(path))
     name = _algorithm_of(zip_path, card)
@@ -211,7 +213,8 @@ def load_model(path: Path, device: str = "cpu") -> Any:
     tried = [name] + [n for n in classes if n != name]
     for candidate in tried:
         try:
-            return classes[candidate].load(zip_path, device=device)
+            with global_generators_kept():
+                return classes[candidate].load(zip_path, device=device)
         except Exception as error:  # noqa: BLE001  (SB3 raises many kinds for a wrong class)
             last = error
     raise PolicyError(f"{zip_path} is not an SB3 model zip that PPO, SAC, DQN, A2C or TD3 can open ({last})")

@@ -7,7 +7,12 @@ picks its checkpoints on the validation range, so a report on the held-out range
 
 from __future__ import annotations
 
+import contextlib
+import random
+from collections.abc import Iterator
 from typing import Literal
+
+import numpy as np
 
 SeedUse = Literal["train", "dagger", "rl", "validation", "eval"]
 
@@ -26,3 +31,20 @@ def scenario_seeds(use: SeedUse, first: int, n: int) -> list[int]:
     if first < 0 or n < 0 or first + n > len(block):
         raise ValueError(f"seeds {first}..{first + n - 1} fall outside the {use} range of {len(block)} seeds")
     return list(block[first : first + n])
+
+
+@contextlib.contextmanager
+def global_generators_kept() -> Iterator[None]:
+    """Restore Python's, numpy's and torch's global generators on exit.
+
+    SB3's `load` reseeds all three with the seed saved in the model: a training run that loads a policy to
+    evaluate it in-process would otherwise restart its own random stream at every evaluation."""
+    import torch
+
+    states = random.getstate(), np.random.get_state(), torch.get_rng_state()
+    try:
+        yield
+    finally:
+        random.setstate(states[0])
+        np.random.set_state(states[1])
+        torch.set_rng_state(states[2])

@@ -4,6 +4,7 @@ import csv
 import json
 import os
 import pickle
+import random
 import shutil
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from drive.bc import BCConfig, FitConfig, train_bc
 from drive.collect import CollectConfig, collect
 from drive.envs import ScenarioConfig
 from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _set_actor_frozen, finetune
+from drive.policies import load_model
 from drive.seeding import SEED_RANGES
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -127,3 +129,17 @@ def test_a_missing_demo_dataset_names_where_it_was_looked_for(policies, tmp_path
     assert result.returncode == 2, result.stderr
     assert "datasets/not-here" in result.stderr and "--demo-dataset" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_loading_a_policy_leaves_the_global_generators_alone(policies):
+    # SB3's load reseeds the global generators; a training run evaluating in-process must not restart its
+    # random stream at each evaluation.
+    def draws() -> tuple[float, float, float]:
+        return random.random(), float(np.random.random()), float(torch.rand(1))
+
+    random.seed(123), np.random.seed(123), torch.manual_seed(123)
+    expected = draws()
+    random.seed(123), np.random.seed(123), torch.manual_seed(123)
+    load_model(policies["bc"])
+    load_model(policies["sac-bc"])
+    assert draws() == expected
