@@ -21,7 +21,7 @@ from typing import Any
 
 import drive
 from drive.envs import ScenarioConfig
-from drive.runs import provenance, write_json
+from drive.runs import provenance, write_json, write_text
 
 logger = logging.getLogger(__name__)
 
@@ -194,7 +194,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     else:
         _copy_report(reports[0], final)
     specs = [spec for track in policies.values() for spec in track]
-    (root / HEADLINE_FILE).write_text(headline_table(json.loads((final / "summary.json").read_text()), specs))
+    write_text(root / HEADLINE_FILE, headline_table(json.loads((final / "summary.json").read_text()), specs))
     write_json(root / "pipeline.json", {"stages": runner.keys, "seconds": runner.timings, "skipped": runner.skipped,
                                         "report": str(final), "headline": str(root / HEADLINE_FILE)})
     return final

@@ -52,6 +52,13 @@ def write_json(path: Path, data: Any) -> None:
     partial.replace(path)
 
 
+def write_text(path: Path, text: str) -> None:
+    """Write a text file atomically like `write_json`."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(text)
+    partial.replace(path)
+
+
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     """Write rows (dicts with the same keys) as CSV, atomically like `write_json`."""
     partial = path.with_name(path.name + ".partial")
