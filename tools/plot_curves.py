@@ -5,7 +5,7 @@
         --line "BC=22.53" --out docs/finetune-curves.png
 
 Each run is LABEL=FOLDER with the curve.csv `drive finetune` writes; each line is LABEL=RETURN, drawn
-horizontally (the same held-out seeds as the runs' evaluations).
+horizontally (say where its figure was measured: runs evaluate on validation seeds).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def main() -> None:
         label, _, value = item.partition("=")
         returns.axhline(float(value), linestyle="--", linewidth=1, color="gray")
         returns.annotate(label, (0, float(value)), fontsize=7, color="gray", va="bottom")
-    returns.set(xlabel="environment steps", ylabel="return (held-out evaluation)")
+    returns.set(xlabel="environment steps", ylabel="return (evaluations during training)")
     collisions.set(xlabel="environment steps", ylabel="collision rate (%)")
     returns.legend(fontsize=7)
     figure.tight_layout()
