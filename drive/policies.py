@@ -127,8 +127,12 @@ def policy_kwargs(scenario: ScenarioConfig, algorithm: Algorithm, network: Netwo
     head = list(MLP_LAYERS)
     kwargs: dict[str, Any] = {}
     if scenario.observation == "image":
+        import torch
+
         head = [10]
-        kwargs = {"features_extractor_class": _pilotnet_class(), "normalize_images": True}
+        # ELU in the head too, as in PilotNet: SB3's default tanh saturates on the unbounded ELU features
+        # within the first epoch, and the policy then predicts the majority action whatever it sees.
+        kwargs = {"features_extractor_class": _pilotnet_class(), "normalize_images": True, "activation_fn": torch.nn.ELU}
     elif network == "attention":
         kwargs = {"features_extractor_class": _ego_attention_class()}
     if algorithm == "ppo":

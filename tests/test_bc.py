@@ -115,6 +115,38 @@ def test_image_bc_uses_pilotnet_and_loads(datasets, tmp_path):
     assert len(convs) == 5
 
 
+def _synthetic_images(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Road-like frames with three 9x4-pixel cars; the label is SLOWER when one is right ahead, else IDLE."""
+    images = np.full((n, 4, 128, 64), 100, dtype=np.uint8)
+    labels = np.ones(n, dtype=np.int64)
+    for i in range(n):
+        ahead = rng.random() < 0.4
+        cars = [(int(rng.integers(0, 119)), int(rng.integers(0, 60))) for _ in range(3)]
+        cars = [(x, y) for x, y in cars if not (66 <= x <= 90 and 26 <= y <= 36)]
+        if ahead:
+            cars.append((int(rng.integers(70, 86)), int(rng.integers(29, 33))))
+            labels[i] = 4
+        for x, y in cars:
+            images[i, :, x : x + 9, y : y + 4] = 255
+    return images, labels
+
+
+def test_image_policy_learns_what_the_images_show(tmp_path):
+    """PilotNet's policy must fit labels that depend on the pixels (a saturating head once left it at the
+    majority action whatever it saw)."""
+    from stable_baselines3.common.logger import configure
+
+    rng = np.random.default_rng(0)
+    images, labels = _synthetic_images(320, rng)
+    scenario = ScenarioConfig(name="highway-fast", observation="image", duration_s=4)
+    model = new_model(scenario, "ppo", make_env(scenario), seed=0)
+    config = FitConfig(n_epochs=12, batch_size=32, patience=12, augment=False, val_fraction=0.25)
+    fit = fit_policy(model, "ppo", images, labels, np.repeat(np.arange(16), 20), config,
+                     sb3_logger=configure(None, []), progress=False)
+    majority = max(np.mean(labels == 4), np.mean(labels == 1))
+    assert fit.history[-1]["train_accuracy"] > 0.9 > majority + 0.2
+
+
 def test_bad_input_is_named(datasets, tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(datasets["discrete"]), "--for", "sac",
