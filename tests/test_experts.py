@@ -4,7 +4,8 @@ import pytest
 from drive.envs import ScenarioConfig, make_env
 from drive.experts import check_expert_fits, make_expert
 from drive.experts.pursuit import ACCEL_RANGE_MPS2, STEER_RANGE_RAD
-from drive.experts.rule import RuleExpert
+from drive.experts.lane_choice import LaneChoiceConfig, lane_change_is_safe
+from drive.experts.rule import RuleConfig, RuleExpert
 from drive.experts.scene import Neighbour, Scene, idm_acceleration, time_to_collision_s
 from drive.experts.vi import DeterministicMDP, value_iteration
 from drive.rollout import ExpertSource, run_episode, run_episodes
@@ -31,6 +32,23 @@ def test_rule_brakes_for_a_close_slow_leader():
     obs[2:4, 5] = 1
     expert = RuleExpert(lanes_count=3, target_speeds_mps=np.array([20.0, 25.0, 30.0]))
     assert expert.act(obs) == 4  # SLOWER
+
+
+def test_rule_is_brisk_only_when_it_can_slow_below_the_traffic():
+    assert RuleExpert(3, np.array([20.0, 25.0, 30.0])).config == RuleConfig()
+    assert RuleExpert(3, np.array([10.0, 15.0, 20.0, 25.0, 30.0])).config == RuleConfig.brisk()
+    assert RuleConfig.brisk().lane_choice.follower_check == "kinematic"
+
+
+def test_kinematic_follower_check_accepts_a_follower_that_can_brake_in_time():
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0, 0, 20 / 80, 0, 1]  # lane 0 at 20 m/s
+    obs[1, :6] = [1, -22 / 200, 4 / 20, 0.7 / 80, 0, 1]  # lane 1: 17 m gap behind, 0.7 m/s faster
+    scene = Scene.from_observation(obs, lanes_count=3)
+    assert not lane_change_is_safe(scene, 1, LaneChoiceConfig())  # IDM would brake harder than 2 m/s^2
+    assert lane_change_is_safe(scene, 1, LaneChoiceConfig(follower_check="kinematic"))
+    obs[1, 3] = 12 / 80  # 12 m/s faster: 17 m is too short to stop closing in
+    assert not lane_change_is_safe(Scene.from_observation(obs, lanes_count=3), 1, LaneChoiceConfig(follower_check="kinematic"))
 
 
 def test_scene_decodes_gaps_and_lanes():
@@ -153,4 +171,4 @@ def test_rule_quality_on_100_held_out_seeds():
     scenario = ScenarioConfig(name="highway-fast", target_speeds_mps=(10, 15, 20, 25, 30))
     episodes = list(run_episodes(scenario, ExpertSource("rule"), scenario_seeds("eval", 0, 100), n_workers=2))
     assert sum(e.crashed for e in episodes) <= 3
-    assert np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes])) > 21.0
+    assert np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes])) > 23.5

@@ -6,6 +6,7 @@ Shared by the `rule` (meta-action) and `pursuit` (continuous) experts so that bo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from drive.experts.scene import VEHICLE_LENGTH_M, Neighbour, Scene, idm_acceleration, time_to_collision_s
 
@@ -30,6 +31,13 @@ class LaneChoiceConfig:
     """Smallest bumper-to-bumper gap to the new follower."""
     desired_speed_mps: float = 30.0
     """Speed the ego would like to drive when the road is free."""
+    follower_check: Literal["idm", "kinematic"] = "idm"
+    """How the new follower's safety is judged: "idm" (its IDM braking stays above -safe_decel_mps2) or
+    "kinematic" (it can stop closing in on the ego with follower_brake_mps2 after follower_reaction_s)."""
+    follower_brake_mps2: float = 4.0
+    """Kinematic check: braking the new follower is assumed able to apply (highway-env's IDM allows 6)."""
+    follower_reaction_s: float = 0.5
+    """Kinematic check: time before the new follower starts braking."""
 
 
 def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bool:
@@ -45,6 +53,10 @@ def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bo
     if follower is not None:
         if follower.gap_m < config.min_rear_gap_m:
             return False
+        if config.follower_check == "kinematic":
+            closing = max(follower.speed_mps - v, 0.0)
+            needed = config.min_rear_gap_m + closing * config.follower_reaction_s + closing**2 / (2 * config.follower_brake_mps2)
+            return follower.gap_m >= needed
         follower_accel = idm_acceleration(
             follower.speed_mps, Neighbour(follower.gap_m, v), max(follower.speed_mps, config.desired_speed_mps)
         )

@@ -14,11 +14,14 @@ from drive.experts.lane_choice import LaneChoiceConfig, choose_lane, lane_change
 from drive.experts.scene import Scene, time_to_collision_s
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
+# The brisk thresholds need a set-point below this, under highway-fast's traffic (about 20.5 m/s on average).
+BRISK_BELOW_MPS = 20.0
 
 
 @dataclass(frozen=True)
 class RuleConfig:
-    """Thresholds of the rule driver."""
+    """Thresholds of the rule driver. The defaults are the cautious set; `brisk()` the one for set-points
+    below the traffic's speed, and `for_set_points` picks between them."""
 
     lane_choice: LaneChoiceConfig = field(default_factory=LaneChoiceConfig)
     brake_ttc_s: float = 5.0
@@ -36,6 +39,26 @@ class RuleConfig:
     )
     """Margins accepted for a lane change when staying means a collision within brake_ttc_s."""
 
+    @classmethod
+    def brisk(cls) -> RuleConfig:
+        """Short headways, small lane-change gains, and new followers judged by whether they can brake in time
+        rather than by IDM's comfort. On highway-fast with set-points of 10-30 m/s it drove 24.2 m/s at 0.5%
+        collisions over 600 validation episodes, against 22.8 m/s for the cautious set (docs/RESULTS.md)."""
+        return cls(
+            lane_choice=LaneChoiceConfig(follower_check="kinematic", gain_threshold_mps2=0.1, min_front_ttc_s=3.0,
+                                         politeness=0.0, keep_right_bonus_mps2=0.0),
+            brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8,
+        )
+
+    @classmethod
+    def for_set_points(cls, target_speeds_mps: np.ndarray) -> RuleConfig:
+        """Brisk when the ego can slow below the traffic; cautious when its slowest set-point is 20 m/s or more.
+
+        With highway-env's default set-points (20, 25, 30) brisk lane changes that end behind a slower car
+        leave no speed to fall back on: over 500 held-out highway-fast episodes the brisk set crashed in 5.4%,
+        the cautious set in 3.8% (docs/RESULTS.md)."""
+        return cls() if float(np.min(target_speeds_mps)) >= BRISK_BELOW_MPS else cls.brisk()
+
 
 class RuleExpert:
     """Meta-action driver (discrete actions) built on IDM and MOBIL; see the module docstring."""
@@ -43,7 +66,7 @@ class RuleExpert:
     def __init__(self, lanes_count: int, target_speeds_mps: np.ndarray, config: RuleConfig | None = None):
         self.lanes_count = lanes_count
         self.target_speeds_mps = np.asarray(target_speeds_mps, dtype=float)
-        self.config = config or RuleConfig()
+        self.config = config or RuleConfig.for_set_points(self.target_speeds_mps)
 
     def act(self, obs: np.ndarray) -> int:
         """One meta-action index for one (rows, features) kinematics observation."""
