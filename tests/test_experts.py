@@ -3,8 +3,8 @@ import pytest
 
 from drive.envs import ScenarioConfig, make_env
 from drive.experts import check_expert_fits, make_expert
-from drive.experts.pursuit import ACCEL_RANGE_MPS2, STEER_RANGE_RAD
 from drive.experts.lane_choice import LaneChoiceConfig, lane_change_is_safe
+from drive.experts.pursuit import ACCEL_RANGE_MPS2, STEER_RANGE_RAD
 from drive.experts.rule import RuleConfig, RuleExpert
 from drive.experts.scene import Neighbour, Scene, idm_acceleration, time_to_collision_s
 from drive.experts.vi import DeterministicMDP, value_iteration
