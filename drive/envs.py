@@ -15,6 +15,10 @@ from typing import Any, Literal, get_args
 import gymnasium as gym
 import numpy as np
 
+# SDL (pygame, behind highway-env's rendering) otherwise turns SIGTERM and SIGINT into a quit event that
+# nothing reads: a worker that has rendered an image then ignores the pool's terminate and hangs its parent.
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+
 ScenarioName = Literal["highway", "highway-fast", "merge", "roundabout"]
 ObservationKind = Literal["kinematics", "image"]
 ActionKind = Literal["discrete", "continuous"]

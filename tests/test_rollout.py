@@ -1,3 +1,8 @@
+import os
+import signal
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -61,3 +66,19 @@ def test_the_ray_backend_returns_what_the_local_one_does(tiny_scenario):
     assert _digest(local) == _digest(remote)
     for a, b in zip(local, remote, strict=True):
         assert all(np.array_equal(a.frames[k], b.frames[k], equal_nan=True) for k in a.frames)
+
+
+def test_a_process_that_rendered_images_still_dies_on_sigterm():
+    """A pool's terminate sends SIGTERM; SDL's own handler would swallow it and leave the parent waiting."""
+    script = (
+        "import os, signal, time\n"
+        "from drive.envs import ScenarioConfig, make_env\n"
+        "env = make_env(ScenarioConfig(name='highway-fast', observation='image', duration_s=2))\n"
+        "env.reset(seed=0)\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(10)\n"
+        "print('still alive')\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
+    assert result.returncode == -signal.SIGTERM and "still alive" not in result.stdout
