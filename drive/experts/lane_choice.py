@@ -35,7 +35,7 @@ class LaneChoiceConfig:
     """How the new follower's safety is judged: "idm" (its IDM braking stays above -safe_decel_mps2) or
     "kinematic" (it can stop closing in on the ego with follower_brake_mps2 after follower_reaction_s)."""
     follower_brake_mps2: float = 4.0
-    """Kinematic check: braking the new follower is assumed able to apply (highway-env's IDM allows 6)."""
+    """Kinematic check: the braking the new follower is assumed to manage (highway-env's IDM brakes up to 6)."""
     follower_reaction_s: float = 0.5
     """Kinematic check: time before the new follower starts braking."""
 
