@@ -94,3 +94,25 @@ def test_neighbour_search_breaks_ties_as_stock_does():
     for vehicle in road.vehicles:
         for lane_index in (("0", "1", 0), ("0", "1", 1), ("0", "1", 2)):
             assert road.neighbour_vehicles(vehicle, lane_index) == Road.neighbour_vehicles(road, vehicle, lane_index)
+
+
+def test_collision_pruning_discards_only_pairs_stock_leaves_alone():
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from drive.sim.road import separated
+
+    road = make_env(ScenarioConfig(name="highway-fast")).unwrapped.road
+    rng = np.random.default_rng(0)
+    # Pairs a few metres apart, at any heading and speed: many touch, many nearly do, many are apart.
+    vehicles = []
+    for _ in range(20000):
+        centre = rng.uniform(0.0, 2000.0, size=2)
+        for offset in (np.zeros(2), rng.normal(0.0, 3.0, size=2)):
+            vehicles.append(Vehicle(road, centre + offset, heading=rng.uniform(-0.6, 0.6), speed=rng.uniform(-5.0, 40.0)))
+    first, second = np.arange(0, len(vehicles), 2), np.arange(1, len(vehicles), 2)
+    dt = 1 / 5
+    apart = separated(vehicles, first, second, dt)
+    stock = [vehicles[i]._is_colliding(vehicles[j], dt)[:2] for i, j in zip(first, second, strict=True)]
+    assert all(not now and not later for now, later in np.array(stock)[apart])
+    assert 0.2 < apart.mean() < 0.9
+    assert any(now for now, _ in stock) and any(later and not now for now, later in stock)

@@ -7,9 +7,10 @@ the cached values come from the stock functions themselves.
 
 Pruning: a vectorised approximation, computed for all vehicles at once, discards only candidates that it
 puts further than a safety margin from deciding anything; the stock arithmetic then decides among the
-rest, in stock order. Collision checks keep the pairs within stock's own spherical pre-check plus 1 m;
-lane membership keeps the vehicles within 1e-6 m of a straight lane's bounds; the closest-lane search
-keeps the lanes within 1e-6 of the approximate minimum. The approximations are elementwise products and
+rest, in stock order. Collision checks keep the pairs within stock's own spherical pre-check plus 1 m,
+less those that a separating axis keeps more than 1e-6 m apart (`separated`); lane membership keeps the
+vehicles within 1e-6 m of a straight lane's bounds; the closest-lane search keeps the lanes within 1e-6
+of the approximate minimum. The approximations are elementwise products and
 sums, off from numpy's fused dot products by about 1e-12 m, so the margins cannot discard a candidate
 that stock would pick.
 """
@@ -36,6 +37,41 @@ _APPROX_MARGIN = 1e-6
 
 def _stock_collisions(cls: type) -> bool:
     return cls.handle_collisions is RoadObject.handle_collisions and cls._is_colliding is RoadObject._is_colliding
+
+
+def separated(vehicles: list[Any], first: np.ndarray, second: np.ndarray, dt: float) -> np.ndarray:
+    """For each pair (first[k], second[k]): True when stock's separating-axis test is sure to find the two
+    rectangles apart after `dt` of their velocities, so its collision handling does nothing.
+
+    Stock (`utils.are_polygons_intersecting`) projects both rectangles on the four edge normals and stretches
+    the first one's interval by the relative displacement. A normal with a gap between the stretched
+    intervals also has one between the unstretched: the pair neither intersects nor will. The same
+    projections are computed here for all pairs at once, and a gap counts only above _APPROX_MARGIN.
+    """
+    if not len(first):
+        return np.zeros(0, dtype=bool)
+    heading = np.array([v.heading for v in vehicles], dtype=float)
+    position = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)
+    speed = np.array([v.speed for v in vehicles], dtype=float)
+    half = 0.5 * np.array([[v.LENGTH, v.WIDTH] for v in vehicles], dtype=float)
+    along = np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    across = np.stack([-along[:, 1], along[:, 0]], axis=1)
+    axes = np.stack([along[first], across[first], along[second], across[second]], axis=1)  # (pairs, 4, 2)
+
+    def project(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        centre = (axes * position[k][:, None, :]).sum(axis=-1)
+        radius = (half[k, 0:1] * np.abs((axes * along[k][:, None, :]).sum(axis=-1))
+                  + half[k, 1:2] * np.abs((axes * across[k][:, None, :]).sum(axis=-1)))
+        return centre, radius
+
+    centre_a, radius_a = project(first)
+    centre_b, radius_b = project(second)
+    relative = (speed[first, None] * along[first] - speed[second, None] * along[second]) * dt
+    stretch = (axes * relative[:, None, :]).sum(axis=-1)
+    low_a = centre_a - radius_a + np.minimum(stretch, 0.0)
+    high_a = centre_a + radius_a + np.maximum(stretch, 0.0)
+    gap = np.maximum(centre_b - radius_b - high_a, low_a - centre_b - radius_b)
+    return (gap > _APPROX_MARGIN).any(axis=1)
 
 
 class FastRoad(Road):
@@ -136,8 +172,11 @@ class FastRoad(Road):
             distance = np.sqrt(((positions[:, None, :] - positions[None, :, :]) ** 2).sum(axis=-1))
             reach = (diagonals[:, None] + diagonals[None, :]) / 2 + speeds[:, None] * dt + _PRUNE_MARGIN_M
             candidates = np.triu(distance <= reach, k=1)
+            rows, columns = np.nonzero(candidates)
+            apart = separated(vehicles, rows, columns, dt)
+            candidates[rows[apart], columns[apart]] = False
             if not self.objects:  # the pairs in row-major order are stock's order
-                rows, columns = np.nonzero(candidates)
+                rows, columns = rows[~apart], columns[~apart]
                 for i, j in zip(rows.tolist(), columns.tolist(), strict=True):
                     vehicles[i].handle_collisions(vehicles[j], dt)
             else:
