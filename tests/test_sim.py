@@ -99,20 +99,20 @@ def test_neighbour_search_breaks_ties_as_stock_does():
 def test_collision_pruning_discards_only_pairs_stock_leaves_alone():
     from highway_env.vehicle.kinematics import Vehicle
 
-    from drive.sim.road import separated
+    from drive.sim.road import surely_apart
 
     road = make_env(ScenarioConfig(name="highway-fast")).unwrapped.road
     rng = np.random.default_rng(0)
+    dt = 1 / 5
     # Pairs a few metres apart, at any heading and speed: many touch, many nearly do, many are apart.
-    vehicles = []
+    pruned, stock = [], []
     for _ in range(20000):
         centre = rng.uniform(0.0, 2000.0, size=2)
-        for offset in (np.zeros(2), rng.normal(0.0, 3.0, size=2)):
-            vehicles.append(Vehicle(road, centre + offset, heading=rng.uniform(-0.6, 0.6), speed=rng.uniform(-5.0, 40.0)))
-    first, second = np.arange(0, len(vehicles), 2), np.arange(1, len(vehicles), 2)
-    dt = 1 / 5
-    apart = separated(vehicles, first, second, dt)
-    stock = [vehicles[i]._is_colliding(vehicles[j], dt)[:2] for i, j in zip(first, second, strict=True)]
-    assert all(not now and not later for now, later in np.array(stock)[apart])
-    assert 0.2 < apart.mean() < 0.9
-    assert any(now for now, _ in stock) and any(later and not now for now, later in stock)
+        a, b = (Vehicle(road, centre + offset, heading=rng.uniform(-0.6, 0.6), speed=rng.uniform(-5.0, 40.0))
+                for offset in (np.zeros(2), rng.normal(0.0, 3.0, size=2)))
+        pruned.append(surely_apart(a, b, dt))
+        stock.append(a._is_colliding(b, dt)[:2])
+    pruned, stock = np.array(pruned), np.array(stock)
+    assert not stock[pruned].any()
+    assert 0.2 < pruned.mean() < 0.9
+    assert stock[:, 0].any() and (stock[:, 1] & ~stock[:, 0]).any()

@@ -8,7 +8,7 @@ the cached values come from the stock functions themselves.
 Pruning: a vectorised approximation, computed for all vehicles at once, discards only candidates that it
 puts further than a safety margin from deciding anything; the stock arithmetic then decides among the
 rest, in stock order. Collision checks keep the pairs within stock's own spherical pre-check plus 1 m,
-less those that a separating axis keeps more than 1e-6 m apart (`separated`); lane membership keeps the
+less those that a separating axis keeps more than 1e-6 m apart (`surely_apart`); lane membership keeps the
 vehicles within 1e-6 m of a straight lane's bounds; the closest-lane search keeps the lanes within 1e-6
 of the approximate minimum. The approximations are elementwise products and
 sums, off from numpy's fused dot products by about 1e-12 m, so the margins cannot discard a candidate
@@ -18,6 +18,7 @@ that stock would pick.
 from __future__ import annotations
 
 import bisect
+import math
 from typing import Any
 
 import numpy as np
@@ -39,39 +40,30 @@ def _stock_collisions(cls: type) -> bool:
     return cls.handle_collisions is RoadObject.handle_collisions and cls._is_colliding is RoadObject._is_colliding
 
 
-def separated(vehicles: list[Any], first: np.ndarray, second: np.ndarray, dt: float) -> np.ndarray:
-    """For each pair (first[k], second[k]): True when stock's separating-axis test is sure to find the two
-    rectangles apart after `dt` of their velocities, so its collision handling does nothing.
+def surely_apart(a: Any, b: Any, dt: float) -> bool:
+    """True when stock's separating-axis test is sure to find rectangles `a` and `b` apart after `dt` of their
+    velocities, so that its collision handling of the pair does nothing.
 
     Stock (`utils.are_polygons_intersecting`) projects both rectangles on the four edge normals and stretches
-    the first one's interval by the relative displacement. A normal with a gap between the stretched
-    intervals also has one between the unstretched: the pair neither intersects nor will. The same
-    projections are computed here for all pairs at once, and a gap counts only above _APPROX_MARGIN.
+    a's interval by the relative displacement. A normal with a gap between the stretched intervals has one
+    between the unstretched too: the pair neither intersects nor will. The same projections are computed
+    here in plain floats, relative to a's centre, and a gap counts only above _APPROX_MARGIN.
     """
-    if not len(first):
-        return np.zeros(0, dtype=bool)
-    heading = np.array([v.heading for v in vehicles], dtype=float)
-    position = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)
-    speed = np.array([v.speed for v in vehicles], dtype=float)
-    half = 0.5 * np.array([[v.LENGTH, v.WIDTH] for v in vehicles], dtype=float)
-    along = np.stack([np.cos(heading), np.sin(heading)], axis=1)
-    across = np.stack([-along[:, 1], along[:, 0]], axis=1)
-    axes = np.stack([along[first], across[first], along[second], across[second]], axis=1)  # (pairs, 4, 2)
-
-    def project(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        centre = (axes * position[k][:, None, :]).sum(axis=-1)
-        radius = (half[k, 0:1] * np.abs((axes * along[k][:, None, :]).sum(axis=-1))
-                  + half[k, 1:2] * np.abs((axes * across[k][:, None, :]).sum(axis=-1)))
-        return centre, radius
-
-    centre_a, radius_a = project(first)
-    centre_b, radius_b = project(second)
-    relative = (speed[first, None] * along[first] - speed[second, None] * along[second]) * dt
-    stretch = (axes * relative[:, None, :]).sum(axis=-1)
-    low_a = centre_a - radius_a + np.minimum(stretch, 0.0)
-    high_a = centre_a + radius_a + np.maximum(stretch, 0.0)
-    gap = np.maximum(centre_b - radius_b - high_a, low_a - centre_b - radius_b)
-    return (gap > _APPROX_MARGIN).any(axis=1)
+    ca, sa, cb, sb = math.cos(a.heading), math.sin(a.heading), math.cos(b.heading), math.sin(b.heading)
+    (ax, ay), (bx, by) = a.position.tolist(), b.position.tolist()
+    dx, dy = bx - ax, by - ay
+    vx, vy = (a.speed * ca - b.speed * cb) * dt, (a.speed * sa - b.speed * sb) * dt
+    la, wa, lb, wb = a.LENGTH / 2, a.WIDTH / 2, b.LENGTH / 2, b.WIDTH / 2
+    for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        radius_a = la * abs(ca * nx + sa * ny) + wa * abs(ca * ny - sa * nx)
+        radius_b = lb * abs(cb * nx + sb * ny) + wb * abs(cb * ny - sb * nx)
+        centre_b = dx * nx + dy * ny
+        stretch = vx * nx + vy * ny
+        high_a = radius_a + max(stretch, 0.0)
+        low_a = -radius_a + min(stretch, 0.0)
+        if centre_b - radius_b - high_a > _APPROX_MARGIN or low_a - centre_b - radius_b > _APPROX_MARGIN:
+            return True
+    return False
 
 
 class FastRoad(Road):
@@ -172,17 +164,16 @@ class FastRoad(Road):
             distance = np.sqrt(((positions[:, None, :] - positions[None, :, :]) ** 2).sum(axis=-1))
             reach = (diagonals[:, None] + diagonals[None, :]) / 2 + speeds[:, None] * dt + _PRUNE_MARGIN_M
             candidates = np.triu(distance <= reach, k=1)
-            rows, columns = np.nonzero(candidates)
-            apart = separated(vehicles, rows, columns, dt)
-            candidates[rows[apart], columns[apart]] = False
             if not self.objects:  # the pairs in row-major order are stock's order
-                rows, columns = rows[~apart], columns[~apart]
+                rows, columns = np.nonzero(candidates)
                 for i, j in zip(rows.tolist(), columns.tolist(), strict=True):
-                    vehicles[i].handle_collisions(vehicles[j], dt)
+                    if not surely_apart(vehicles[i], vehicles[j], dt):
+                        vehicles[i].handle_collisions(vehicles[j], dt)
             else:
                 for i, vehicle in enumerate(vehicles):
                     for j in np.flatnonzero(candidates[i]):
-                        vehicle.handle_collisions(vehicles[j], dt)
+                        if not surely_apart(vehicle, vehicles[j], dt):
+                            vehicle.handle_collisions(vehicles[j], dt)
                     for other in self.objects:
                         vehicle.handle_collisions(other, dt)
         self._forget()

@@ -65,6 +65,11 @@ def integrate(vehicle: Vehicle, dt: float) -> None:
     vehicle.speed += vehicle.action["acceleration"] * dt
 
 
+def _not_zero(x: Any) -> Any:
+    """`utils.not_zero(x)`, without the call."""
+    return x if abs(x) > 1e-2 else (1e-2 if x >= 0 else -1e-2)
+
+
 @functools.cache
 def _np_sqrt(x: float) -> np.float64:
     return np.sqrt(x)
@@ -132,11 +137,11 @@ class _FastControlledVehicle(FastVehicle, ControlledVehicle):
         lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
         lane_future_heading = target_lane.heading_at(lane_next_coords)
         lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
-        heading_command = np.arcsin(clip_like_numpy(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
+        heading_command = np.arcsin(clip_like_numpy(lateral_speed_command / _not_zero(self.speed), -1, 1))
         heading_ref = lane_future_heading + clip_like_numpy(heading_command, -np.pi / 4, np.pi / 4)
         heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
         slip_angle = np.arcsin(
-            clip_like_numpy(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1)
+            clip_like_numpy(self.LENGTH / 2 / _not_zero(self.speed) * heading_rate_command, -1, 1)
         )
         steering_angle = np.arctan(2 * np.tan(slip_angle))
         steering_angle = clip_like_numpy(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
@@ -183,16 +188,21 @@ class FastIDMVehicle(_FastControlledVehicle, IDMVehicle):
     def acceleration(self, ego_vehicle: Any, front_vehicle: Any = None, rear_vehicle: Any = None) -> float:
         if not ego_vehicle or (type(ego_vehicle) not in FAST_TYPES and not isinstance(ego_vehicle, Vehicle)):
             return 0
+        # Stock, with `not_zero` and `lane_distance_to` written out.
         ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
-        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
-            ego_target_speed = clip_like_numpy(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
+        lane = ego_vehicle.lane
+        if lane and lane.speed_limit is not None:
+            ego_target_speed = clip_like_numpy(ego_target_speed, 0, lane.speed_limit)
         acceleration = self.COMFORT_ACC_MAX * (
-            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA)
+            1 - np.power(max(ego_vehicle.speed, 0) / abs(_not_zero(ego_target_speed)), self.DELTA)
         )
         if front_vehicle:
-            d = ego_vehicle.lane_distance_to(front_vehicle)
+            if type(ego_vehicle) in FAST_TYPES and lane:
+                d = _coordinates(front_vehicle, lane)[0] - _coordinates(ego_vehicle, lane)[0]
+            else:
+                d = ego_vehicle.lane_distance_to(front_vehicle)
             acceleration -= self.COMFORT_ACC_MAX * np.power(
-                self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2
+                self.desired_gap(ego_vehicle, front_vehicle) / _not_zero(d), 2
             )
         return acceleration
 
