@@ -82,6 +82,7 @@ class FastRoad(Road):
         self._frame_members: dict[int, list[tuple[Any, float]]] = {}
         self._frame_sorted_members: dict[int, tuple[list[float], list[Any]]] = {}
         self._frame_objects: tuple[list[Any], np.ndarray] | None = None
+        self._frame_near: np.ndarray | None = None
 
     def _road_objects(self) -> tuple[list[Any], np.ndarray]:
         """`self.vehicles + self.objects` and their positions (n x 2), once per frame."""
@@ -104,12 +105,31 @@ class FastRoad(Road):
                         lanes.append(lane)
             straight = [i for i, lane in enumerate(lanes) if type(lane) is StraightLane]
             geometry = np.array(
-                [[*lanes[i].start, *lanes[i].direction, *lanes[i].direction_lateral, lanes[i].length, lanes[i].heading]
+                [[*lanes[i].start, *lanes[i].direction, *lanes[i].direction_lateral, lanes[i].length, lanes[i].heading,
+                  lanes[i].width, lanes[i].VEHICLE_LENGTH]
                  for i in straight],
                 dtype=float,
-            ).reshape(-1, 8)
+            ).reshape(-1, 10)
+            self._straight_column = {id(lanes[i]): column for column, i in enumerate(straight)}
             table = self._lanes_in_order = (self.network, indexes, lanes, straight, geometry)
         return table[1:]
+
+    def _near_straight_lanes(self) -> np.ndarray:
+        """(objects x straight lanes): True where stock's on_lane with margin 1 may hold, widened by the
+        approximation margin; once per frame for all lanes."""
+        if self._frame_near is None:
+            geometry = self._lane_table()[3]
+            positions = self._road_objects()[1]
+            delta = positions[:, None, :] - geometry[None, :, 0:2]
+            s = delta[..., 0] * geometry[:, 2] + delta[..., 1] * geometry[:, 3]
+            r = delta[..., 0] * geometry[:, 4] + delta[..., 1] * geometry[:, 5]
+            length, width, vehicle_length = geometry[:, 6], geometry[:, 8], geometry[:, 9]
+            self._frame_near = (
+                (np.abs(r) <= width / 2 + 1 + _APPROX_MARGIN)
+                & (s >= -vehicle_length - _APPROX_MARGIN)
+                & (s < length + vehicle_length + _APPROX_MARGIN)
+            )
+        return self._frame_near
 
     def _update_lanes(self, vehicles: list[Any]) -> None:
         """Stock `on_state_update` (closest lane by position and heading) for many vehicles at once."""
@@ -125,14 +145,17 @@ class FastRoad(Road):
             length = geometry[:, 6]
             approx[:, straight] = np.abs(r) + np.maximum(s - length, 0) + np.maximum(-s, 0) + angle
         finite = np.isfinite(approx)
-        bound = np.where(finite, approx, np.inf).min(axis=1, keepdims=True) + _APPROX_MARGIN
-        survives = ~finite | (approx <= bound)
-        decided = (survives.sum(axis=1) == 1) & finite[np.arange(len(vehicles)), survives.argmax(axis=1)]
-        for vehicle, survivors_k, decided_k in zip(vehicles, survives, decided, strict=True):
-            if decided_k:
-                best = int(survivors_k.argmax())
-            else:  # stock's distances and first minimum, on the survivors in stock order
-                survivors = np.flatnonzero(survivors_k)
+        if finite.all():  # every lane straight, every vehicle somewhere: the common case, in fewer steps
+            survives = approx <= approx.min(axis=1, keepdims=True) + _APPROX_MARGIN
+            decided = survives.sum(axis=1) == 1
+        else:
+            bound = np.where(finite, approx, np.inf).min(axis=1, keepdims=True) + _APPROX_MARGIN
+            survives = ~finite | (approx <= bound)
+            decided = (survives.sum(axis=1) == 1) & finite[np.arange(len(vehicles)), survives.argmax(axis=1)]
+        first_survivor = survives.argmax(axis=1).tolist()
+        for k, (vehicle, best, decided_k) in enumerate(zip(vehicles, first_survivor, decided.tolist(), strict=True)):
+            if not decided_k:  # stock's distances and first minimum, on the survivors in stock order
+                survivors = np.flatnonzero(survives[k])
                 distances = [lanes[i].distance_with_heading(vehicle.position, vehicle.heading) for i in survivors]
                 best = int(survivors[int(np.argmin(distances))])
             vehicle.lane_index = indexes[best]
@@ -184,19 +207,13 @@ class FastRoad(Road):
         found = cache.get(id(lane))
         if found is None:
             found = []
-            objects, positions = self._road_objects()
+            objects = self._road_objects()[0]
             candidates = range(len(objects))
             if type(lane) is StraightLane and len(objects):
-                delta = positions - lane.start
-                s = delta[:, 0] * lane.direction[0] + delta[:, 1] * lane.direction[1]
-                r = delta[:, 0] * lane.direction_lateral[0] + delta[:, 1] * lane.direction_lateral[1]
-                # Stock's on_lane with margin 1, widened by the approximation margin.
-                near = (
-                    (np.abs(r) <= lane.width / 2 + 1 + _APPROX_MARGIN)
-                    & (s >= -lane.VEHICLE_LENGTH - _APPROX_MARGIN)
-                    & (s < lane.length + lane.VEHICLE_LENGTH + _APPROX_MARGIN)
-                )
-                candidates = np.flatnonzero(near)
+                self._lane_table()
+                column = self._straight_column.get(id(lane))
+                if column is not None:
+                    candidates = np.flatnonzero(self._near_straight_lanes()[:, column]).tolist()
             for k in candidates:
                 v = objects[k]
                 if isinstance(v, Landmark):
