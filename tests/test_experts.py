@@ -172,3 +172,14 @@ def test_rule_quality_on_100_held_out_seeds():
     episodes = list(run_episodes(scenario, ExpertSource("rule"), scenario_seeds("eval", 0, 100), n_workers=2))
     assert sum(e.crashed for e in episodes) <= 3
     assert np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes])) > 23.5
+
+
+@pytest.mark.slow
+def test_pursuit_quality_on_100_held_out_seeds():
+    from drive.seeding import scenario_seeds
+
+    scenario = ScenarioConfig(name="highway-fast", action="continuous")
+    episodes = list(run_episodes(scenario, ExpertSource("pursuit"), scenario_seeds("eval", 0, 100), n_workers=2))
+    assert sum(e.crashed for e in episodes) <= 2
+    assert all(e.ego["on_road"].all() for e in episodes)
+    assert np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes])) > 23.5

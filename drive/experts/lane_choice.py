@@ -39,6 +39,13 @@ class LaneChoiceConfig:
     follower_reaction_s: float = 0.5
     """Kinematic check: time before the new follower starts braking."""
 
+    @classmethod
+    def brisk(cls) -> LaneChoiceConfig:
+        """Small gains, no politeness or keep-right bonus, and the new follower judged by whether it can brake in
+        time rather than by IDM's comfort: the lane choice of drivers that keep up with or pass the traffic."""
+        return cls(follower_check="kinematic", gain_threshold_mps2=0.1, min_front_ttc_s=3.0, politeness=0.0,
+                   keep_right_bonus_mps2=0.0)
+
 
 def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bool:
     """True when moving into `lane` keeps safe gaps ahead and behind."""

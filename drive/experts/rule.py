@@ -44,11 +44,7 @@ class RuleConfig:
         """Short headways, small lane-change gains, and new followers judged by whether they can brake in time
         rather than by IDM's comfort. On highway-fast with set-points of 10-30 m/s it drove 24.2 m/s at 0.5%
         collisions over 600 validation episodes, against 22.8 m/s for the cautious set (docs/RESULTS.md)."""
-        return cls(
-            lane_choice=LaneChoiceConfig(follower_check="kinematic", gain_threshold_mps2=0.1, min_front_ttc_s=3.0,
-                                         politeness=0.0, keep_right_bonus_mps2=0.0),
-            brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8,
-        )
+        return cls(lane_choice=LaneChoiceConfig.brisk(), brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8)
 
     @classmethod
     def for_set_points(cls, target_speeds_mps: np.ndarray) -> RuleConfig:

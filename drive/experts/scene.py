@@ -102,6 +102,11 @@ class Scene:
         i = int(np.argmin(np.where(mask, self.others[:, 0], np.inf)))
         return Neighbour(max(self.others[i, 0] - VEHICLE_LENGTH_M, 0.0), float(self.others[i, 2]))
 
+    def speeds_near(self, lane: int, behind_m: float, ahead_m: float) -> np.ndarray:
+        """Speeds (m/s) of the vehicles in `lane` whose centres lie between behind_m behind and ahead_m ahead."""
+        dx = self.others[:, 0]
+        return self.others[self._in_lane(lane) & (dx > -behind_m) & (dx < ahead_m), 2]
+
     def follower(self, lane: int) -> Neighbour | None:
         """Nearest vehicle behind the ego in `lane` (alongside counts as gap 0), or None."""
         mask = self._in_lane(lane) & (self.others[:, 0] <= 0.0)
