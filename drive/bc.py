@@ -43,6 +43,10 @@ class FitConfig:
     """Weight of the entropy bonus (imitation's default)."""
     l2_weight: float = 0.0
     """Weight of the L2 penalty on the weights."""
+    class_balance: float = 0.0
+    """Discrete actions: weight each sample by its label's training frequency to the power -class_balance
+    (0: plain likelihood, 1: every action counts alike), so that rare decisions such as lane changes weigh
+    in the loss more than their share of the frames."""
     val_fraction: float = 0.1
     """Share of episodes held out for validation (split by episode, never by frame)."""
     patience: int = 10
@@ -57,6 +61,8 @@ class FitConfig:
             raise ValueError("epochs, batch size and patience must be at least 1")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val fraction is {self.val_fraction}: use a value between 0 and 1, e.g. 0.1")
+        if not 0.0 <= self.class_balance <= 1.0:
+            raise ValueError(f"class balance is {self.class_balance}: use a value from 0 (off) to 1 (fully balanced)")
         if self.learning_rate <= 0:
             raise ValueError(f"learning rate is {self.learning_rate}: use a positive value, e.g. 1e-3")
 
@@ -191,6 +197,17 @@ def _network(model: Any, algorithm: Algorithm) -> torch.nn.Module:
     return model.policy if algorithm == "ppo" else model.actor
 
 
+def _class_weights(actions: np.ndarray, train_idx: np.ndarray, balance: float) -> torch.Tensor:
+    """(N,) loss weight of each sample: its label's training frequency to the power -balance, scaled so
+    that the training samples' weights average 1 (all ones when balance is 0)."""
+    if balance == 0.0:
+        return torch.ones(len(actions))
+    counts = np.bincount(actions[train_idx], minlength=int(actions.max()) + 1).astype(float)
+    per_class = np.where(counts > 0, np.maximum(counts, 1.0) ** -balance, 0.0)
+    per_class /= (per_class[actions[train_idx]]).mean()
+    return torch.as_tensor(per_class[actions], dtype=torch.float32)
+
+
 def fit_policy(
     model: Any,
     algorithm: Algorithm,
@@ -223,6 +240,7 @@ def fit_policy(
     obs_all = torch.as_tensor(observations)
     act_all = torch.as_tensor(actions)
     discrete = actions.ndim == 1
+    sample_weight = _class_weights(actions, train_idx, config.class_balance if discrete else 0.0)
     state = {"epoch": 0, "best_loss": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": [], "best": None, "seconds": 0.0}
     if checkpoint is not None and checkpoint.is_file():
         saved = torch.load(checkpoint, weights_only=False)
@@ -240,7 +258,7 @@ def fit_policy(
                 obs, act = obs_all[batch], act_all[batch]
                 log_prob, entropy = _nll_terms(model, algorithm, obs, act)
                 totals["nll"] += float(-log_prob.sum())
-                totals["loss"] += float((-log_prob - config.ent_weight * entropy).sum())
+                totals["loss"] += float((-log_prob * sample_weight[batch] - config.ent_weight * entropy).sum())
                 predicted = _deterministic_actions(model, algorithm, obs)
                 if discrete:
                     totals["correct"] += float((predicted.reshape(-1) == act).sum())
@@ -265,7 +283,7 @@ def fit_policy(
             if image and config.augment:
                 obs = _augment(obs, generator)
             log_prob, entropy = _nll_terms(model, algorithm, obs, act_all[batch], for_training=True)
-            loss = -log_prob.mean() - config.ent_weight * entropy.mean()
+            loss = -(log_prob * sample_weight[batch]).mean() - config.ent_weight * entropy.mean()
             if config.l2_weight:
                 loss = loss + config.l2_weight * sum((p**2).sum() for p in network.parameters())
             if not torch.isfinite(loss):

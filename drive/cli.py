@@ -171,6 +171,8 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--lr", type=float, default=FitConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
     group.add_argument("--ent-weight", type=float, default=FitConfig.ent_weight, help=docs["ent_weight"] + " (default: %(default)s)")
     group.add_argument("--l2-weight", type=float, default=FitConfig.l2_weight, help=docs["l2_weight"] + " (default: %(default)s)")
+    group.add_argument("--class-balance", type=float, default=FitConfig.class_balance,
+                       help=docs["class_balance"] + " (default: %(default)s)")
     group.add_argument("--val-fraction", type=float, default=FitConfig.val_fraction, help=docs["val_fraction"] + " (default: %(default)s)")
     group.add_argument("--patience", type=int, default=FitConfig.patience, help=docs["patience"] + " (default: %(default)s)")
     group.add_argument("--no-augment", action="store_true", help="turn off image augmentation")
@@ -182,8 +184,8 @@ def _fit_from_args(args: argparse.Namespace):
 
     return FitConfig(
         n_epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, ent_weight=args.ent_weight,
-        l2_weight=args.l2_weight, val_fraction=args.val_fraction, patience=args.patience, augment=not args.no_augment,
-        seed=args.seed,
+        l2_weight=args.l2_weight, class_balance=args.class_balance, val_fraction=args.val_fraction,
+        patience=args.patience, augment=not args.no_augment, seed=args.seed,
     )
 
 

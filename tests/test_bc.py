@@ -147,6 +147,34 @@ def test_image_policy_learns_what_the_images_show(tmp_path):
     assert fit.history[-1]["train_accuracy"] > 0.9 > majority + 0.2
 
 
+def test_class_balance_makes_rare_actions_count(tmp_path):
+    """Labels whose rare action (5%) depends on one noisy feature: balancing finds more of the rare action."""
+    from stable_baselines3.common.logger import configure
+
+    from drive.bc import _class_weights
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=4)
+    env = make_env(scenario)
+    rng = np.random.default_rng(0)
+    n = 4000
+    obs = rng.uniform(-1, 1, size=(n, *env.observation_space.shape)).astype(np.float32)
+    signal = obs[:, 0, 1] + rng.normal(0.0, 0.3, size=n)
+    labels = np.where(signal > np.quantile(signal, 0.95), 0, 1).astype(np.int64)
+    weights = _class_weights(labels, np.arange(n), 1.0).numpy()
+    assert weights.mean() == pytest.approx(1.0, rel=1e-5)
+    assert weights[labels == 0][0] / weights[labels == 1][0] == pytest.approx(19.0, rel=0.05)
+    recalls = []
+    for balance in (0.0, 1.0):
+        model = new_model(scenario, "ppo", env, seed=0, network="mlp")
+        fit_policy(model, "ppo", obs, labels, np.repeat(np.arange(40), n // 40),
+                   FitConfig(n_epochs=8, patience=8, class_balance=balance), sb3_logger=configure(None, []), progress=False)
+        predicted = model.predict(obs[labels == 0], deterministic=True)[0]
+        recalls.append(float(np.mean(predicted == 0)))
+    assert recalls[1] > recalls[0] + 0.2
+    with pytest.raises(ValueError, match="class balance"):
+        FitConfig(class_balance=2.0)
+
+
 def test_bad_input_is_named(datasets, tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(datasets["discrete"]), "--for", "sac",
