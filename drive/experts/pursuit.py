@@ -39,7 +39,7 @@ class PursuitConfig:
     """IDM's standstill gap (bumper to bumper)."""
     idm_max_accel_mps2: float = 5.0
     """IDM's largest acceleration (the top of highway-env's acceleration range)."""
-    passing_margin_mps: float = 10.0
+    passing_margin_mps: float = 14.0
     """Pass vehicles in the next lanes at most this much faster: highway-env's traffic changes lanes in front
     of a vehicle it has just been passed by, and a large speed difference leaves no room to react."""
     passing_window_m: tuple[float, float] = (10.0, 40.0)
