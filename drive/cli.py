@@ -413,7 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--lr", type=float, default=FinetuneConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
     ft.add_argument("--gamma", type=float, default=FinetuneConfig.gamma, help=docs["gamma"] + " (default: %(default)s)")
     ft.add_argument("--critic-warmup", type=int, default=FinetuneConfig.critic_warmup_steps, help=docs["critic_warmup_steps"] + " (default: %(default)s)")
-    ft.add_argument("--kl-weight", type=float, default=FinetuneConfig.kl_weight, help=docs["kl_weight"] + " (default: %(default)s)")
+    ft.add_argument("--kl-weight", "--bc-weight", dest="kl_weight", type=float, default=FinetuneConfig.kl_weight,
+                    help=docs["kl_weight"] + " --bc-weight names the same for SAC. (default: %(default)s)")
     ft.add_argument("--kl-decay-steps", type=int, default=FinetuneConfig.kl_decay_steps, help=docs["kl_decay_steps"] + " (default: %(default)s)")
     ft.add_argument("--demo-dataset", help=docs["demo_dataset"])
     ft.add_argument("--demo-ratio", type=float, default=FinetuneConfig.demo_ratio, help=docs["demo_ratio"] + " (default: %(default)s)")

@@ -43,6 +43,13 @@ def test_every_subcommand_help_renders():
     assert {"drive eval", "drive collect", "drive train bc", "drive finetune", "drive pipeline"} <= set(names)
 
 
+def test_sac_names_its_bc_pull_bc_weight():
+    from drive.cli import build_parser
+
+    args = build_parser().parse_args(["finetune", "sac", "--init", "none", "--bc-weight", "0.3"])
+    assert args.kl_weight == 0.3
+
+
 def test_collect_info_refuse_resume_overwrite(tmp_path):
     out = tmp_path / "ds"
     run("collect", "--episodes", "2", "--out", str(out), *TINY)
