@@ -46,7 +46,7 @@ def test_every_subcommand_help_renders():
 def test_sac_names_its_bc_pull_bc_weight():
     from drive.cli import build_parser
 
-    args = build_parser().parse_args(["finetune", "sac", "--init", "none", "--bc-weight", "0.3"])
+    args = build_parser().parse_args(["finetune", "sac", "--init", "none", "--out", "x", "--bc-weight", "0.3"])
     assert args.kl_weight == 0.3
 
 
