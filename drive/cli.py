@@ -161,7 +161,7 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_fit_options(parser: argparse.ArgumentParser) -> None:
+def _add_fit_options(parser: argparse.ArgumentParser, class_balance: float | None = None) -> None:
     from drive.bc import FitConfig
 
     docs = _field_docs(FitConfig)
@@ -171,7 +171,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--lr", type=float, default=FitConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
     group.add_argument("--ent-weight", type=float, default=FitConfig.ent_weight, help=docs["ent_weight"] + " (default: %(default)s)")
     group.add_argument("--l2-weight", type=float, default=FitConfig.l2_weight, help=docs["l2_weight"] + " (default: %(default)s)")
-    group.add_argument("--class-balance", type=float, default=FitConfig.class_balance,
+    group.add_argument("--class-balance", type=float, default=FitConfig.class_balance if class_balance is None else class_balance,
                        help=docs["class_balance"] + " (default: %(default)s)")
     group.add_argument("--val-fraction", type=float, default=FitConfig.val_fraction, help=docs["val_fraction"] + " (default: %(default)s)")
     group.add_argument("--patience", type=int, default=FitConfig.patience, help=docs["patience"] + " (default: %(default)s)")
@@ -378,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fit_options(bc)
     bc.set_defaults(func=_cmd_train_bc)
 
-    from drive.dagger import DAggerConfig
+    from drive.dagger import CLASS_BALANCE, DAggerConfig
 
     docs = _field_docs(DAggerConfig)
     dagger = train_commands.add_parser("dagger", help="DAgger: the learner drives, the expert labels, retrain each round")
@@ -394,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     dagger.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
     dagger.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
     dagger.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    _add_fit_options(dagger)
+    _add_fit_options(dagger, class_balance=CLASS_BALANCE)
     _add_scenario_options(dagger)
     _add_engine_options(dagger)
     dagger.set_defaults(func=_cmd_train_dagger)

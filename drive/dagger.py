@@ -41,6 +41,10 @@ logger = logging.getLogger(__name__)
 
 BetaSchedule = Literal["linear", "exponential", "constant"]
 STATE_FILE = "dagger-state.json"
+# The learner's costly errors are rare decisions: braking where the expert changes lanes to escape a slower
+# car. Weighting labels by frequency**-0.5 cut held-out collisions from 5.6% to 4.2% over 5 rounds of 200
+# episodes, level with the expert on 500 further seeds (docs/RESULTS.md).
+CLASS_BALANCE = 0.5
 ROUNDS_FILE = "rounds.csv"
 
 
@@ -80,7 +84,7 @@ class DAggerConfig:
     """Decay factor of the exponential schedule, or the constant beta."""
     n_eval_episodes: int = 100
     """Validation episodes of each round's closed-loop evaluation (seeds no report uses)."""
-    fit: FitConfig = field(default_factory=FitConfig)
+    fit: FitConfig = field(default_factory=lambda: FitConfig(class_balance=CLASS_BALANCE))
     n_workers: int = 1
     """Worker processes for rollouts and evaluation."""
     backend: Backend = "local"

@@ -112,7 +112,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     """Run (or resume) every stage of `config` under `root` (default runs/NAME); returns the report folder."""
     from drive.bc import BCConfig, FitConfig, train_bc
     from drive.collect import CollectConfig, collect
-    from drive.dagger import DAggerConfig, run_dagger
+    from drive.dagger import CLASS_BALANCE, DAggerConfig, run_dagger
     from drive.evaluate import EvalConfig, evaluate
     from drive.finetune import FinetuneConfig, finetune
     from drive.report import compare_reports
@@ -141,7 +141,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         dataset=demos / "dataset", out=out / "policy", fit=fit(config.bc), resume=resume, progress=progress)))
     dagger = runner.stage("dagger", config.dagger, ["bc"], lambda out, resume: run_dagger(DAggerConfig(
         scenario=scenario, expert=config.collect.get("expert", "rule"), init=bc / "policy", out=out / "policy",
-        fit=fit(config.bc), n_workers=workers, progress=progress, **config.dagger)))
+        fit=fit({"class_balance": CLASS_BALANCE, **config.bc}), n_workers=workers, progress=progress, **config.dagger)))
     ppo_settings = dict(config.ppo)
     ppo_init = {"bc": bc, "dagger": dagger}[ppo_settings.pop("init", "dagger")]
 

@@ -50,6 +50,15 @@ def test_sac_names_its_bc_pull_bc_weight():
     assert args.kl_weight == 0.3
 
 
+def test_dagger_balances_its_labels_by_default_and_bc_does_not():
+    from drive.cli import build_parser
+    from drive.dagger import CLASS_BALANCE
+
+    parser = build_parser()
+    assert parser.parse_args(["train", "dagger", "--out", "x"]).class_balance == CLASS_BALANCE > 0
+    assert parser.parse_args(["train", "bc", "--dataset", "d", "--out", "x"]).class_balance == 0
+
+
 def test_collect_info_refuse_resume_overwrite(tmp_path):
     out = tmp_path / "ds"
     run("collect", "--episodes", "2", "--out", str(out), *TINY)
