@@ -55,7 +55,7 @@ def test_dagger_balances_its_labels_by_default_and_bc_does_not():
     from drive.dagger import CLASS_BALANCE
 
     parser = build_parser()
-    assert parser.parse_args(["train", "dagger", "--out", "x"]).class_balance == CLASS_BALANCE > 0
+    assert parser.parse_args(["train", "dagger", "--init", "p", "--out", "x"]).class_balance == CLASS_BALANCE > 0
     assert parser.parse_args(["train", "bc", "--dataset", "d", "--out", "x"]).class_balance == 0
 
 
