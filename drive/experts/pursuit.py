@@ -1,8 +1,9 @@
 """`pursuit`: continuous-action driver. IDM for acceleration, MOBIL lane choice, Stanley steering.
 
-Its IDM follows at a short headway and wants highway-env's top speed, and it changes lanes with the brisk
-lane choice: with IDM's textbook parameters and the cautious lane choice it drove 22.2 m/s on highway-fast,
-below the 24 m/s it should keep (docs/RESULTS.md has both).
+Its IDM follows at a short headway and wants highway-env's top speed, capped while it passes the next
+lanes' traffic; it changes lanes with the brisk lane choice and holds a change once begun. With IDM's
+textbook parameters and the cautious lane choice it drove 22.2 m/s on highway-fast, below the 24 m/s it
+should keep (docs/RESULTS.md has both).
 
 Stanley's lateral law (Thrun et al. 2006): steer = heading error + atan(k * cross-track error / speed),
 tracking the centre line of the chosen lane. Acceleration and steering are rate-limited for smooth
