@@ -41,11 +41,11 @@ logger = logging.getLogger(__name__)
 
 BetaSchedule = Literal["linear", "exponential", "constant"]
 STATE_FILE = "dagger-state.json"
+ROUNDS_FILE = "rounds.csv"
 # The learner's costly errors are rare decisions: braking where the expert changes lanes to escape a slower
 # car. Weighting labels by frequency**-0.5 cut held-out collisions from 5.6% to 4.2% over 5 rounds of 200
 # episodes, level with the expert on 500 further seeds (docs/RESULTS.md).
 CLASS_BALANCE = 0.5
-ROUNDS_FILE = "rounds.csv"
 
 
 def beta_for_round(schedule: BetaSchedule, round_number: int, n_rounds: int, value: float) -> float:
