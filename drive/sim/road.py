@@ -91,8 +91,9 @@ class FastRoad(Road):
             self._frame_objects = (objects, np.array([o.position for o in objects], dtype=float).reshape(-1, 2))
         return self._frame_objects
 
-    def _lane_table(self) -> tuple[list[Any], list[Any], list[int], np.ndarray]:
-        """The network's lanes and indexes in stock's search order, and the straight lanes' geometry.
+    def _lane_table(self) -> tuple[list[Any], list[Any], list[int], np.ndarray, dict[int, int]]:
+        """The network's lanes and indexes in stock's search order, the straight lanes' geometry, and each
+        straight lane's row in it.
 
         Built once per road network (it outlives the per-frame caches of `_forget`)."""
         table = getattr(self, "_lanes_in_order", None)
@@ -110,8 +111,8 @@ class FastRoad(Road):
                  for i in straight],
                 dtype=float,
             ).reshape(-1, 10)
-            self._straight_column = {id(lanes[i]): column for column, i in enumerate(straight)}
-            table = self._lanes_in_order = (self.network, indexes, lanes, straight, geometry)
+            column = {id(lanes[i]): k for k, i in enumerate(straight)}  # lane -> its row in `geometry`
+            table = self._lanes_in_order = (self.network, indexes, lanes, straight, geometry, column)
         return table[1:]
 
     def _near_straight_lanes(self) -> np.ndarray:
@@ -133,7 +134,7 @@ class FastRoad(Road):
 
     def _update_lanes(self, vehicles: list[Any]) -> None:
         """Stock `on_state_update` (closest lane by position and heading) for many vehicles at once."""
-        indexes, lanes, straight, geometry = self._lane_table()
+        indexes, lanes, straight, geometry, _ = self._lane_table()
         positions = np.array([v.position for v in vehicles], dtype=float)
         headings = np.array([v.heading for v in vehicles], dtype=float)
         approx = np.full((len(vehicles), len(lanes)), -np.inf)  # -inf: always computed exactly
@@ -210,8 +211,7 @@ class FastRoad(Road):
             objects = self._road_objects()[0]
             candidates = range(len(objects))
             if type(lane) is StraightLane and len(objects):
-                self._lane_table()
-                column = self._straight_column.get(id(lane))
+                column = self._lane_table()[4].get(id(lane))
                 if column is not None:
                     candidates = np.flatnonzero(self._near_straight_lanes()[:, column]).tolist()
             for k in candidates:
