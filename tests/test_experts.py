@@ -34,10 +34,53 @@ def test_rule_brakes_for_a_close_slow_leader():
     assert expert.act(obs) == 4  # SLOWER
 
 
-def test_rule_is_brisk_only_when_it_can_slow_below_the_traffic():
-    assert RuleExpert(3, np.array([20.0, 25.0, 30.0])).config == RuleConfig()
+def test_rule_picks_its_thresholds_by_whether_it_can_slow_below_the_traffic():
+    assert RuleExpert(3, np.array([20.0, 25.0, 30.0])).config == RuleConfig.brisk_floored()
     assert RuleExpert(3, np.array([10.0, 15.0, 20.0, 25.0, 30.0])).config == RuleConfig.brisk()
     assert RuleConfig.brisk().lane_choice.follower_check == "kinematic"
+
+
+def _dead_end_obs(side_dx_m: float, side_speed_mps: float) -> np.ndarray:
+    """Ego in lane 2 at 25 m/s behind a 15 m/s leader 60 m ahead (TTC 6 s), one car in lane 1."""
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0, 8 / 20, 25 / 80, 0, 1]
+    obs[1, :6] = [1, 65 / 200, 0, -10 / 80, 0, 1]
+    obs[2, :6] = [1, side_dx_m / 200, -4 / 20, (side_speed_mps - 25) / 80, 0, 1]
+    return obs
+
+
+def test_floored_rule_slows_early_rather_than_draw_level_with_a_slower_car_beside_a_dead_end():
+    expert = RuleExpert(lanes_count=3, target_speeds_mps=np.array([20.0, 25.0, 30.0]))
+    # The car in lane 1 is 20 m ahead at 21 m/s, too close to merge behind at 25 m/s: the ego would
+    # overtake it while braking, then sit beside it at 20 m/s. Slow now, and stay behind it.
+    assert expert.act(_dead_end_obs(25.0, 21.0)) == 4  # SLOWER
+    # Without that car, or with the leader no dead end (as fast as the floor), it keeps its set-point.
+    assert expert.act(_dead_end_obs(-150.0, 21.0)) != 4
+    obs = _dead_end_obs(25.0, 21.0)
+    obs[1, 3] = -5 / 80  # leader at 20 m/s: TTC 12 s, no dead end
+    assert expert.act(obs) != 4
+    assert RuleExpert(3, np.array([20.0, 25.0, 30.0]), RuleConfig.brisk()).act(_dead_end_obs(25.0, 21.0)) != 4
+
+
+def test_lane_change_check_sees_a_car_that_is_moving_into_the_target_lane():
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0, 0, 25 / 80, 0, 1]  # lane 0 at 25 m/s
+    obs[1, :6] = [1, 20 / 200, 1 / 20, -8 / 80, 6.6 / 80, 1]  # 20 m ahead, y = 1 m, crossing right at 6.6 m/s
+    scene = Scene.from_observation(obs, lanes_count=3)
+    assert scene.leader(1) is None and scene.leader(1, horizon_s=1.0) is not None
+    assert lane_change_is_safe(scene, 1, LaneChoiceConfig.brisk())
+    assert not lane_change_is_safe(scene, 1, RuleConfig.brisk_floored().lane_choice)
+
+
+def test_stuck_at_the_floor_the_rule_merges_behind_a_car_that_pulls_away():
+    # Lane 0 at 20 m/s, leader 8 m ahead at 17 m/s (TTC 2.7 s); lane 1's car 2 m ahead at 22 m/s, pulling away.
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0, 0, 20 / 80, 0, 1]
+    obs[1, :6] = [1, 13 / 200, 0, -3 / 80, 0, 1]
+    obs[2, :6] = [1, 7 / 200, 4 / 20, 2 / 80, 0, 1]
+    ts = np.array([20.0, 25.0, 30.0])
+    assert RuleExpert(3, ts).act(obs) == 2  # LANE_RIGHT
+    assert RuleExpert(3, ts, RuleConfig.brisk()).act(obs) == 4  # the 5 m floor of the usual margins: SLOWER
 
 
 def test_kinematic_follower_check_accepts_a_follower_that_can_brake_in_time():

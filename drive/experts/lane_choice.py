@@ -25,12 +25,16 @@ class LaneChoiceConfig:
     """Largest braking the change may impose on the new follower."""
     min_front_gap_s: float = 0.8
     """Smallest gap to the new leader, as time at the ego's speed."""
+    min_front_gap_m: float = 5.0
+    """Smallest gap to the new leader in metres, whatever the speed."""
     min_front_ttc_s: float = 4.0
     """Smallest time to collision with the new leader."""
     min_rear_gap_m: float = 4.0
     """Smallest bumper-to-bumper gap to the new follower."""
     desired_speed_mps: float = 30.0
     """Speed the ego would like to drive when the road is free."""
+    merge_horizon_s: float = 0.0
+    """Count a vehicle as in the target lane when its lateral speed brings it there within this time."""
     follower_check: Literal["idm", "kinematic"] = "idm"
     """How the new follower's safety is judged: "idm" (its IDM braking stays above -safe_decel_mps2) or
     "kinematic" (it can stop closing in on the ego with follower_brake_mps2 after follower_reaction_s)."""
@@ -50,13 +54,13 @@ class LaneChoiceConfig:
 def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bool:
     """True when moving into `lane` keeps safe gaps ahead and behind."""
     v = scene.speed_mps
-    leader = scene.leader(lane)
+    leader = scene.leader(lane, config.merge_horizon_s)
     if leader is not None:
-        if leader.gap_m < max(config.min_front_gap_s * v, 5.0):
+        if leader.gap_m < max(config.min_front_gap_s * v, config.min_front_gap_m):
             return False
         if time_to_collision_s(v, leader) < config.min_front_ttc_s:
             return False
-    follower = scene.follower(lane)
+    follower = scene.follower(lane, config.merge_horizon_s)
     if follower is not None:
         if follower.gap_m < config.min_rear_gap_m:
             return False

@@ -6,7 +6,7 @@ function of what a learner sees and can be imitated exactly.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -14,14 +14,15 @@ from drive.experts.lane_choice import LaneChoiceConfig, choose_lane, lane_change
 from drive.experts.scene import Scene, time_to_collision_s
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
-# The brisk thresholds need a set-point below this, under highway-fast's traffic (about 20.5 m/s on average).
+# A slowest set-point at or above this cannot follow highway-fast's traffic (about 20.5 m/s on average).
 BRISK_BELOW_MPS = 20.0
 
 
 @dataclass(frozen=True)
 class RuleConfig:
     """Thresholds of the rule driver. The defaults are the cautious set; `brisk()` the one for set-points
-    below the traffic's speed, and `for_set_points` picks between them."""
+    below the traffic's speed, `brisk_floored()` the one for set-points that cannot slow below it, and
+    `for_set_points` picks between the last two."""
 
     lane_choice: LaneChoiceConfig = field(default_factory=LaneChoiceConfig)
     brake_ttc_s: float = 5.0
@@ -32,28 +33,51 @@ class RuleConfig:
     """Speed up only if, at the next set-point, the gap would still be at least this long."""
     escape_ttc_s: float = 15.0
     """At the slowest set-point, look for another lane once the leader is this close in time."""
+    emergency_ttc_s: float = 5.0
+    """At the slowest set-point, accept the emergency margins once the leader is this close in time."""
+    dead_end_ttc_s: float = 0.0
+    """Slow to the slowest set-point, and stop speeding up, once a leader slower than it is this close in time
+    and an adjacent lane has a slower car the ego would otherwise draw level with (0: never)."""
+    dead_end_neighbour_m: float = float("inf")
+    """How close ahead that adjacent car must be."""
     emergency_lane_choice: LaneChoiceConfig = field(
         default_factory=lambda: LaneChoiceConfig(
             min_front_gap_s=0.3, min_front_ttc_s=2.0, min_rear_gap_m=1.0, safe_decel_mps2=5.0
         )
     )
-    """Margins accepted for a lane change when staying means a collision within brake_ttc_s."""
+    """Margins accepted for a lane change when staying means a collision within emergency_ttc_s."""
 
     @classmethod
     def brisk(cls) -> RuleConfig:
         """Short headways, small lane-change gains, and new followers judged by whether they can brake in time
         rather than by IDM's comfort. On highway-fast with set-points of 10-30 m/s it drove 24.2 m/s at 0.5%
         collisions over 600 validation episodes, against 22.8 m/s for the cautious set (docs/RESULTS.md)."""
-        return cls(lane_choice=LaneChoiceConfig.brisk(), brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8)
+        return cls(lane_choice=LaneChoiceConfig.brisk(), brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8,
+                   emergency_ttc_s=4.0)
+
+    @classmethod
+    def brisk_floored(cls) -> RuleConfig:
+        """The brisk set for a slowest set-point at or above the traffic's speed (highway-env's 20, 25, 30).
+
+        There a leader slower than the floor is a dead end, and the brisk set alone crashed in 5.4% of 500
+        held-out highway-fast episodes, nearly all boxed in beside a car in the next lane. So: a slower car
+        in the next lane that the ego would draw level with makes it slow to the floor early and stay behind
+        that car; stuck at the floor, it accepts the emergency margins from 15 s before a collision, with the
+        new follower judged by whether it can brake in time and a new leader that pulls away allowed 1 m
+        ahead; and every lane change counts a car as in the target lane when its lateral speed brings it
+        there within 1 s. Over 600 validation episodes: 0.67% collisions at 24.0 m/s (docs/RESULTS.md)."""
+        brisk = cls.brisk()
+        lane_choice = replace(brisk.lane_choice, merge_horizon_s=1.0)
+        emergency = LaneChoiceConfig(min_front_gap_s=0.05, min_front_gap_m=1.0, min_front_ttc_s=2.0, min_rear_gap_m=1.0,
+                                     follower_check="kinematic", merge_horizon_s=1.0)
+        return replace(brisk, lane_choice=lane_choice, emergency_lane_choice=emergency, speed_up_headway_s=0.6,
+                       emergency_ttc_s=15.0, dead_end_ttc_s=15.0, dead_end_neighbour_m=30.0)
 
     @classmethod
     def for_set_points(cls, target_speeds_mps: np.ndarray) -> RuleConfig:
-        """Brisk when the ego can slow below the traffic; cautious when its slowest set-point is 20 m/s or more.
-
-        With highway-env's default set-points (20, 25, 30) brisk lane changes that end behind a slower car
-        leave no speed to fall back on: over 500 held-out highway-fast episodes the brisk set crashed in 5.4%,
-        the cautious set in 3.8% (docs/RESULTS.md)."""
-        return cls() if float(np.min(target_speeds_mps)) >= BRISK_BELOW_MPS else cls.brisk()
+        """`brisk` when the ego can slow below the traffic; `brisk_floored` when its slowest set-point is 20 m/s
+        or more."""
+        return cls.brisk_floored() if float(np.min(target_speeds_mps)) >= BRISK_BELOW_MPS else cls.brisk()
 
 
 class RuleExpert:
@@ -71,6 +95,7 @@ class RuleExpert:
         v = scene.speed_mps
         leader = scene.leader(scene.lane)
         set_point = int(np.argmin(np.abs(self.target_speeds_mps - v)))
+        floor = float(self.target_speeds_mps.min())
         ttc = time_to_collision_s(v, leader)
         too_close = leader is not None and (ttc < cfg.brake_ttc_s or leader.gap_m < cfg.brake_headway_s * v)
 
@@ -79,13 +104,21 @@ class RuleExpert:
         # with the usual margins while there is time, with emergency margins when there is not.
         stuck = set_point == 0 and leader is not None and ttc < cfg.escape_ttc_s
         if stuck and target_lane == scene.lane and scene.centred:
-            margins = [cfg.lane_choice] + ([cfg.emergency_lane_choice] if ttc < cfg.brake_ttc_s else [])
+            margins = [cfg.lane_choice] + ([cfg.emergency_lane_choice] if ttc < cfg.emergency_ttc_s else [])
             for lane_config in margins:
                 lanes = [lane for lane in (scene.lane + 1, scene.lane - 1)
                          if 0 <= lane < self.lanes_count and lane_change_is_safe(scene, lane, lane_config)]
                 if lanes:
                     target_lane = lanes[0]
                     break
+        # Braking from a higher set-point towards a leader slower than the slowest one, the ego would draw level
+        # with the slower car in the next lane and stay beside it, boxed in: slow early and stay behind it.
+        dead_end = leader is not None and leader.speed_mps < floor and ttc < cfg.dead_end_ttc_s and any(
+            (side := scene.leader(lane)) is not None and side.gap_m < cfg.dead_end_neighbour_m and side.speed_mps < v
+            for lane in (scene.lane - 1, scene.lane + 1) if 0 <= lane < self.lanes_count
+        )
+        if dead_end and set_point > 0 and target_lane == scene.lane:
+            return SLOWER
         urgent = set_point > 0 and ttc < 0.5 * cfg.brake_ttc_s  # brake now rather than change lane
         if too_close and (target_lane == scene.lane or urgent):
             return SLOWER
@@ -93,7 +126,7 @@ class RuleExpert:
             return LANE_LEFT
         if target_lane > scene.lane:
             return LANE_RIGHT
-        if set_point + 1 < len(self.target_speeds_mps):
+        if set_point + 1 < len(self.target_speeds_mps) and not dead_end:
             faster = float(self.target_speeds_mps[set_point + 1])
             if leader is None or (
                 leader.gap_m >= cfg.speed_up_headway_s * faster

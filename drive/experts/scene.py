@@ -91,12 +91,17 @@ class Scene:
         """True when the ego is close to a lane centre, i.e. not in the middle of a lane change."""
         return abs(self.y_m - self.lane * LANE_WIDTH_M) < 1.0
 
-    def _in_lane(self, lane: int) -> np.ndarray:
-        return np.abs(self.others[:, 1] - lane * LANE_WIDTH_M) < _OCCUPANCY_M
+    def _in_lane(self, lane: int, horizon_s: float = 0.0) -> np.ndarray:
+        # The band each vehicle sweeps laterally over the horizon, against the lane's occupancy band.
+        y_now = self.others[:, 1]
+        y_then = y_now + self.others[:, 3] * horizon_s
+        centre = lane * LANE_WIDTH_M
+        return (np.minimum(y_now, y_then) < centre + _OCCUPANCY_M) & (np.maximum(y_now, y_then) > centre - _OCCUPANCY_M)
 
-    def leader(self, lane: int) -> Neighbour | None:
-        """Nearest vehicle ahead of the ego's front bumper in `lane`, or None."""
-        mask = self._in_lane(lane) & (self.others[:, 0] > 0.0)
+    def leader(self, lane: int, horizon_s: float = 0.0) -> Neighbour | None:
+        """Nearest vehicle ahead of the ego's front bumper in `lane`, or None. With `horizon_s`, a vehicle
+        counts as in the lane too when its lateral speed brings it there within that time."""
+        mask = self._in_lane(lane, horizon_s) & (self.others[:, 0] > 0.0)
         if not mask.any():
             return None
         i = int(np.argmin(np.where(mask, self.others[:, 0], np.inf)))
@@ -107,9 +112,10 @@ class Scene:
         dx = self.others[:, 0]
         return self.others[self._in_lane(lane) & (dx > -behind_m) & (dx < ahead_m), 2]
 
-    def follower(self, lane: int) -> Neighbour | None:
-        """Nearest vehicle behind the ego in `lane` (alongside counts as gap 0), or None."""
-        mask = self._in_lane(lane) & (self.others[:, 0] <= 0.0)
+    def follower(self, lane: int, horizon_s: float = 0.0) -> Neighbour | None:
+        """Nearest vehicle behind the ego in `lane` (alongside counts as gap 0), or None; `horizon_s` as in
+        `leader`."""
+        mask = self._in_lane(lane, horizon_s) & (self.others[:, 0] <= 0.0)
         if not mask.any():
             return None
         i = int(np.argmax(np.where(mask, self.others[:, 0], -np.inf)))
