@@ -61,7 +61,10 @@ def test_rule_lands_in_sane_ranges_and_idle_and_random_score_worse(report):
     for worse in ("idle", "random"):
         assert policies[worse]["score"] < rule["score"] - 0.2
         assert policies[worse]["return_mean"] < rule["return_mean"]
-    assert policies["random"]["lane_changes_per_km"] > rule["lane_changes_per_km"]
+    # The rule overtakes (about 5 lane changes per km on highway-fast, as often per km as random, which crashes
+    # within seconds); idle never changes lane, so the metric must tell the two apart.
+    assert policies["idle"]["lane_changes_per_km"] == 0.0
+    assert 1.0 < rule["lane_changes_per_km"] < 12.0
 
 
 def test_takeover_mode_hands_control_to_the_fallback(report):
