@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import time
@@ -13,7 +14,7 @@ from tqdm import tqdm
 import drive
 from drive.dataset import DatasetError, DatasetSpec, read_metadata, recover, write_episodes
 from drive.envs import ScenarioConfig, make_env
-from drive.experts import check_expert_fits
+from drive.experts import check_expert_fits, expert_settings
 from drive.rollout import Backend, Episode, ExpertSource, run_episodes
 from drive.seeding import scenario_seeds
 
@@ -85,6 +86,7 @@ def _dataset_spec(config: CollectConfig) -> DatasetSpec:
                 "scenario": config.scenario.to_dict(),
                 "highway_env_config": config.scenario.resolved(),
                 "expert": config.expert,
+                "expert_settings": expert_settings(config.expert, config.scenario),
                 "first_seed": config.seed,
             },
         )
@@ -104,7 +106,10 @@ def _prepare_output(config: CollectConfig) -> list[int]:
         if not config.resume:
             raise DatasetError(f"{out} already holds a dataset: pass --resume to add to it or --overwrite to replace it")
         meta = read_metadata(out)
-        if ScenarioConfig.from_dict(meta["scenario"]) != config.scenario or meta["expert"] != config.expert:
+        settings = json.loads(json.dumps(expert_settings(config.expert, config.scenario)))
+        # Datasets recorded before the settings were kept have no "expert_settings": they resume as before.
+        if (ScenarioConfig.from_dict(meta["scenario"]) != config.scenario or meta["expert"] != config.expert
+                or meta.get("expert_settings", settings) != settings):
             raise DatasetError(
                 f"{out} was recorded with expert {meta['expert']!r} on {meta['scenario']['name']!r} with other "
                 "settings: resume with the same options, or use --overwrite or another --out"

@@ -14,6 +14,7 @@ from drive.dataset import (
     recover,
 )
 from drive.envs import ScenarioConfig
+from drive.experts.rule import RuleConfig
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +34,26 @@ def test_lerobot_loads_what_drive_writes(rule_dataset):
     meta = read_metadata(rule_dataset)
     assert meta["expert"] == "rule" and meta["seeds"] == [10, 11, 12]
     assert meta["scenario"]["name"] == "highway-fast" and "drive_version" in meta
+    # The rule's thresholds for the scenario's set-points, so a dataset says which rule taught it.
+    assert meta["expert_settings"]["dead_end_ttc_s"] == RuleConfig.brisk_floored().dead_end_ttc_s > 0
+
+
+def test_resume_refuses_a_dataset_that_another_rule_recorded(tmp_path):
+    import json
+
+    config = CollectConfig(scenario=ScenarioConfig(name="highway-fast", duration_s=4), expert="rule", n_episodes=1,
+                           out=tmp_path / "ds", progress=False)
+    collect(config)
+    meta_file = tmp_path / "ds" / "meta" / "drive.json"
+    meta = json.loads(meta_file.read_text())
+    meta["expert_settings"]["brake_ttc_s"] += 1.0  # as if recorded by a rule with other thresholds
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="other settings"):
+        collect(CollectConfig(**{**config.__dict__, "n_episodes": 2, "resume": True}))
+    meta["expert_settings"]["brake_ttc_s"] -= 1.0
+    meta_file.write_text(json.dumps(meta))
+    collect(CollectConfig(**{**config.__dict__, "n_episodes": 2, "resume": True}))
+    assert read_metadata(tmp_path / "ds")["seeds"] == [0, 1]
 
 
 def test_loader_returns_observations_in_their_shape(rule_dataset):

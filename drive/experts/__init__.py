@@ -15,7 +15,7 @@ computes it from the simulator: there they are privileged, since the learner see
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -59,6 +59,20 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
             f"expert {name!r} decides from the kinematics observation of simulator copies, not from images: "
             f"use one of the experts {', '.join(fitting)} for {scenario.observation} observations"
         )
+
+
+def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | None:
+    """The thresholds a scripted expert drives `scenario` with, so a dataset records which `rule` or `pursuit`
+    taught it; None for the experts without any."""
+    if name == "rule":
+        from drive.experts.rule import RuleConfig
+
+        return asdict(RuleConfig.for_set_points(scenario.target_speeds))
+    if name == "pursuit":
+        from drive.experts.pursuit import PursuitConfig
+
+        return asdict(PursuitConfig())
+    return None
 
 
 def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.random.Generator) -> Any:
