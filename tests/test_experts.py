@@ -72,6 +72,17 @@ def test_lane_change_check_sees_a_car_that_is_moving_into_the_target_lane():
     assert not lane_change_is_safe(scene, 1, RuleConfig.brisk_floored().lane_choice)
 
 
+def test_floored_rule_waits_while_a_car_beyond_the_target_lane_is_just_ahead():
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0, 0, 25 / 80, 0, 1]  # lane 0 at 25 m/s, lane 1 free
+    obs[1, :6] = [1, 13 / 200, 8 / 20, -5 / 80, 0, 1]  # lane 2: 8 m ahead (bumper to bumper), 20 m/s
+    scene = Scene.from_observation(obs, lanes_count=3)
+    assert lane_change_is_safe(scene, 1, LaneChoiceConfig.brisk())
+    assert not lane_change_is_safe(scene, 1, RuleConfig.brisk_floored().lane_choice)
+    obs[1, 1] = 25 / 200  # 20 m ahead: far enough
+    assert lane_change_is_safe(Scene.from_observation(obs, lanes_count=3), 1, RuleConfig.brisk_floored().lane_choice)
+
+
 def test_stuck_at_the_floor_the_rule_merges_behind_a_car_that_pulls_away():
     # Lane 0 at 20 m/s, leader 8 m ahead at 17 m/s (TTC 2.7 s); lane 1's car 2 m ahead at 22 m/s, pulling away.
     obs = np.zeros((15, 9), dtype=np.float32)

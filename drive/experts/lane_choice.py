@@ -35,6 +35,9 @@ class LaneChoiceConfig:
     """Speed the ego would like to drive when the road is free."""
     merge_horizon_s: float = 0.0
     """Count a vehicle as in the target lane when its lateral speed brings it there within this time."""
+    far_lane_window_m: float = 0.0
+    """Refuse a lane change while a car in the lane beyond the target one is this far ahead or less (it may
+    move into the target lane at the same time); 0: never."""
     follower_check: Literal["idm", "kinematic"] = "idm"
     """How the new follower's safety is judged: "idm" (its IDM braking stays above -safe_decel_mps2) or
     "kinematic" (it can stop closing in on the ego with follower_brake_mps2 after follower_reaction_s)."""
@@ -59,6 +62,11 @@ def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bo
         if leader.gap_m < max(config.min_front_gap_s * v, config.min_front_gap_m):
             return False
         if time_to_collision_s(v, leader) < config.min_front_ttc_s:
+            return False
+    far = 2 * lane - scene.lane
+    if config.far_lane_window_m > 0.0 and 0 <= far < scene.lanes_count:
+        far_leader = scene.leader(far)
+        if far_leader is not None and far_leader.gap_m < config.far_lane_window_m:
             return False
     follower = scene.follower(lane, config.merge_horizon_s)
     if follower is not None:

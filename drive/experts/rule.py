@@ -64,10 +64,12 @@ class RuleConfig:
         in the next lane that the ego would draw level with makes it slow to the floor early and stay behind
         that car; stuck at the floor, it accepts the emergency margins from 15 s before a collision, with the
         new follower judged by whether it can brake in time and a new leader that pulls away allowed 1 m
-        ahead; and every lane change counts a car as in the target lane when its lateral speed brings it
-        there within 1 s. Over 600 validation episodes: 0.67% collisions at 24.0 m/s (docs/RESULTS.md)."""
+        ahead; every lane change counts a car as in the target lane when its lateral speed brings it there
+        within 1 s; and a lane change waits while a car in the lane beyond the target is less than 10 m ahead,
+        since it may move into the same lane at the same moment. Over 1,200 fresh validation episodes: 0.5%
+        collisions at 24.0 m/s (docs/RESULTS.md)."""
         brisk = cls.brisk()
-        lane_choice = replace(brisk.lane_choice, merge_horizon_s=1.0)
+        lane_choice = replace(brisk.lane_choice, merge_horizon_s=1.0, far_lane_window_m=10.0)
         emergency = LaneChoiceConfig(min_front_gap_s=0.05, min_front_gap_m=1.0, min_front_ttc_s=2.0, min_rear_gap_m=1.0,
                                      follower_check="kinematic", merge_horizon_s=1.0)
         return replace(brisk, lane_choice=lane_choice, emergency_lane_choice=emergency, speed_up_headway_s=0.6,
