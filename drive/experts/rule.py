@@ -50,29 +50,29 @@ class RuleConfig:
     @classmethod
     def brisk(cls) -> RuleConfig:
         """Short headways, small lane-change gains, and new followers judged by whether they can brake in time
-        rather than by IDM's comfort. On highway-fast with set-points of 10-30 m/s it drove 24.2 m/s at 0.5%
-        collisions over 600 validation episodes, against 22.8 m/s for the cautious set (docs/RESULTS.md)."""
-        return cls(lane_choice=LaneChoiceConfig.brisk(), brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8,
+        rather than by IDM's comfort. On highway-fast with set-points of 10-30 m/s it drove 24.1 m/s without a
+        collision over 600 validation episodes, against 22.8 m/s for the cautious set (docs/RESULTS.md)."""
+        # A car moving into the target lane, or just ahead in the lane beyond it (it may move into the target
+        # lane at the same moment), waits the lane change: 0 collisions in 600 validation episodes, against 3.
+        lane_choice = replace(LaneChoiceConfig.brisk(), merge_horizon_s=1.0, far_lane_window_m=10.0)
+        return cls(lane_choice=lane_choice, brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8,
                    emergency_ttc_s=4.0)
 
     @classmethod
     def brisk_floored(cls) -> RuleConfig:
         """The brisk set for a slowest set-point at or above the traffic's speed (highway-env's 20, 25, 30).
 
-        There a leader slower than the floor is a dead end, and the brisk set alone crashed in 5.4% of 500
-        held-out highway-fast episodes, nearly all boxed in beside a car in the next lane. So: a slower car
-        in the next lane that the ego would draw level with makes it slow to the floor early and stay behind
-        that car; stuck at the floor, it accepts the emergency margins from 15 s before a collision, with the
-        new follower judged by whether it can brake in time and a new leader that pulls away allowed 1 m
-        ahead; every lane change counts a car as in the target lane when its lateral speed brings it there
-        within 1 s; and a lane change waits while a car in the lane beyond the target is less than 10 m ahead,
-        since it may move into the same lane at the same moment. Over 1,200 fresh validation episodes: 0.5%
-        collisions at 24.0 m/s (docs/RESULTS.md)."""
+        There a leader slower than the floor is a dead end: the brisk set, before its merge checks, crashed in
+        5.4% of 500 held-out highway-fast episodes, nearly all boxed in beside a car in the next lane. So a
+        slower car in the next lane that the ego would draw level with makes it slow to the floor early and
+        stay behind that car; and stuck at the floor, it accepts the emergency margins from 15 s before a
+        collision, with the new follower judged by whether it can brake in time and a new leader that pulls
+        away allowed 1 m ahead. Over 1,200 fresh validation episodes: 0.5% collisions at 24.0 m/s
+        (docs/RESULTS.md)."""
         brisk = cls.brisk()
-        lane_choice = replace(brisk.lane_choice, merge_horizon_s=1.0, far_lane_window_m=10.0)
         emergency = LaneChoiceConfig(min_front_gap_s=0.05, min_front_gap_m=1.0, min_front_ttc_s=2.0, min_rear_gap_m=1.0,
                                      follower_check="kinematic", merge_horizon_s=1.0)
-        return replace(brisk, lane_choice=lane_choice, emergency_lane_choice=emergency, speed_up_headway_s=0.6,
+        return replace(brisk, emergency_lane_choice=emergency, speed_up_headway_s=0.6,
                        emergency_ttc_s=15.0, dead_end_ttc_s=15.0, dead_end_neighbour_m=30.0)
 
     @classmethod
