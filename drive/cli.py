@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import gc
 import inspect
 import json
 import logging
@@ -484,6 +485,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"drive {args.command}: interrupted; committed episodes are kept (resume with --resume)", file=sys.stderr)
         return 130
+    finally:
+        # Free pyarrow's readers while Arrow is alive: left to the interpreter's teardown, their threads can
+        # abort the process ("terminate called without an active exception", apache/arrow#34314).
+        gc.collect()
 
 
 if __name__ == "__main__":
