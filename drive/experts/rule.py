@@ -88,6 +88,7 @@ class RuleExpert:
     def __init__(self, lanes_count: int, target_speeds_mps: np.ndarray, config: RuleConfig | None = None):
         self.lanes_count = lanes_count
         self.target_speeds_mps = np.asarray(target_speeds_mps, dtype=float)
+        self.floor_mps = float(self.target_speeds_mps.min())
         self.config = config or RuleConfig.for_set_points(self.target_speeds_mps)
 
     def act(self, obs: np.ndarray) -> int:
@@ -97,7 +98,6 @@ class RuleExpert:
         v = scene.speed_mps
         leader = scene.leader(scene.lane)
         set_point = int(np.argmin(np.abs(self.target_speeds_mps - v)))
-        floor = float(self.target_speeds_mps.min())
         ttc = time_to_collision_s(v, leader)
         too_close = leader is not None and (ttc < cfg.brake_ttc_s or leader.gap_m < cfg.brake_headway_s * v)
 
@@ -115,7 +115,7 @@ class RuleExpert:
                     break
         # Braking from a higher set-point towards a leader slower than the slowest one, the ego would draw level
         # with the slower car in the next lane and stay beside it, boxed in: slow early and stay behind it.
-        dead_end = leader is not None and leader.speed_mps < floor and ttc < cfg.dead_end_ttc_s and any(
+        dead_end = leader is not None and leader.speed_mps < self.floor_mps and ttc < cfg.dead_end_ttc_s and any(
             (side := scene.leader(lane)) is not None and side.gap_m < cfg.dead_end_neighbour_m and side.speed_mps < v
             for lane in (scene.lane - 1, scene.lane + 1) if 0 <= lane < self.lanes_count
         )
