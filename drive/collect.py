@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import time
@@ -106,7 +105,7 @@ def _prepare_output(config: CollectConfig) -> list[int]:
         if not config.resume:
             raise DatasetError(f"{out} already holds a dataset: pass --resume to add to it or --overwrite to replace it")
         meta = read_metadata(out)
-        settings = json.loads(json.dumps(expert_settings(config.expert, config.scenario)))
+        settings = expert_settings(config.expert, config.scenario)
         # Datasets recorded before the settings were kept have no "expert_settings": they resume as before.
         if (ScenarioConfig.from_dict(meta["scenario"]) != config.scenario or meta["expert"] != config.expert
                 or meta.get("expert_settings", settings) != settings):

@@ -31,7 +31,7 @@ from drive.dataset import (
 )
 from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import EvalConfig, evaluate
-from drive.experts import check_expert_fits
+from drive.experts import check_expert_fits, expert_settings
 from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
 from drive.rollout import Backend, Episode, ExpertSource, run_episodes
 from drive.runs import identity, provenance, write_csv, write_json
@@ -107,7 +107,9 @@ class DAggerConfig:
             raise ValueError(f"beta value is {self.beta_value}: use a probability in [0, 1]")
 
     def identity(self) -> dict[str, Any]:
-        return identity(self, ("n_workers", "overwrite", "progress", "backend", "ray_address"))
+        # The labeller's thresholds too: a resume must not mix labels from two versions of an expert.
+        return {**identity(self, ("n_workers", "overwrite", "progress", "backend", "ray_address")),
+                "expert_settings": expert_settings(self.expert, self.scenario)}
 
 
 @dataclass(frozen=True)
@@ -271,7 +273,8 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         round_dir = out / "rounds" / f"round-{round_number}"
         card = {
             "kind": "dagger", "algorithm": algorithm, "network": read_card(Path(config.init)).get("network"), "scenario": config.scenario.to_dict(), "round": round_number,
-            "beta": beta, "expert": config.expert, "init": str(config.init),
+            "beta": beta, "expert": config.expert, "expert_settings": state["config"]["expert_settings"],
+            "init": str(config.init),
             "observation_space": str(model.observation_space), "action_space": str(model.action_space),
             "dataset": {"path": str(dataset), "episodes": demos.n_episodes, "frames": len(demos.actions)},
             "training": {**asdict(config.fit), "epochs_run": fit.epochs, "best_val_loss": fit.best_val_loss,

@@ -21,6 +21,7 @@ from typing import Any
 
 import drive
 from drive.envs import ScenarioConfig
+from drive.experts import expert_settings
 from drive.runs import provenance, write_json, write_text
 
 logger = logging.getLogger(__name__)
@@ -135,11 +136,13 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
                                   progress=progress))
         return run
 
-    demos = runner.stage("collect", {"scenario": scenario.to_dict(), **config.collect}, [],
+    # The expert's thresholds are part of a stage's key: a retuned expert recollects and relabels.
+    labeller = {"expert_settings": expert_settings(config.collect.get("expert", "rule"), scenario)}
+    demos = runner.stage("collect", {"scenario": scenario.to_dict(), **config.collect, **labeller}, [],
                          collect_stage(config.collect.get("expert", "rule"), scenario, config.collect))
     bc = runner.stage("bc", config.bc, ["collect"], lambda out, resume: train_bc(BCConfig(
         dataset=demos / "dataset", out=out / "policy", fit=fit(config.bc), resume=resume, progress=progress)))
-    dagger = runner.stage("dagger", config.dagger, ["bc"], lambda out, resume: run_dagger(DAggerConfig(
+    dagger = runner.stage("dagger", {**config.dagger, **labeller}, ["bc"], lambda out, resume: run_dagger(DAggerConfig(
         scenario=scenario, expert=config.collect.get("expert", "rule"), init=bc / "policy", out=out / "policy",
         fit=fit({"class_balance": CLASS_BALANCE, **config.bc}), n_workers=workers, progress=progress, **config.dagger)))
     ppo_settings = dict(config.ppo)
@@ -165,7 +168,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     if config.continuous.get("enabled", True):
         expert = config.continuous.get("expert", "pursuit")
         settings = {"episodes": config.continuous.get("episodes", config.collect["episodes"])}
-        cont_demos = runner.stage("collect-continuous", {"scenario": continuous.to_dict(), "expert": expert, **settings}, [],
+        cont_demos = runner.stage("collect-continuous", {"scenario": continuous.to_dict(), "expert": expert, **settings,
+                                                         "expert_settings": expert_settings(expert, continuous)}, [],
                                   collect_stage(expert, continuous, settings))
         cont_bc = runner.stage("bc-continuous", config.bc, ["collect-continuous"], lambda out, resume: train_bc(BCConfig(
             dataset=cont_demos / "dataset", out=out / "policy", algorithm="sac", fit=fit(config.bc), resume=resume,

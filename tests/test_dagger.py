@@ -107,8 +107,16 @@ def test_a_round_killed_after_writing_its_episodes_reports_them(bc_policy, tmp_p
     rewound = clean  # rewound in place: the run's settings include its folder
     state = json.loads((rewound / "dagger-state.json").read_text())
     state.update(completed_round=1, rounds=state["rounds"][:1], policy=str(rewound / "rounds" / "round-1"))
+    # Labels from a rule with other thresholds must not be mixed with this rule's.
+    state["config"]["expert_settings"]["brake_ttc_s"] += 1.0
+    (rewound / "dagger-state.json").write_text(json.dumps(state))
+    result = run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound), rc=2)
+    assert "other settings" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    state["config"]["expert_settings"]["brake_ttc_s"] -= 1.0
     (rewound / "dagger-state.json").write_text(json.dumps(state))
     run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound))
+    card = json.loads((rewound / "rounds" / "round-2" / "model_card.json").read_text())
+    assert card["expert"] == "rule" and card["expert_settings"] == state["config"]["expert_settings"]
     rows = list(csv.DictReader((rewound / "rounds.csv").open()))
     assert load_demonstrations(rewound / "dataset").n_episodes == 12
     for key in ("episodes_added", "learner_share", "expert_agreement", "dataset_frames"):

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from drive.dataset import read_metadata
+
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
 TINY = """
@@ -110,6 +112,15 @@ def test_a_rerun_skips_every_stage(pipeline):
     stages = json.loads((run_dir / "pipeline.json").read_text())
     assert set(stages["skipped"]) == set(stages["stages"])
     assert "running" not in result.stderr
+
+
+def test_the_experts_thresholds_key_the_stages_they_teach(pipeline):
+    # A retuned expert changes these keys, so its demonstrations and labels are made again, not reused.
+    _, run_dir = pipeline
+    for stage, dataset in (("collect", "collect"), ("dagger", "collect"), ("collect-continuous", "collect-continuous")):
+        keyed = json.loads((run_dir / "stages" / stage / "stage.json").read_text())["settings"]["expert_settings"]
+        recorded = read_metadata(run_dir / "stages" / dataset / "dataset")["expert_settings"]
+        assert keyed is not None and keyed == recorded, stage
 
 
 @pytest.mark.slow

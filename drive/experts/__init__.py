@@ -15,6 +15,7 @@ computes it from the simulator: there they are privileged, since the learner see
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -61,18 +62,33 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
         )
 
 
-def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | None:
-    """The thresholds a scripted expert drives `scenario` with, so a dataset records which `rule` or `pursuit`
-    taught it; None for the experts without any."""
+def expert_config(name: str, scenario: ScenarioConfig) -> Any:
+    """The thresholds expert `name` drives `scenario` with, or None for the experts without any. `make_expert`
+    builds from these, so what a dataset records (`expert_settings`) is what drove."""
     if name == "rule":
         from drive.experts.rule import RuleConfig
 
-        return asdict(RuleConfig.for_set_points(scenario.target_speeds))
+        return RuleConfig.for_set_points(scenario.target_speeds)
     if name == "pursuit":
         from drive.experts.pursuit import PursuitConfig
 
-        return asdict(PursuitConfig())
+        return PursuitConfig()
+    if name == "planner":
+        from drive.experts.planner import PlannerConfig
+
+        return PlannerConfig()
     return None
+
+
+def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | None:
+    """`expert_config` as JSON data; the planner's includes the `rule` its look-ahead rolls out."""
+    config = expert_config(name, scenario)
+    if config is None:
+        return None
+    settings = asdict(config)
+    if name == "planner":
+        settings["rollout"] = expert_settings("rule", scenario)
+    return json.loads(json.dumps(settings))
 
 
 def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.random.Generator) -> Any:
@@ -85,13 +101,16 @@ def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.ra
         from drive.experts.rule import RuleExpert
         from drive.experts.view import KinematicsView
 
-        expert = RuleExpert(lanes, scenario.target_speeds) if name == "rule" else PursuitExpert(lanes, scenario.policy_dt_s)
+        config = expert_config(name, scenario)
+        expert = (RuleExpert(lanes, scenario.target_speeds, config) if name == "rule"
+                  else PursuitExpert(lanes, scenario.policy_dt_s, config))
         return KinematicsView(expert, env, scenario) if scenario.observation == "image" else expert
     if name == "planner":
         from drive.experts.planner import PlannerExpert
         from drive.experts.rule import RuleExpert
 
-        return PlannerExpert(env, RuleExpert(lanes, scenario.target_speeds))
+        return PlannerExpert(env, RuleExpert(lanes, scenario.target_speeds, expert_config("rule", scenario)),
+                             expert_config(name, scenario))
     if name == "vi":
         from drive.experts.vi import ValueIterationExpert
 
