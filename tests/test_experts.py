@@ -218,6 +218,22 @@ def test_planner_skips_meta_actions_that_would_change_nothing():
     assert 1 in candidates
 
 
+def test_planner_sees_a_dead_end_at_the_floor_in_time():
+    # Validation seed 8,000,051, default set-points: the ego runs at 30 m/s toward a 17 m/s car with a
+    # 21 m/s car beside it. With 6 steps of look-ahead the planner sees the dead end when even braking
+    # to the 20 m/s floor is too late; the horizon for floored set-points sees it while it can still act.
+    from drive.experts.planner import PlannerConfig, PlannerExpert
+
+    scenario = ScenarioConfig(name="highway-fast")
+    env = make_env(scenario)
+    crashed = {}
+    for horizon in (6, PlannerConfig.for_set_points(scenario.target_speeds).horizon_steps):
+        rule = RuleExpert(lanes_count=3, target_speeds_mps=scenario.target_speeds)
+        planner = PlannerExpert(env, rule, PlannerConfig(horizon_steps=horizon))
+        crashed[horizon] = run_episode(env, planner, seed=8_000_051, record_frames=False).crashed
+    assert crashed == {6: True, 10: False}
+
+
 @pytest.mark.slow
 def test_rule_quality_on_100_held_out_seeds():
     from drive.seeding import scenario_seeds

@@ -76,7 +76,7 @@ def expert_config(name: str, scenario: ScenarioConfig) -> Any:
     if name == "planner":
         from drive.experts.planner import PlannerConfig
 
-        return PlannerConfig()
+        return PlannerConfig.for_set_points(scenario.target_speeds)
     return None
 
 

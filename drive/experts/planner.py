@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from drive.experts.rule import RuleExpert
+from drive.experts.rule import BRISK_BELOW_MPS, RuleExpert
 
 _ACTION_ORDER = (1, 3, 2, 0, 4)  # IDLE, FASTER, RIGHT, LEFT, SLOWER: ties go to the calmer action
 
@@ -26,6 +26,14 @@ class PlannerConfig:
     """Discount per policy step."""
     crash_penalty: float = 10.0
     """Return charged for a crash inside the horizon."""
+
+    @classmethod
+    def for_set_points(cls, target_speeds_mps: np.ndarray) -> PlannerConfig:
+        """A 10-step horizon when the slowest set-point is 20 m/s or more. The ego cannot then slow behind a
+        car slower than the floor, so it has to see a dead end (that car ahead, the next lane taken) while
+        it can still brake and let the next lane clear; 6 steps saw it too late."""
+        floored = float(np.min(target_speeds_mps)) >= BRISK_BELOW_MPS
+        return cls(horizon_steps=10) if floored else cls()
 
 
 class PlannerExpert:
