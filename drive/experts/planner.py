@@ -42,7 +42,7 @@ class PlannerExpert:
     def __init__(self, env: gym.Env, rule: RuleExpert, config: PlannerConfig | None = None):
         self.env = env
         self.rule = rule
-        self.config = config or PlannerConfig()
+        self.config = config or PlannerConfig.for_set_points(rule.target_speeds_mps)
 
     def _rollout_value(self, action: int) -> float:
         cfg = self.config
