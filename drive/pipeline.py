@@ -137,13 +137,14 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         return run
 
     # The expert's thresholds are part of a stage's key: a retuned expert recollects and relabels.
-    labeller = {"expert_settings": expert_settings(config.collect.get("expert", "rule"), scenario)}
+    teacher = config.collect.get("expert", "rule")
+    labeller = {"expert_settings": expert_settings(teacher, scenario)}
     demos = runner.stage("collect", {"scenario": scenario.to_dict(), **config.collect, **labeller}, [],
-                         collect_stage(config.collect.get("expert", "rule"), scenario, config.collect))
+                         collect_stage(teacher, scenario, config.collect))
     bc = runner.stage("bc", config.bc, ["collect"], lambda out, resume: train_bc(BCConfig(
         dataset=demos / "dataset", out=out / "policy", fit=fit(config.bc), resume=resume, progress=progress)))
     dagger = runner.stage("dagger", {**config.dagger, **labeller}, ["bc"], lambda out, resume: run_dagger(DAggerConfig(
-        scenario=scenario, expert=config.collect.get("expert", "rule"), init=bc / "policy", out=out / "policy",
+        scenario=scenario, expert=teacher, init=bc / "policy", out=out / "policy",
         fit=fit({"class_balance": CLASS_BALANCE, **config.bc}), n_workers=workers, progress=progress, **config.dagger)))
     ppo_settings = dict(config.ppo)
     ppo_init = {"bc": bc, "dagger": dagger}[ppo_settings.pop("init", "dagger")]
@@ -159,7 +160,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     ppo = runner.stage("ppo-finetune", ppo_settings, ppo_inputs, finetune_stage("ppo", scenario, ppo_init / "policy", ppo_settings))
     # Evaluated as LABEL=PATH, so reports name policies by their role.
     policies: dict[str, list[str]] = {"discrete": [
-        config.collect.get("expert", "rule"), f"bc={bc / 'policy'}", f"dagger={dagger / 'policy'}",
+        teacher, f"bc={bc / 'policy'}", f"dagger={dagger / 'policy'}",
         f"ppo-finetuned={ppo / 'policy'}",
     ]}
     if config.scratch.get("ppo", True):
