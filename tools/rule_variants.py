@@ -1,0 +1,83 @@
+"""Rule variants on validation seeds: collisions, speed, speed set-point requests and lane changes.
+
+    python tools/rule_variants.py --first 600 --episodes 600 --variant '{}' \
+        --variant '{"speed_up_headway_s": 0.8}'
+
+Each variant is a JSON object of `RuleConfig` fields that replace those `RuleConfig.for_set_points` picks
+for the scenario. Seeds come from the validation range (8,000,000 + first on), never from the held-out one,
+so that tuning leaves the benchmarks' seeds alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from drive.envs import ScenarioConfig
+from drive.experts.rule import RuleConfig, RuleExpert
+from drive.rollout import run_episodes
+from drive.seeding import scenario_seeds
+
+FASTER, SLOWER = 3, 4
+
+
+@dataclass(frozen=True)
+class RuleVariant:
+    """Picklable episode source: the rule with some thresholds replaced."""
+
+    overrides: tuple[tuple[str, float], ...]
+
+    def build(self, scenario: ScenarioConfig, env, seed: int):
+        config = replace(RuleConfig.for_set_points(np.asarray(scenario.target_speeds)), **dict(self.overrides))
+        return RuleExpert(int(scenario.resolved()["lanes_count"]), scenario.target_speeds, config)
+
+
+def measure(scenario: ScenarioConfig, overrides: dict, first: int, n_episodes: int, n_workers: int) -> dict:
+    episodes = list(run_episodes(scenario, RuleVariant(tuple(sorted(overrides.items()))),
+                                 scenario_seeds("validation", first, n_episodes), n_workers=n_workers,
+                                 record_frames=False))
+    decisions = sum(len(e) for e in episodes)
+    minutes = decisions * scenario.policy_dt_s / 60
+    km = sum(float(e.ego["x_m"][-1] - e.ego["x_m"][0]) for e in episodes) / 1000
+    return {
+        "collisions": sum(e.crashed for e in episodes),
+        "mean_speed_mps": float(np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes]))),
+        # FASTER or SLOWER requests, whether or not the set-point could move.
+        "speed_requests_per_min": sum(int(np.isin(e.actions, [FASTER, SLOWER]).sum()) for e in episodes) / minutes,
+        "lane_changes_per_km": sum(int((np.diff(e.ego["lane"]) != 0).sum()) for e in episodes) / km,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", default="highway-fast")
+    parser.add_argument("--first", type=int, default=0, help="offset into the validation seeds")
+    parser.add_argument("--episodes", type=int, default=600)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--variant", action="append", required=True, help="JSON object of RuleConfig fields")
+    args = parser.parse_args()
+    scenario = ScenarioConfig(name=args.scenario)
+    known = {f.name for f in fields(RuleConfig)}
+    for text in args.variant:
+        try:
+            overrides = json.loads(text)
+        except json.JSONDecodeError as error:
+            parser.error(f"--variant {text!r} is not JSON ({error}): pass an object such as '{{\"brake_ttc_s\": 4.5}}'")
+        if not isinstance(overrides, dict) or set(overrides) - known:
+            parser.error(f"--variant {text!r}: use an object of RuleConfig fields ({', '.join(sorted(known))})")
+    print("| variant | collisions | mean speed m/s | FASTER/SLOWER per min | lane changes per km | seconds |")
+    print("|---|---|---|---|---|---|")
+    for text in args.variant:
+        start = time.perf_counter()
+        m = measure(scenario, json.loads(text), args.first, args.episodes, args.workers)
+        print(f"| {text} | {m['collisions']}/{args.episodes} | {m['mean_speed_mps']:.2f} | "
+              f"{m['speed_requests_per_min']:.1f} | {m['lane_changes_per_km']:.2f} | {time.perf_counter() - start:.0f} |",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
