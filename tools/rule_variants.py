@@ -58,9 +58,17 @@ def main() -> None:
     parser.add_argument("--first", type=int, default=0, help="offset into the validation seeds")
     parser.add_argument("--episodes", type=int, default=600)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--target-speeds", help="speed set-points in m/s, e.g. 10,15,20,25,30 (default: highway-env's)")
     parser.add_argument("--variant", action="append", required=True, help="JSON object of RuleConfig fields")
     args = parser.parse_args()
-    scenario = ScenarioConfig(name=args.scenario)
+    try:
+        speeds = tuple(float(v) for v in args.target_speeds.split(",")) if args.target_speeds else None
+    except ValueError:
+        parser.error(f"--target-speeds {args.target_speeds!r}: give m/s values separated by commas, e.g. 10,15,20,25,30")
+    try:
+        scenario = ScenarioConfig(name=args.scenario, target_speeds_mps=speeds)
+    except ValueError as error:
+        parser.error(str(error))
     known = {f.name for f in fields(RuleConfig)}
     for text in args.variant:
         try:
