@@ -3,8 +3,8 @@
     python tools/rule_variants.py --first 600 --episodes 600 --variant '{}' \
         --variant '{"speed_up_headway_s": 0.8}'
 
-Each variant is a JSON object of `RuleConfig` fields that replace those `RuleConfig.for_set_points` picks
-for the scenario. Seeds come from the validation range (8,000,000 + first on), never from the held-out one,
+Each variant is a JSON object of `RuleConfig` fields that replace those of the rule `drive` builds for the
+scenario (`drive.experts.expert_config`). Seeds come from the validation range (8,000,000 + first on), never from the held-out one,
 so that tuning leaves the benchmarks' seeds alone.
 """
 
@@ -18,11 +18,10 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from drive.envs import ScenarioConfig
-from drive.experts.rule import RuleConfig, RuleExpert
+from drive.experts import expert_config
+from drive.experts.rule import FASTER, SLOWER, RuleConfig, RuleExpert
 from drive.rollout import run_episodes
 from drive.seeding import scenario_seeds
-
-FASTER, SLOWER = 3, 4
 
 
 @dataclass(frozen=True)
@@ -32,7 +31,7 @@ class RuleVariant:
     overrides: tuple[tuple[str, float], ...]
 
     def build(self, scenario: ScenarioConfig, env, seed: int):
-        config = replace(RuleConfig.for_set_points(np.asarray(scenario.target_speeds)), **dict(self.overrides))
+        config = replace(expert_config("rule", scenario), **dict(self.overrides))
         return RuleExpert(int(scenario.resolved()["lanes_count"]), scenario.target_speeds, config)
 
 
