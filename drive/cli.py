@@ -122,6 +122,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         expert=args.expert,
         n_episodes=args.episodes,
         seed=args.seed,
+        action_noise=args.action_noise,
         out=Path(args.out) if args.out else Path("datasets") / f"{args.scenario}-{args.expert}",
         n_workers=args.workers,
         backend=args.backend,
@@ -145,7 +146,8 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
         return 0
     print(f"dataset     {args.path}")
-    print(f"expert      {summary['expert']} on {summary['scenario']}")
+    disturbed = f", executed actions disturbed by noise {summary['action_noise']:g}" if summary["action_noise"] else ""
+    print(f"expert      {summary['expert']} on {summary['scenario']}{disturbed}")
     print(f"episodes    {summary['episodes']}")
     print(f"frames      {summary['frames']}")
     print(f"return      {summary['return_mean']:.2f} ± {summary['return_std']:.2f} (min {summary['return_min']:.2f}, max {summary['return_max']:.2f})")
@@ -353,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--expert", default="rule", help=docs["expert"] + " (default: %(default)s)")
     collect.add_argument("--episodes", type=int, default=200, help=docs["n_episodes"] + " (default: %(default)s)")
     collect.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
+    collect.add_argument("--action-noise", type=float, default=0.0, help=docs["action_noise"] + " (default: %(default)s)")
     collect.add_argument("--out", help=docs["out"] + " (default: datasets/SCENARIO-EXPERT)")
     collect.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
     collect.add_argument("--resume", action="store_true", help=docs["resume"])

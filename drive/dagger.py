@@ -33,7 +33,7 @@ from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import EvalConfig, evaluate
 from drive.experts import check_expert_fits, expert_settings
 from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
-from drive.rollout import Backend, Episode, ExpertSource, run_episodes
+from drive.rollout import Backend, ExpertSource, labelled, run_episodes
 from drive.runs import identity, provenance, write_csv, write_json
 from drive.seeding import scenario_seeds
 
@@ -159,19 +159,6 @@ class MixtureSource:
         return MixturePolicy(learner, expert, self.beta, self.round_number, np.random.default_rng([seed, self.round_number, 0xDA66E]))
 
 
-def _labelled(episode: Episode, discrete: bool) -> Episode:
-    """The episode as a dataset wants it: the expert's labels as actions, what was executed kept beside them."""
-    extras = episode.extras
-    labels = extras["labels"].reshape(len(episode)) if discrete else extras["labels"].reshape(len(episode), -1)
-    return Episode(
-        seed=episode.seed, observations=episode.observations,
-        actions=labels.astype(np.int64 if discrete else np.float32),
-        rewards=episode.rewards, terminated=episode.terminated, truncated=episode.truncated, ego=episode.ego,
-        fallback_acted=episode.fallback_acted, frames={}, frame_dt_s=episode.frame_dt_s,
-        extras={"executed_action": episode.actions, "learner_acted": extras["learner_acted"], "round": extras["round"]},
-    )
-
-
 def _round_figures(demos: Demonstrations, round_number: int, discrete: bool) -> tuple[float, float]:
     """The round's learner share, and its agreement on the states where the learner drove: the share of
     its actions equal to the label (discrete) or the mean absolute difference to it (continuous).
@@ -261,7 +248,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         episodes = list(run_episodes(config.scenario, source, [s for s in seeds if s not in recorded],
                                      n_workers=config.n_workers, record_frames=False, backend=config.backend,
                                      ray_address=config.ray_address))
-        write_episodes(dataset, spec, [_labelled(e, discrete) for e in episodes],
+        write_episodes(dataset, spec, [labelled(e, discrete) for e in episodes],
                        task=f"drive {config.scenario.name}: DAgger round {round_number}, {config.expert} labels")
         rollout_s = time.perf_counter() - start
         demos = load_demonstrations(dataset)

@@ -331,6 +331,7 @@ def summarize(demos: Demonstrations) -> dict[str, Any]:
     summary: dict[str, Any] = {
         "expert": demos.metadata.get("expert"),
         "scenario": demos.metadata.get("scenario", {}).get("name"),
+        "action_noise": float(demos.metadata.get("action_noise", 0.0)),
         "episodes": len(episodes),
         "frames": len(demos.actions),
         "return_mean": float(returns.mean()),

@@ -132,7 +132,10 @@ class FinetuneResult:
 
 
 def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndarray]:
-    """(obs, action, reward, next_obs, done) of every demonstration step whose next observation is known."""
+    """(obs, action, reward, next_obs, done) of every demonstration step whose next observation is known.
+
+    The action is the one executed, which the reward and next observation followed; a DAgger or DART
+    dataset's label (what the expert would have done) can differ from it."""
     demos = load_demonstrations(path)
     if demos.actions.ndim != 2:
         raise DatasetError(f"{path} holds discrete actions; SAC's demonstrations must be continuous (collect with pursuit)")
@@ -144,7 +147,7 @@ def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndar
     return {
         "observations": obs,
         "next_observations": next_obs,
-        "actions": np.concatenate([demos.actions[keep], demos.actions[crashed_last]]).astype(np.float32),
+        "actions": np.concatenate([demos.executed_actions[keep], demos.executed_actions[crashed_last]]).astype(np.float32),
         "rewards": np.concatenate([demos.rewards[keep], demos.rewards[crashed_last]]).astype(np.float32),
         "dones": np.concatenate([np.zeros(len(keep)), np.ones(len(crashed_last))]).astype(np.float32),
     }

@@ -132,8 +132,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     def collect_stage(expert: str, on: ScenarioConfig, settings: dict[str, Any]) -> Callable[[Path, bool], None]:
         def run(out: Path, resume: bool) -> None:
             collect(CollectConfig(scenario=on, expert=expert, n_episodes=settings["episodes"], seed=config.seed,
-                                  out=out / "dataset", n_workers=workers, resume=resume and (out / "dataset").exists(),
-                                  progress=progress))
+                                  action_noise=settings.get("action_noise", 0.0), out=out / "dataset", n_workers=workers,
+                                  resume=resume and (out / "dataset").exists(), progress=progress))
         return run
 
     # The expert's thresholds are part of a stage's key: a retuned expert recollects and relabels.
@@ -169,6 +169,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     if config.continuous.get("enabled", True):
         expert = config.continuous.get("expert", "pursuit")
         settings = {"episodes": config.continuous.get("episodes", config.collect["episodes"])}
+        if "action_noise" in config.continuous:
+            settings["action_noise"] = config.continuous["action_noise"]
         cont_demos = runner.stage("collect-continuous", {"scenario": continuous.to_dict(), "expert": expert, **settings,
                                                          "expert_settings": expert_settings(expert, continuous)}, [],
                                   collect_stage(expert, continuous, settings))

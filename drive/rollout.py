@@ -193,6 +193,22 @@ def run_episode(
     )
 
 
+def labelled(episode: Episode, discrete: bool) -> Episode:
+    """The episode as a dataset wants it: the expert's labels as actions, what was executed kept beside them.
+
+    For episodes whose predictor asked the expert at every step and reported `labels`, `learner_acted`
+    and `round` through `episode_extras()` (DAgger's mixture, collection with disturbed actions)."""
+    extras = episode.extras
+    labels = extras["labels"].reshape(len(episode)) if discrete else extras["labels"].reshape(len(episode), -1)
+    return Episode(
+        seed=episode.seed, observations=episode.observations,
+        actions=labels.astype(np.int64 if discrete else np.float32),
+        rewards=episode.rewards, terminated=episode.terminated, truncated=episode.truncated, ego=episode.ego,
+        fallback_acted=episode.fallback_acted, frames={}, frame_dt_s=episode.frame_dt_s,
+        extras={"executed_action": episode.actions, "learner_acted": extras["learner_acted"], "round": extras["round"]},
+    )
+
+
 @dataclass(frozen=True)
 class ExpertSource:
     """Picklable description of who drives: a scripted expert or reference policy by name."""
