@@ -97,3 +97,42 @@ def test_image_dataset_rebuilds_frame_stacks(tmp_path):
     episode = run_episode(env, make_expert("idle", scenario, env, rng=np.random.default_rng(0)), seed=0)
     assert demos.observations.shape == episode.observations.shape
     assert np.array_equal(demos.observations, episode.observations)
+
+
+def _disturbed(tmp_path: Path, action: str, noise: float, name: str) -> CollectConfig:
+    expert = "pursuit" if action == "continuous" else "rule"
+    # 20 decisions per episode either way: 5 Hz for 4 s, 1 Hz for 20 s.
+    duration_s = 4 if action == "continuous" else 20
+    return CollectConfig(scenario=ScenarioConfig(name="highway-fast", action=action, duration_s=duration_s), expert=expert,
+                         n_episodes=2, action_noise=noise, out=tmp_path / name, progress=False)
+
+
+def test_disturbed_collection_records_the_expert_labels_beside_what_was_executed(tmp_path):
+    from drive.finetune import _demo_transitions
+
+    config = _disturbed(tmp_path, "continuous", 0.05, "noisy")
+    collect(config)
+    demos = load_demonstrations(config.out)
+    assert demos.metadata["action_noise"] == 0.05 and not demos.learner_acted.any() and (demos.rounds == 0).all()
+    gap = np.abs(demos.executed_actions - demos.actions)
+    assert 0.01 < gap.mean() < 0.1  # noise of std 0.05, clipped to [-1, 1]
+    clean = _disturbed(tmp_path, "continuous", 0.0, "clean")
+    collect(clean)
+    assert np.array_equal(load_demonstrations(clean.out).executed_actions, load_demonstrations(clean.out).actions)
+    # SAC replays what was executed: the reward and next observation followed it, not the label.
+    replay = _demo_transitions(config.out, config.scenario)
+    assert np.isin(replay["actions"][:, 0], demos.executed_actions[:, 0]).all()
+    assert not np.isin(replay["actions"][:, 0], demos.actions[:, 0]).all()
+    with pytest.raises(DatasetError, match="other settings"):
+        collect(CollectConfig(**{**config.__dict__, "action_noise": 0.1, "n_episodes": 3, "resume": True}))
+
+
+def test_disturbed_discrete_collection_takes_random_meta_actions_and_keeps_the_rule_labels(tmp_path):
+    config = _disturbed(tmp_path, "discrete", 1.0, "random")
+    collect(config)
+    demos = load_demonstrations(config.out)
+    assert (demos.executed_actions != demos.actions).mean() > 0.6  # 4 of 5 random draws differ from the label
+    with pytest.raises(ValueError, match="action noise is 1.5: use a probability"):
+        _disturbed(tmp_path, "discrete", 1.5, "bad")
+    with pytest.raises(ValueError, match="action noise is 0.9: use a std"):
+        _disturbed(tmp_path, "continuous", 0.9, "bad")
