@@ -243,7 +243,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         kl_decay_steps=args.kl_decay_steps, demo_dataset=Path(args.demo_dataset) if args.demo_dataset else None,
         demo_ratio=args.demo_ratio if args.algorithm == "sac" else 0.0, n_steps=args.n_steps, batch_size=args.batch_size,
         eval_every=args.eval_every, n_eval_episodes=args.eval_episodes, n_eval_workers=args.eval_workers,
-        overwrite=args.overwrite, progress=not args.no_progress,
+        best_by=args.best_by, overwrite=args.overwrite, progress=not args.no_progress,
     )
     result = finetune(config)
     for row in result.curve:
@@ -427,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--eval-every", type=int, default=FinetuneConfig.eval_every, help=docs["eval_every"] + " (default: %(default)s)")
     ft.add_argument("--eval-episodes", type=int, default=FinetuneConfig.n_eval_episodes, help=docs["n_eval_episodes"] + " (default: %(default)s)")
     ft.add_argument("--eval-workers", type=int, default=FinetuneConfig.n_eval_workers, help=docs["n_eval_workers"] + " (default: %(default)s)")
+    ft.add_argument("--best-by", choices=("return", "score"), default=FinetuneConfig.best_by, help=docs["best_by"] + " (default: %(default)s)")
     ft.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
     ft.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_scenario_options(ft)

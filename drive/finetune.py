@@ -21,7 +21,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -50,6 +50,7 @@ from drive.seeding import SEED_RANGES
 logger = logging.getLogger(__name__)
 
 CURVE_FILE = "curve.csv"
+BestBy = Literal["return", "score"]
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,10 @@ class FinetuneConfig:
     """Validation episodes per evaluation (seeds no report uses)."""
     n_eval_workers: int = 2
     """Worker processes for the evaluations."""
+    best_by: BestBy = "return"
+    """Which evaluation keeps a model as the best: return (ties broken by fewer collisions) or score, drive
+    eval's highway score, which is zero for an episode with a collision, a road departure or no progress and
+    also weighs time-to-collision, speed compliance and comfort (ties broken by return)."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
     progress: bool = True
@@ -117,6 +122,8 @@ class FinetuneConfig:
             raise ValueError("critic warm-up needs a pretrained actor: pass --critic-warmup 0 with --init none")
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
+        if self.best_by not in ("return", "score"):
+            raise ValueError(f"best_by {self.best_by!r}: use return or score")
 
     def identity(self) -> dict[str, Any]:
         return identity(self, ("overwrite", "progress", "n_eval_workers"))
@@ -271,6 +278,13 @@ def _kl_weight(config: FinetuneConfig, step: int) -> float:
 # ----------------------------------------------------------------------------------------- evaluation
 
 
+def _rank(row: dict[str, Any], best_by: BestBy) -> tuple[float, float]:
+    """How an evaluation row ranks for keeping the best model: higher is better."""
+    if best_by == "score":
+        return row["score"], row["return_mean"]
+    return row["return_mean"], -row["collision_rate"]
+
+
 def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> None:
     """Evaluate the current model on validation seeds; checkpoint it; keep it if it is the best so far."""
     out = Path(config.out)
@@ -294,7 +308,7 @@ def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> 
     model.logger.dump(step=step)
     state["curve"].append(row)
     best = state.get("best")
-    if best is None or (row["return_mean"], -row["collision_rate"]) > (best["return_mean"], -best["collision_rate"]):
+    if best is None or _rank(row, config.best_by) > _rank(best, config.best_by):
         state["best"] = row
         target = out / "best"
         if target.exists():

@@ -18,7 +18,7 @@ import torch
 from drive.bc import BCConfig, FitConfig, train_bc
 from drive.collect import CollectConfig, collect
 from drive.envs import ScenarioConfig
-from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _set_actor_frozen, finetune
+from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _rank, _set_actor_frozen, finetune
 from drive.policies import load_model
 from drive.seeding import SEED_RANGES
 
@@ -63,6 +63,26 @@ def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_
     chosen_on = json.loads((tmp_path / "ppo" / "checkpoints" / "step-0" / "eval" / "summary.json").read_text())["seeds"]
     assert all(seed in SEED_RANGES["validation"] for seed in chosen_on)
     assert not any(seed in SEED_RANGES["eval"] for seed in chosen_on)
+
+
+def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, tmp_path):
+    from stable_baselines3 import PPO
+
+    safer = {"step": 1, "return_mean": 20.0, "collision_rate": 0.0, "score": 0.8}
+    faster = {"step": 2, "return_mean": 21.0, "collision_rate": 0.1, "score": 0.6}
+    assert max((safer, faster), key=lambda row: _rank(row, "return")) is faster
+    assert max((safer, faster), key=lambda row: _rank(row, "score")) is safer
+    with pytest.raises(ValueError, match="best_by"):
+        _small(best_by="speed")
+
+    out = tmp_path / "ppo"
+    result = finetune(_small(algorithm="ppo", init=policies["bc"], out=out, best_by="score", learning_rate=1e-2))
+    card = json.loads((out / "model_card.json").read_text())
+    chosen = max(result.curve, key=lambda row: _rank(row, "score"))
+    assert card["best"] == chosen
+    kept = PPO.load(out / "model.zip").policy.state_dict()
+    at_step = PPO.load(out / "checkpoints" / f"step-{chosen['step']}" / "model.zip").policy.state_dict()
+    assert all(torch.equal(kept[k], at_step[k]) for k in kept)
 
 
 def test_critic_warmup_freezes_only_the_actor(policies):
