@@ -9,7 +9,8 @@ DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an 
 - for SAC, a replay buffer seeded with the demonstrations and sampled at a fixed demo/online ratio (RLPD,
   Ball et al. 2023).
 Training evaluates with `drive eval`'s metrics every `eval_every` steps on validation seeds, never on the
-held-out seeds of reports; it keeps the best model, checkpoints, and resumes from the last checkpoint.
+held-out seeds of reports; it keeps the best model (by drive eval's score unless `best_by` says return),
+checkpoints, and resumes from the last checkpoint.
 """
 
 from __future__ import annotations
@@ -99,10 +100,13 @@ class FinetuneConfig:
     """Validation episodes per evaluation (seeds no report uses)."""
     n_eval_workers: int = 2
     """Worker processes for the evaluations."""
-    best_by: BestBy = "return"
-    """Which evaluation keeps a model as the best: return (ties broken by fewer collisions) or score, drive
-    eval's highway score, which is zero for an episode with a collision, a road departure or no progress and
-    also weighs time-to-collision, speed compliance and comfort (ties broken by return)."""
+    best_by: BestBy = "score"
+    """Which evaluation keeps a model as the best: score, drive eval's highway score, which is zero for an
+    episode with a collision, a road departure or no progress and also weighs time-to-collision, speed
+    compliance and comfort (ties broken by return); or return (ties broken by fewer collisions). Score by
+    default: on highway-fast, of 4 fine-tuning runs whose return-picked and score-picked checkpoints differed
+    in 3, the score-picked ones crashed less on 500 held-out episodes (1.2% against 5.6%, 2.0% against 2.6%,
+    4.2% against 6.0%) at a return as high (docs/RESULTS.md)."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
     progress: bool = True

@@ -146,7 +146,9 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     dagger = runner.stage("dagger", {**config.dagger, **labeller}, ["bc"], lambda out, resume: run_dagger(DAggerConfig(
         scenario=scenario, expert=teacher, init=bc / "policy", out=out / "policy",
         fit=fit({"class_balance": CLASS_BALANCE, **config.bc}), n_workers=workers, progress=progress, **config.dagger)))
-    ppo_settings = dict(config.ppo)
+    # The default that picks the kept checkpoint is part of a fine-tuning stage's key, so changing it reruns them.
+    selection = {"best_by": FinetuneConfig.best_by}
+    ppo_settings = {**selection, **config.ppo}
     ppo_init = {"bc": bc, "dagger": dagger}[ppo_settings.pop("init", "dagger")]
 
     def finetune_stage(algorithm: str, on: ScenarioConfig, init: Path | None, settings: dict[str, Any]) -> Callable[[Path, bool], None]:
@@ -177,11 +179,12 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         cont_bc = runner.stage("bc-continuous", config.bc, ["collect-continuous"], lambda out, resume: train_bc(BCConfig(
             dataset=cont_demos / "dataset", out=out / "policy", algorithm="sac", fit=fit(config.bc), resume=resume,
             progress=progress)))
-        sac = runner.stage("sac-finetune", config.sac, ["bc-continuous"],
-                           finetune_stage("sac", continuous, cont_bc / "policy", config.sac))
+        sac_settings = {**selection, **config.sac}
+        sac = runner.stage("sac-finetune", sac_settings, ["bc-continuous"],
+                           finetune_stage("sac", continuous, cont_bc / "policy", sac_settings))
         policies["continuous"] = [expert, f"bc-continuous={cont_bc / 'policy'}", f"sac-finetuned={sac / 'policy'}"]
         if config.scratch.get("sac", True):
-            sac_scratch_settings = {**config.sac, "demo_ratio": 0.0}
+            sac_scratch_settings = {**sac_settings, "demo_ratio": 0.0}
             sac_scratch = runner.stage("sac-scratch", sac_scratch_settings, [],
                                        finetune_stage("sac", continuous, None, sac_scratch_settings))
             policies["continuous"].append(f"sac-scratch={sac_scratch / 'policy'}")
