@@ -104,9 +104,8 @@ class FinetuneConfig:
     """Which evaluation keeps a model as the best: score, drive eval's highway score, which is zero for an
     episode with a collision, a road departure or no progress and also weighs time-to-collision, speed
     compliance and comfort (ties broken by return); or return (ties broken by fewer collisions). Score by
-    default: on highway-fast, of 4 fine-tuning runs whose return-picked and score-picked checkpoints differed
-    in 3, the score-picked ones crashed less on 500 held-out episodes (1.2% against 5.6%, 2.0% against 2.6%,
-    4.2% against 6.0%) at a return as high (docs/RESULTS.md)."""
+    default: on highway-fast, in 4 fine-tuning runs whose two picks differed, the score-picked checkpoints
+    crashed in 46 of 2,000 held-out episodes and the return-picked ones in 78 (docs/RESULTS.md)."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
     progress: bool = True
