@@ -35,6 +35,7 @@ import logging
 import sys
 import textwrap
 from pathlib import Path
+from typing import get_args
 
 from drive.envs import ACTIONS, OBSERVATIONS, SCENARIOS, ScenarioConfig
 
@@ -403,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_engine_options(dagger)
     dagger.set_defaults(func=_cmd_train_dagger)
 
-    from drive.finetune import FinetuneConfig
+    from drive.finetune import BestBy, FinetuneConfig
 
     docs = _field_docs(FinetuneConfig)
     ft = commands.add_parser("finetune", help="fine-tune a pretrained policy with PPO or SAC (or train from scratch)")
@@ -427,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--eval-every", type=int, default=FinetuneConfig.eval_every, help=docs["eval_every"] + " (default: %(default)s)")
     ft.add_argument("--eval-episodes", type=int, default=FinetuneConfig.n_eval_episodes, help=docs["n_eval_episodes"] + " (default: %(default)s)")
     ft.add_argument("--eval-workers", type=int, default=FinetuneConfig.n_eval_workers, help=docs["n_eval_workers"] + " (default: %(default)s)")
-    ft.add_argument("--best-by", choices=("return", "score"), default=FinetuneConfig.best_by, help=docs["best_by"] + " (default: %(default)s)")
+    ft.add_argument("--best-by", choices=get_args(BestBy), default=FinetuneConfig.best_by, help=docs["best_by"] + " (default: %(default)s)")
     ft.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
     ft.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_scenario_options(ft)

@@ -22,7 +22,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -125,7 +125,7 @@ class FinetuneConfig:
             raise ValueError("critic warm-up needs a pretrained actor: pass --critic-warmup 0 with --init none")
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
-        if self.best_by not in ("return", "score"):
+        if self.best_by not in get_args(BestBy):
             raise ValueError(f"best_by {self.best_by!r}: use return or score")
 
     def identity(self) -> dict[str, Any]:
