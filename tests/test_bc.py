@@ -75,13 +75,13 @@ def test_a_resumed_fit_equals_an_uninterrupted_one(datasets, tmp_path):
     demos = load_demonstrations(datasets["discrete"])
     scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
     env = make_env(scenario)
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger
 
     def fit(n_epochs: int, checkpoint: Path | None, model=None):
         model = model or new_model(scenario, "ppo", env, seed=0)
         config = FitConfig(n_epochs=n_epochs, batch_size=64, patience=10)
         fit_policy(model, "ppo", demos.observations, demos.actions, demos.episode_index, config,
-                   sb3_logger=configure(None, []), checkpoint=checkpoint, progress=False)
+                   sb3_logger=Logger(None, []), checkpoint=checkpoint, progress=False)
         return model
 
     straight = fit(4, None)
@@ -134,7 +134,7 @@ def _synthetic_images(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.
 def test_image_policy_learns_what_the_images_show(tmp_path):
     """PilotNet's policy must fit labels that depend on the pixels (a saturating head once left it at the
     majority action whatever it saw)."""
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger
 
     rng = np.random.default_rng(0)
     images, labels = _synthetic_images(320, rng)
@@ -142,14 +142,14 @@ def test_image_policy_learns_what_the_images_show(tmp_path):
     model = new_model(scenario, "ppo", make_env(scenario), seed=0)
     config = FitConfig(n_epochs=12, batch_size=32, patience=12, augment=False, val_fraction=0.25)
     fit = fit_policy(model, "ppo", images, labels, np.repeat(np.arange(16), 20), config,
-                     sb3_logger=configure(None, []), progress=False)
+                     sb3_logger=Logger(None, []), progress=False)
     majority = max(np.mean(labels == 4), np.mean(labels == 1))
     assert fit.history[-1]["train_accuracy"] > 0.9 > majority + 0.2
 
 
 def test_class_balance_makes_rare_actions_count(tmp_path):
     """Labels whose rare action (5%) depends on one noisy feature: balancing finds more of the rare action."""
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger
 
     from drive.bc import _class_weights
 
@@ -167,7 +167,7 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
     for balance in (0.0, 1.0):
         model = new_model(scenario, "ppo", env, seed=0, network="mlp")
         fit_policy(model, "ppo", obs, labels, np.repeat(np.arange(40), n // 40),
-                   FitConfig(n_epochs=8, patience=8, class_balance=balance), sb3_logger=configure(None, []), progress=False)
+                   FitConfig(n_epochs=8, patience=8, class_balance=balance), sb3_logger=Logger(None, []), progress=False)
         predicted = model.predict(obs[labels == 0], deterministic=True)[0]
         recalls.append(float(np.mean(predicted == 0)))
     assert recalls[1] > recalls[0] + 0.2
