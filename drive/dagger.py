@@ -34,7 +34,7 @@ from drive.evaluate import EvalConfig, evaluate
 from drive.experts import check_expert_fits, expert_settings
 from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
 from drive.rollout import Backend, ExpertSource, labelled, run_episodes
-from drive.runs import identity, provenance, write_csv, write_json
+from drive.runs import differences, identity, provenance, write_csv, write_json
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -196,7 +196,8 @@ def _start(config: DAggerConfig) -> tuple[dict[str, Any], Path]:
     if state_file.is_file():
         state = json.loads(state_file.read_text())
         if state["config"] != config.identity():
-            raise ValueError(f"{out} holds a DAgger run with other settings: pass --overwrite to start again, or another --out")
+            raise ValueError(f"{out} holds a DAgger run with other settings ({differences(state['config'], config.identity())}): "
+                             "pass --overwrite to start again, or another --out")
         if state["completed_round"] >= config.n_rounds:
             raise FileExistsError(f"{out} already holds a finished DAgger run: pass --overwrite to redo it")
         logger.info("resuming %s after round %d", out, state["completed_round"])

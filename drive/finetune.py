@@ -45,7 +45,7 @@ from drive.policies import (
     save_policy,
     set_training_threads,
 )
-from drive.runs import identity, provenance, write_csv, write_json
+from drive.runs import differences, identity, provenance, write_csv, write_json
 from drive.seeding import SEED_RANGES
 
 logger = logging.getLogger(__name__)
@@ -380,7 +380,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     if state_file.is_file():
         saved = json.loads(state_file.read_text())
         if saved["config"] != config.identity():
-            raise ValueError(f"{out} holds a fine-tuning run with other settings: pass --overwrite or another --out")
+            raise ValueError(f"{out} holds a fine-tuning run with other settings ({differences(saved['config'], config.identity())}): "
+                             "pass --overwrite or another --out")
         if saved.get("finished"):
             raise FileExistsError(f"{out} already holds a finished run: pass --overwrite to redo it")
         state = saved

@@ -45,6 +45,24 @@ def identity(config: Any, leave_out: tuple[str, ...]) -> dict[str, Any]:
     return json.loads(json.dumps(data, default=str))
 
 
+def differences(saved: dict[str, Any], current: dict[str, Any], prefix: str = "") -> str:
+    """The settings in which a saved run and the current config differ (nested ones dotted), for one line
+    of an error message."""
+    missing = object()
+    parts = []
+    for key in sorted(set(saved) | set(current)):
+        old, new = saved.get(key, missing), current.get(key, missing)
+        if old == new:
+            continue
+        if isinstance(old, dict) and isinstance(new, dict):
+            parts.append(differences(old, new, f"{prefix}{key}."))
+            continue
+        old_text = "unset" if old is missing else json.dumps(old)
+        new_text = "unset" if new is missing else json.dumps(new)
+        parts.append(f"{prefix}{key} {old_text} there, {new_text} here")
+    return "; ".join(parts)
+
+
 def write_json(path: Path, data: Any) -> None:
     """Write JSON so that a reader sees the old file or the new one, never half of one."""
     partial = path.with_name(path.name + ".partial")

@@ -112,6 +112,7 @@ def test_a_round_killed_after_writing_its_episodes_reports_them(bc_policy, tmp_p
     (rewound / "dagger-state.json").write_text(json.dumps(state))
     result = run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound), rc=2)
     assert "other settings" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert "expert_settings.brake_ttc_s" in result.stderr
     state["config"]["expert_settings"]["brake_ttc_s"] -= 1.0
     (rewound / "dagger-state.json").write_text(json.dumps(state))
     run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound))

@@ -83,6 +83,9 @@ def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, t
     kept = PPO.load(out / "model.zip").policy.state_dict()
     at_step = PPO.load(out / "checkpoints" / f"step-{chosen['step']}" / "model.zip").policy.state_dict()
     assert all(torch.equal(kept[k], at_step[k]) for k in kept)
+    # A resume under the other measure is refused, naming the setting that differs.
+    with pytest.raises(ValueError, match='best_by "score" there, "return" here'):
+        finetune(_small(algorithm="ppo", init=policies["bc"], out=out, best_by="return", learning_rate=1e-2))
 
 
 def test_critic_warmup_freezes_only_the_actor(policies):
