@@ -15,14 +15,14 @@ import shutil
 import time
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import drive
 from drive.envs import ScenarioConfig
 from drive.experts import expert_settings
-from drive.runs import provenance, write_json, write_text
+from drive.runs import identity, provenance, write_json, write_text
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +69,20 @@ class PipelineConfig:
         return {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "source"}
 
 
+# Fields that say where a stage reads and writes, or how fast it runs, not what it produces: paths under the
+# run folder are covered by the inputs' keys.
+_NOT_SETTINGS = ("out", "init", "dataset", "demo_dataset", "n_workers", "n_eval_workers", "backend", "ray_address",
+                 "resume", "overwrite", "commit_every", "reference_cache", "progress")
+
+
+def _settings(config: Any) -> dict[str, Any]:
+    """Every field of a stage's config that shapes its result, defaults included, so a changed default reruns it."""
+    settings = identity(config, tuple(f for f in _NOT_SETTINGS if f in config.__dataclass_fields__))
+    # Not on the simulation core, whose results are identical.
+    settings.get("scenario", {}).pop("sim", None)
+    return settings
+
+
 def _key(settings: dict[str, Any], inputs: list[str]) -> str:
     blob = json.dumps({"settings": settings, "inputs": inputs, "drive": drive.__version__}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -77,16 +91,17 @@ def _key(settings: dict[str, Any], inputs: list[str]) -> str:
 class _Runner:
     """Runs stages in order, skipping those whose recorded key matches."""
 
-    def __init__(self, root: Path, common: dict[str, Any]) -> None:
+    def __init__(self, root: Path) -> None:
         self.root = root
-        self.common = common  # settings every stage depends on (scenario, seed)
         self.keys: dict[str, str] = {}
         self.timings: dict[str, float] = {}
         self.skipped: list[str] = []
 
+    def folder(self, name: str) -> Path:
+        return self.root / "stages" / name
+
     def stage(self, name: str, settings: dict[str, Any], inputs: list[str], run: Callable[[Path, bool], None]) -> Path:
-        out = self.root / "stages" / name
-        settings = {**self.common, **settings}
+        out = self.folder(name)
         key = _key(settings, [self.keys[i] for i in inputs])
         self.keys[name] = key
         record = out / STAGE_FILE
@@ -118,85 +133,79 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     from drive.finetune import FinetuneConfig, finetune
     from drive.report import compare_reports
 
+    ppo_settings = dict(config.ppo)
+    ppo_init = ppo_settings.pop("init", "dagger")
+    if ppo_init not in ("bc", "dagger"):
+        raise ValueError(f"[ppo] init = {ppo_init!r}: use \"bc\" or \"dagger\", the policy PPO starts from")
     root = Path(root or Path("runs") / config.name)
     root.mkdir(parents=True, exist_ok=True)
     write_json(root / "config.json", {"config": config.to_dict(), "source": str(config.source), **provenance()})
     scenario = ScenarioConfig(**config.scenario)
     continuous = scenario.replace(action="continuous")
-    # Every stage depends on the scenario and the seed; not on the simulation core, whose results are identical.
-    world = {k: v for k, v in scenario.to_dict().items() if k != "sim"}
-    runner = _Runner(root, {"scenario": world, "seed": config.seed})
+    runner = _Runner(root)
     workers = config.workers
     fit = lambda section: FitConfig(seed=config.seed, **section)
 
-    def collect_stage(expert: str, on: ScenarioConfig, settings: dict[str, Any]) -> Callable[[Path, bool], None]:
-        def run(out: Path, resume: bool) -> None:
-            collect(CollectConfig(scenario=on, expert=expert, n_episodes=settings["episodes"], seed=config.seed,
-                                  action_noise=settings.get("action_noise", 0.0), out=out / "dataset", n_workers=workers,
-                                  resume=resume and (out / "dataset").exists(), progress=progress))
-        return run
+    def collect_stage(name: str, expert: str, on: ScenarioConfig, settings: dict[str, Any]) -> Path:
+        collection = CollectConfig(scenario=on, expert=expert, n_episodes=settings["episodes"], seed=config.seed,
+                                   action_noise=settings.get("action_noise", 0.0), out=runner.folder(name) / "dataset",
+                                   n_workers=workers, progress=progress)
+        # The expert's thresholds are part of the key: a retuned expert recollects.
+        return runner.stage(name, {**_settings(collection), "expert_settings": expert_settings(expert, on)}, [],
+                            lambda out, resume: collect(replace(collection, resume=resume and collection.out.exists())))
 
-    # The expert's thresholds are part of a stage's key: a retuned expert recollects and relabels.
+    def finetune_stage(name: str, algorithm: str, on: ScenarioConfig, init: str | None, settings: dict[str, Any]) -> Path:
+        extra = {"critic_warmup_steps": 0, "kl_weight": 0.0} if init is None else {}
+        tuning = FinetuneConfig(algorithm=algorithm, scenario=on, init=init and runner.folder(init) / "policy",
+                                out=runner.folder(name) / "policy", seed=config.seed, n_eval_workers=workers,
+                                progress=progress, **{**settings, **extra})
+        return runner.stage(name, _settings(tuning), [init] if init else [], lambda out, resume: finetune(tuning))
+
     teacher = config.collect.get("expert", "rule")
-    labeller = {"expert_settings": expert_settings(teacher, scenario)}
-    demos = runner.stage("collect", {"scenario": scenario.to_dict(), **config.collect, **labeller}, [],
-                         collect_stage(teacher, scenario, config.collect))
-    bc = runner.stage("bc", config.bc, ["collect"], lambda out, resume: train_bc(BCConfig(
-        dataset=demos / "dataset", out=out / "policy", fit=fit(config.bc), resume=resume, progress=progress)))
-    dagger = runner.stage("dagger", {**config.dagger, **labeller}, ["bc"], lambda out, resume: run_dagger(DAggerConfig(
-        scenario=scenario, expert=teacher, init=bc / "policy", out=out / "policy",
-        fit=fit({"class_balance": CLASS_BALANCE, **config.bc}), n_workers=workers, progress=progress, **config.dagger)))
-    # The default that picks the kept checkpoint is part of a fine-tuning stage's key, so changing it reruns them.
-    selection = {"best_by": FinetuneConfig.best_by}
-    ppo_settings = {**selection, **config.ppo}
-    ppo_init = {"bc": bc, "dagger": dagger}[ppo_settings.pop("init", "dagger")]
-
-    def finetune_stage(algorithm: str, on: ScenarioConfig, init: Path | None, settings: dict[str, Any]) -> Callable[[Path, bool], None]:
-        def run(out: Path, resume: bool) -> None:
-            extra = {} if init is not None else {"critic_warmup_steps": 0, "kl_weight": 0.0}
-            finetune(FinetuneConfig(algorithm=algorithm, scenario=on, init=init, out=out / "policy", seed=config.seed,
-                                    n_eval_workers=workers, progress=progress, **{**settings, **extra}))
-        return run
-
-    ppo_inputs = ["dagger" if ppo_init == dagger else "bc"]
-    ppo = runner.stage("ppo-finetune", ppo_settings, ppo_inputs, finetune_stage("ppo", scenario, ppo_init / "policy", ppo_settings))
+    collect_stage("collect", teacher, scenario, config.collect)
+    cloning = BCConfig(dataset=runner.folder("collect") / "dataset", out=runner.folder("bc") / "policy", fit=fit(config.bc),
+                       progress=progress)
+    bc = runner.stage("bc", _settings(cloning), ["collect"], lambda out, resume: train_bc(replace(cloning, resume=resume)))
+    aggregation = DAggerConfig(scenario=scenario, expert=teacher, init=bc / "policy", out=runner.folder("dagger") / "policy",
+                               fit=fit({"class_balance": CLASS_BALANCE, **config.bc}), n_workers=workers, progress=progress,
+                               **config.dagger)
+    # The labeller's thresholds are part of the key: a retuned expert relabels.
+    dagger = runner.stage("dagger", {**_settings(aggregation), "expert_settings": expert_settings(teacher, scenario)}, ["bc"],
+                          lambda out, resume: run_dagger(aggregation))
+    ppo = finetune_stage("ppo-finetune", "ppo", scenario, ppo_init, ppo_settings)
     # Evaluated as LABEL=PATH, so reports name policies by their role.
     policies: dict[str, list[str]] = {"discrete": [
         teacher, f"bc={bc / 'policy'}", f"dagger={dagger / 'policy'}",
         f"ppo-finetuned={ppo / 'policy'}",
     ]}
     if config.scratch.get("ppo", True):
-        scratch = runner.stage("ppo-scratch", ppo_settings, [], finetune_stage("ppo", scenario, None, ppo_settings))
+        scratch = finetune_stage("ppo-scratch", "ppo", scenario, None, ppo_settings)
         policies["discrete"].append(f"ppo-scratch={scratch / 'policy'}")
     if config.continuous.get("enabled", True):
         expert = config.continuous.get("expert", "pursuit")
         settings = {"episodes": config.continuous.get("episodes", config.collect["episodes"])}
         if "action_noise" in config.continuous:
             settings["action_noise"] = config.continuous["action_noise"]
-        cont_demos = runner.stage("collect-continuous", {"scenario": continuous.to_dict(), "expert": expert, **settings,
-                                                         "expert_settings": expert_settings(expert, continuous)}, [],
-                                  collect_stage(expert, continuous, settings))
-        cont_bc = runner.stage("bc-continuous", config.bc, ["collect-continuous"], lambda out, resume: train_bc(BCConfig(
-            dataset=cont_demos / "dataset", out=out / "policy", algorithm="sac", fit=fit(config.bc), resume=resume,
-            progress=progress)))
-        sac_settings = {**selection, **config.sac}
-        sac = runner.stage("sac-finetune", sac_settings, ["bc-continuous"],
-                           finetune_stage("sac", continuous, cont_bc / "policy", sac_settings))
+        collect_stage("collect-continuous", expert, continuous, settings)
+        actor_cloning = BCConfig(dataset=runner.folder("collect-continuous") / "dataset",
+                                 out=runner.folder("bc-continuous") / "policy", algorithm="sac", fit=fit(config.bc),
+                                 progress=progress)
+        cont_bc = runner.stage("bc-continuous", _settings(actor_cloning), ["collect-continuous"],
+                               lambda out, resume: train_bc(replace(actor_cloning, resume=resume)))
+        sac = finetune_stage("sac-finetune", "sac", continuous, "bc-continuous", config.sac)
         policies["continuous"] = [expert, f"bc-continuous={cont_bc / 'policy'}", f"sac-finetuned={sac / 'policy'}"]
         if config.scratch.get("sac", True):
-            sac_scratch_settings = {**sac_settings, "demo_ratio": 0.0}
-            sac_scratch = runner.stage("sac-scratch", sac_scratch_settings, [],
-                                       finetune_stage("sac", continuous, None, sac_scratch_settings))
+            sac_scratch = finetune_stage("sac-scratch", "sac", continuous, None, {**config.sac, "demo_ratio": 0.0})
             policies["continuous"].append(f"sac-scratch={sac_scratch / 'policy'}")
 
     reports = []
     for track, specs in policies.items():
-        on = scenario if track == "discrete" else continuous
-        inputs = [name for name in runner.keys if name not in ("collect", "collect-continuous")]
-        report = runner.stage(f"eval-{track}", {"eval": config.eval, "policies": specs, "scenario": on.to_dict()}, inputs,
-                              lambda out, resume, specs=specs, on=on: evaluate(EvalConfig(
-                                  scenario=on, policies=tuple(specs), out=out / "report", n_workers=workers,
-                                  overwrite=not resume, progress=progress, **config.eval)))
+        name = f"eval-{track}"
+        evaluation = EvalConfig(scenario=scenario if track == "discrete" else continuous, policies=tuple(specs),
+                                out=runner.folder(name) / "report", n_workers=workers, progress=progress, **config.eval)
+        inputs = [stage for stage in runner.keys if stage not in ("collect", "collect-continuous")]
+        report = runner.stage(name, _settings(evaluation), inputs,
+                              lambda out, resume: evaluate(replace(evaluation, overwrite=not resume)))
         reports.append(report / "report")
     final = root / "report"
     if len(reports) > 1:

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from drive.bc import FitConfig
 from drive.dataset import read_metadata
+from drive.finetune import FinetuneConfig
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
@@ -123,6 +125,21 @@ def test_the_experts_thresholds_key_the_stages_they_teach(pipeline):
         assert keyed is not None and keyed == recorded, stage
 
 
+def test_a_stage_is_keyed_by_its_whole_config_defaults_included(pipeline):
+    # Settings the config file leaves to their defaults key the stage too, so changing a default reruns it.
+    _, run_dir = pipeline
+    settings = lambda stage: json.loads((run_dir / "stages" / stage / "stage.json").read_text())["settings"]
+    ppo = settings("ppo-finetune")
+    assert ppo["gamma"] == FinetuneConfig.gamma and ppo["best_by"] == FinetuneConfig.best_by
+    assert ppo["kl_weight"] == FinetuneConfig.kl_weight and settings("ppo-scratch")["kl_weight"] == 0.0
+    assert settings("sac-scratch")["demo_ratio"] == 0.0 and settings("sac-scratch")["critic_warmup_steps"] == 0
+    assert settings("bc")["fit"]["learning_rate"] == FitConfig.learning_rate
+    assert settings("dagger")["beta"] is not None and "metrics" in settings("eval-discrete")
+    # Where a stage reads and writes, and how many workers it has, do not change its result.
+    assert not {"out", "init", "n_eval_workers", "progress"} & set(ppo)
+    assert "sim" not in ppo["scenario"]
+
+
 @pytest.mark.slow
 def test_a_changed_setting_reruns_its_stage_and_those_downstream(pipeline, tmp_path):
     _, run_dir = pipeline
@@ -139,3 +156,7 @@ def test_a_bad_config_is_one_line(tmp_path):
     bad.write_text(TINY.replace("[scratch]", "[scratchh]"))
     result = run(bad, tmp_path / "run", rc=2)
     assert "unknown section or key scratchh" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    bad.write_text(TINY.replace('init = "dagger"', 'init = "dagge"'))
+    result = run(bad, tmp_path / "run", rc=2)
+    assert "[ppo] init = 'dagge'" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run" / "stages").exists()
