@@ -63,6 +63,12 @@ class PipelineConfig:
         if "name" not in data or "scenario" not in data:
             raise ValueError(f"{path} needs a name and a [scenario] table")
         ScenarioConfig(**data["scenario"])  # validates the scenario now, with its own message
+        for section, allowed in _section_keys().items():
+            if not isinstance(data.get(section, {}), dict):
+                raise ValueError(f"{path}: {section} must be a table, [{section}], not a value")
+            unknown = sorted(set(data.get(section, {})) - allowed)
+            if unknown:
+                raise ValueError(f"{path}: unknown key {', '.join(unknown)} in [{section}] (known: {', '.join(sorted(allowed))})")
         return cls(**data, source=Path(path))
 
     def to_dict(self) -> dict[str, Any]:
@@ -81,6 +87,28 @@ def _settings(config: Any) -> dict[str, Any]:
     # Not on the simulation core, whose results are identical.
     settings.get("scenario", {}).pop("sim", None)
     return settings
+
+
+def _section_keys() -> dict[str, set[str]]:
+    """The keys each section may set: its stage config's fields, less those the pipeline sets itself."""
+    from drive.bc import FitConfig
+    from drive.dagger import DAggerConfig
+    from drive.evaluate import EvalConfig
+    from drive.finetune import FinetuneConfig
+
+    fields = lambda config, *set_here: set(config.__dataclass_fields__) - set(set_here)
+    tuning = fields(FinetuneConfig, "algorithm", "scenario", "init", "out", "seed", "n_eval_workers", "overwrite", "progress")
+    return {
+        "collect": {"expert", "episodes", "action_noise"},
+        "bc": fields(FitConfig, "seed"),
+        "dagger": fields(DAggerConfig, "scenario", "expert", "init", "dataset", "out", "fit", "n_workers", "overwrite",
+                         "progress"),
+        "ppo": tuning | {"init"},
+        "continuous": {"enabled", "expert", "episodes", "action_noise"},
+        "sac": tuning,
+        "scratch": {"ppo", "sac"},
+        "eval": fields(EvalConfig, "scenario", "policies", "out", "n_workers", "overwrite", "reference_cache", "progress"),
+    }
 
 
 def _key(settings: dict[str, Any], inputs: list[str]) -> str:

@@ -156,6 +156,10 @@ def test_a_bad_config_is_one_line(tmp_path):
     bad.write_text(TINY.replace("[scratch]", "[scratchh]"))
     result = run(bad, tmp_path / "run", rc=2)
     assert "unknown section or key scratchh" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    # A misspelt stage setting is caught before any stage runs, not after the stages before it.
+    bad.write_text(TINY.replace("total_timesteps = 60", "total_timestep = 60"))
+    result = run(bad, tmp_path / "run", rc=2)
+    assert "unknown key total_timestep in [sac]" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     bad.write_text(TINY.replace('init = "dagger"', 'init = "dagge"'))
     result = run(bad, tmp_path / "run", rc=2)
     assert "[ppo] init = 'dagge'" in result.stderr and len(result.stderr.strip().splitlines()) == 1
