@@ -333,12 +333,22 @@ def _vec_env(config: FinetuneConfig) -> Any:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    first_seed = SEED_RANGES["rl"].start + 1_000 * config.seed
     return make_vec_env(
-        functools.partial(make_env, config.scenario), n_envs=config.n_envs, seed=first_seed,
+        functools.partial(make_env, config.scenario), n_envs=config.n_envs,
         vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
         vec_env_kwargs={"start_method": "spawn"} if config.n_envs > 1 else None,
     )
+
+
+def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
+    """Seed the next episodes from the RL range, 1,000 seeds per training seed.
+
+    SB3 seeds the environments with the algorithm's own seed when it builds or loads a model, which would
+    start RL on the demonstrations' seeds. A resume takes the next seeds of its block (by the step it
+    resumes at) rather than replaying the run's first episodes."""
+    resumes = int(model.num_timesteps) // max(config.eval_every, 1)
+    offset = (config.n_envs * resumes) % (1_000 - config.n_envs + 1)
+    model.env.seed(SEED_RANGES["rl"].start + 1_000 * config.seed + offset)
 
 
 def _algorithm_kwargs(config: FinetuneConfig) -> dict[str, Any]:
@@ -419,6 +429,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             raise DatasetError(f"SAC's demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0")
         model.replay_buffer.demos = _demo_transitions(Path(source), config.scenario)
         model.replay_buffer.demo_ratio = config.demo_ratio
+    _seed_episodes(model, config)
     model.set_logger(make_sb3_logger(out / "logs"))
     reference = load_model(Path(config.init)) if config.init is not None and config.kl_weight > 0 else None
     bar = tqdm(total=config.total_timesteps, initial=int(model.num_timesteps), desc=f"{config.algorithm} steps",

@@ -88,6 +88,44 @@ def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, t
         finetune(_small(algorithm="ppo", init=policies["bc"], out=out, best_by="return", learning_rate=1e-2))
 
 
+def test_rl_episodes_come_from_the_rl_seeds_and_a_resumed_run_takes_new_ones(policies, tmp_path, monkeypatch):
+    import drive.finetune as module
+
+    seeds: list[int] = []
+    real_make_env, real_evaluate_now = module.make_env, module._evaluate_now
+
+    def recording_make_env(*args, **kwargs):
+        env = real_make_env(*args, **kwargs)
+        reset = env.reset
+
+        def seeded_reset(*, seed=None, options=None):
+            if seed is not None:
+                seeds.append(seed)
+            return reset(seed=seed, options=options)
+
+        env.reset = seeded_reset
+        return env
+
+    def killed_after_step_64(config, model, state):
+        real_evaluate_now(config, model, state)
+        if model.num_timesteps >= 64:
+            raise RuntimeError("killed")  # as if killed right after this checkpoint was written
+
+    monkeypatch.setattr(module, "make_env", recording_make_env)
+    monkeypatch.setattr(module, "_evaluate_now", killed_after_step_64)
+    config = _small(algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo")
+    with pytest.raises(RuntimeError, match="killed"):
+        finetune(config)
+    before = list(seeds)
+    monkeypatch.setattr(module, "_evaluate_now", real_evaluate_now)
+    result = finetune(config)
+    after = seeds[len(before):]
+    assert before and after and all(seed in SEED_RANGES["rl"] for seed in before + after), (before, after)
+    assert after[0] not in before  # the resumed run drives new episodes, not the run's first ones again
+    steps = [row["step"] for row in result.curve]
+    assert steps[:2] == [0, 64] and steps == sorted(set(steps)) and steps[-1] >= 96
+
+
 def test_critic_warmup_freezes_only_the_actor(policies):
     from stable_baselines3 import PPO
 
