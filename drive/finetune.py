@@ -8,9 +8,9 @@ DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an 
   linearly to zero, applied as extra gradient steps after each PPO update;
 - for SAC, a replay buffer seeded with the demonstrations and sampled at a fixed demo/online ratio (RLPD,
   Ball et al. 2023).
-Training evaluates with `drive eval`'s metrics every `eval_every` steps on validation seeds, never on the
-held-out seeds of reports; it keeps the best model (by drive eval's score unless `best_by` says return),
-checkpoints, and resumes from the last checkpoint.
+RL drives episodes from the RL seed range. Training evaluates with `drive eval`'s metrics every `eval_every`
+steps on validation seeds, never on the held-out seeds of reports; it keeps the best model (by drive eval's
+score unless `best_by` says return), checkpoints, and resumes from the last checkpoint on new RL seeds.
 """
 
 from __future__ import annotations
