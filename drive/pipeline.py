@@ -182,12 +182,15 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         return runner.stage(name, {**_settings(collection), "expert_settings": expert_settings(expert, on)}, [],
                             lambda out, resume: collect(replace(collection, resume=resume and collection.out.exists())))
 
-    def finetune_stage(name: str, algorithm: str, on: ScenarioConfig, init: str | None, settings: dict[str, Any]) -> Path:
-        extra = {"critic_warmup_steps": 0, "kl_weight": 0.0} if init is None else {}
-        tuning = FinetuneConfig(algorithm=algorithm, scenario=on, init=init and runner.folder(init) / "policy",
-                                out=runner.folder(name) / "policy", seed=config.seed, n_eval_workers=workers,
-                                progress=progress, **{**settings, **extra})
-        return runner.stage(name, _settings(tuning), [init] if init else [], lambda out, resume: finetune(tuning))
+    def finetune_stage(name: str, algorithm: str, on: ScenarioConfig, init_stage: str | None,
+                       settings: dict[str, Any]) -> Path:
+        """Fine-tune the policy of stage `init_stage`, or train from scratch when it is None."""
+        extra = {"critic_warmup_steps": 0, "kl_weight": 0.0} if init_stage is None else {}
+        init = runner.folder(init_stage) / "policy" if init_stage else None
+        tuning = FinetuneConfig(algorithm=algorithm, scenario=on, init=init, out=runner.folder(name) / "policy",
+                                seed=config.seed, n_eval_workers=workers, progress=progress, **{**settings, **extra})
+        inputs = [init_stage] if init_stage else []
+        return runner.stage(name, _settings(tuning), inputs, lambda out, resume: finetune(tuning))
 
     teacher = config.collect.get("expert", "rule")
     collect_stage("collect", teacher, scenario, config.collect)
