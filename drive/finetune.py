@@ -346,8 +346,9 @@ def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
     SB3 seeds the environments with the algorithm's own seed when it builds or loads a model, which would
     start RL on the demonstrations' seeds. A resume takes the next seeds of its block (by the step it
     resumes at) rather than replaying the run's first episodes."""
-    resumes = int(model.num_timesteps) // max(config.eval_every, 1)
-    offset = (config.n_envs * resumes) % (1_000 - config.n_envs + 1)
+    checkpoints_behind = int(model.num_timesteps) // max(config.eval_every, 1)
+    # n_envs seeds per checkpoint, wrapping within the block so no run reaches into the next seed's.
+    offset = (config.n_envs * checkpoints_behind) % (1_000 - config.n_envs + 1)
     model.env.seed(SEED_RANGES["rl"].start + 1_000 * config.seed + offset)
 
 
