@@ -10,7 +10,7 @@ export PYTHONWARNINGS := ignore::DeprecationWarning
 # FFmpeg 5.1 libraries let torchcodec load (LeRobot otherwise falls back to PyAV after a long warning).
 FFMPEG_LIBS := libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8
 
-.PHONY: demo test test-slow bench install sysdeps clean
+.PHONY: demo test lint test-slow bench install sysdeps clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install python3.12 or set PYTHON312=/path/to/python3.12"; exit 1; }
@@ -31,7 +31,13 @@ install: sysdeps $(VENV)/.installed
 demo: install
 	HF_HUB_OFFLINE=1 $(VENV)/bin/drive pipeline --config configs/quick.toml
 
-test: install
+# Format, lint and types first: they take seconds and keep the habits in CI.
+lint: install
+	$(PY) -m ruff format --check drive tests tools
+	$(PY) -m ruff check drive tests tools
+	$(PY) -m mypy
+
+test: lint
 	$(PY) -m pytest -q
 
 test-slow: install

@@ -7,9 +7,9 @@ an SB3 zip that `PPO.load` / `SAC.load` open. `fit_policy` is the training loop 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,8 +21,20 @@ from tqdm import tqdm
 
 from drive.dataset import DatasetError, Demonstrations, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
-from drive.policies import Algorithm, Network, PolicyError, new_model, save_policy, set_training_threads
-from drive.runs import provenance
+from drive.policies import (
+    ALGORITHMS,
+    MODEL_FILE,
+    Algorithm,
+    Network,
+    PolicyError,
+    actor_network,
+    model_card,
+    network_name,
+    new_model,
+    save_policy,
+    set_training_threads,
+)
+from drive.runs import identity, open_run, write_atomically
 
 logger = logging.getLogger(__name__)
 
@@ -62,7 +74,9 @@ class FitConfig:
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val fraction is {self.val_fraction}: use a value between 0 and 1, e.g. 0.1")
         if not 0.0 <= self.class_balance <= 1.0:
-            raise ValueError(f"class balance is {self.class_balance}: use a value from 0 (off) to 1 (fully balanced)")
+            raise ValueError(
+                f"class balance is {self.class_balance}: use a value from 0 (off) to 1 (fully balanced)"
+            )
         if self.learning_rate <= 0:
             raise ValueError(f"learning rate is {self.learning_rate}: use a positive value, e.g. 1e-3")
 
@@ -88,10 +102,14 @@ class BCConfig:
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
-        if self.algorithm not in ("ppo", "sac"):
-            raise ValueError(f"--for {self.algorithm!r}: use ppo or sac")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"--for {self.algorithm!r}: use one of {', '.join(ALGORITHMS)}")
         if self.overwrite and self.resume:
             raise ValueError("--resume and --overwrite contradict each other: pick one")
+
+    def identity(self) -> dict[str, Any]:
+        """What a resumed training must share with the one it continues."""
+        return identity(self, ("out", "overwrite", "resume", "progress"))
 
 
 @dataclass(frozen=True)
@@ -105,6 +123,18 @@ class FitResult:
     seconds: float
     history: list[dict[str, float]]
 
+    def record(self) -> dict[str, Any]:
+        """The figures a model card keeps of the fit."""
+        return {
+            "epochs_run": self.epochs,
+            "best_epoch": self.best_epoch,
+            "best_val_loss": self.best_val_loss,
+            "val_accuracy": self.val_accuracy,
+            "val_action_mse": self.val_action_mse,
+            "samples_per_s": self.samples_per_s,
+            "seconds": self.seconds,
+        }
+
 
 @dataclass(frozen=True)
 class BCResult:
@@ -112,27 +142,41 @@ class BCResult:
     fit: FitResult
 
 
-def check_demonstrations(demos: Demonstrations, scenario: ScenarioConfig, env: Any, algorithm: Algorithm, what: str) -> None:
+def check_demonstrations(
+    demos: Demonstrations, scenario: ScenarioConfig, env: Any, algorithm: Algorithm, what: str
+) -> None:
     """Raise DatasetError naming the mismatch when the data cannot train this policy."""
     if len(demos.actions) == 0:
         raise DatasetError(f"{what} holds no frames: collect episodes into it first (drive collect)")
     if tuple(demos.observations.shape[1:]) != tuple(env.observation_space.shape):
-        raise DatasetError(f"{what} has observations of shape {tuple(demos.observations.shape[1:])} but the scenario's are "
-                           f"{tuple(env.observation_space.shape)}: the dataset's scenario settings do not match")
+        raise DatasetError(
+            f"{what} has observations of shape {tuple(demos.observations.shape[1:])} but the scenario's are "
+            f"{tuple(env.observation_space.shape)}: the dataset's scenario settings do not match"
+        )
     discrete = scenario.action == "discrete"
     if discrete != (demos.actions.ndim == 1):
-        raise DatasetError(f"{what} holds {'continuous' if demos.actions.ndim > 1 else 'discrete'} actions but the scenario "
-                           f"is {scenario.action}: collect with a matching expert or --action")
-    if algorithm == "sac" and discrete:
-        raise PolicyError(f"{what} holds discrete meta-actions and SAC needs continuous ones: train --for ppo, "
-                          "or collect with --action continuous (pursuit)")
+        raise DatasetError(
+            f"{what} holds {'continuous' if demos.actions.ndim > 1 else 'discrete'} actions but the scenario "
+            f"is {scenario.action}: collect with a matching expert or --action"
+        )
+    actions = ALGORITHMS[algorithm].actions
+    if scenario.action not in actions:
+        fitting = [name for name, spec in ALGORITHMS.items() if scenario.action in spec.actions]
+        raise PolicyError(
+            f"{what} holds {scenario.action} actions and {algorithm.upper()} needs {' or '.join(actions)} ones: "
+            f"train --for {' or '.join(fitting)}, or collect with an expert of those actions"
+        )
     for name, values in (("observations", demos.observations), ("actions", demos.actions)):
         if np.issubdtype(values.dtype, np.floating) and not np.isfinite(values).all():
             bad = int((~np.isfinite(values)).reshape(len(values), -1).any(axis=1).sum())
-            raise DatasetError(f"{what} has NaN or infinite {name} in {bad} frames: re-collect those episodes")
+            raise DatasetError(
+                f"{what} has NaN or infinite {name} in {bad} frames: re-collect those episodes"
+            )
 
 
-def _split(episode_index: np.ndarray, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _split(
+    episode_index: np.ndarray, val_fraction: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     episodes = np.unique(episode_index)
     if len(episodes) < 2:
         raise DatasetError("validation needs at least 2 episodes: collect more episodes")
@@ -173,10 +217,10 @@ def _nll_terms(
     the data): beta-weighted with `for_training`, the loss the gradient steps follow; otherwise plain, a
     scale that does not drift as the stds shrink, so validation loss can stop training.
     """
-    if algorithm == "ppo":
-        _, log_prob, entropy = model.policy.evaluate_actions(obs, actions)
+    if ALGORITHMS[algorithm].bc_loss == "likelihood":
+        _, log_prob, entropy = actor_network(model, algorithm).evaluate_actions(obs, actions)
         return log_prob, entropy
-    actor = model.actor
+    actor = actor_network(model, algorithm)
     mean, log_std, kwargs = actor.get_action_dist_params(obs)
     log_std = log_std.clamp(min=_BC_LOG_STD_MIN)
     pre_squash = torch.atanh(actions.clamp(-1 + _SQUASH_EPS, 1 - _SQUASH_EPS))
@@ -189,12 +233,7 @@ def _nll_terms(
 
 
 def _deterministic_actions(model: Any, algorithm: Algorithm, obs: torch.Tensor) -> torch.Tensor:
-    network = model.policy if algorithm == "ppo" else model.actor
-    return network._predict(obs, deterministic=True)
-
-
-def _network(model: Any, algorithm: Algorithm) -> torch.nn.Module:
-    return model.policy if algorithm == "ppo" else model.actor
+    return actor_network(model, algorithm)._predict(obs, deterministic=True)
 
 
 def _class_weights(actions: np.ndarray, train_idx: np.ndarray, balance: float) -> torch.Tensor:
@@ -234,14 +273,22 @@ def fit_policy(
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
     train_idx, val_idx = _split(episode_index, config.val_fraction, rng)
-    network = _network(model, algorithm)
+    network = actor_network(model, algorithm)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
     image = observations.dtype == np.uint8
     obs_all = torch.as_tensor(observations)
     act_all = torch.as_tensor(actions)
     discrete = actions.ndim == 1
     sample_weight = _class_weights(actions, train_idx, config.class_balance if discrete else 0.0)
-    state = {"epoch": 0, "best_loss": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": [], "best": None, "seconds": 0.0}
+    state: dict[str, Any] = {
+        "epoch": 0,
+        "best_loss": math.inf,
+        "best_epoch": 0,
+        "bad_epochs": 0,
+        "history": [],
+        "best": None,
+        "seconds": 0.0,
+    }
     if checkpoint is not None and checkpoint.is_file():
         saved = torch.load(checkpoint, weights_only=False)
         network.load_state_dict(saved["network"])
@@ -258,7 +305,9 @@ def fit_policy(
                 obs, act = obs_all[batch], act_all[batch]
                 log_prob, entropy = _nll_terms(model, algorithm, obs, act)
                 totals["nll"] += float(-log_prob.sum())
-                totals["loss"] += float((-log_prob * sample_weight[batch] - config.ent_weight * entropy).sum())
+                totals["loss"] += float(
+                    (-log_prob * sample_weight[batch] - config.ent_weight * entropy).sum()
+                )
                 predicted = _deterministic_actions(model, algorithm, obs)
                 if discrete:
                     totals["correct"] += float((predicted.reshape(-1) == act).sum())
@@ -267,15 +316,25 @@ def fit_policy(
         network.train()
         n = max(len(indices), 1)
         out = {"loss": totals["loss"] / n, "nll": totals["nll"] / n}
-        out["accuracy" if discrete else "action_mse"] = (totals["correct"] if discrete else totals["sq_error"]) / n
+        out["accuracy" if discrete else "action_mse"] = (
+            totals["correct"] if discrete else totals["sq_error"]
+        ) / n
         return out
 
-    bar = tqdm(total=config.n_epochs, initial=state["epoch"], desc=f"{log_prefix} epochs", unit="epoch", disable=not progress)
+    bar = tqdm(
+        total=config.n_epochs,
+        initial=state["epoch"],
+        desc=f"{log_prefix} epochs",
+        unit="epoch",
+        disable=not progress,
+    )
     samples = 0
     start = time.perf_counter()
     while state["epoch"] < config.n_epochs and state["bad_epochs"] < config.patience:
         epoch = state["epoch"]
-        order = np.random.default_rng([config.seed, epoch]).permutation(train_idx)  # same order after a resume
+        order = np.random.default_rng([config.seed, epoch]).permutation(
+            train_idx
+        )  # same order after a resume
         generator = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
         for begin in range(0, len(order), config.batch_size):
             batch = order[begin : begin + config.batch_size]
@@ -287,7 +346,9 @@ def fit_policy(
             if config.l2_weight:
                 loss = loss + config.l2_weight * sum((p**2).sum() for p in network.parameters())
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"{log_prefix} loss became {float(loss)} at epoch {epoch}: lower --lr or check the data")
+                raise FloatingPointError(
+                    f"{log_prefix} loss became {float(loss)} at epoch {epoch}: lower --lr or check the data"
+                )
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -295,7 +356,11 @@ def fit_policy(
         train = evaluate(train_idx)
         val = evaluate(val_idx)
         state["epoch"] = epoch + 1
-        row = {"epoch": epoch + 1, **{f"train_{k}": v for k, v in train.items()}, **{f"val_{k}": v for k, v in val.items()}}
+        row = {
+            "epoch": epoch + 1,
+            **{f"train_{k}": v for k, v in train.items()},
+            **{f"val_{k}": v for k, v in val.items()},
+        }
         state["history"].append(row)
         if val["loss"] < state["best_loss"] - 1e-6:
             state.update(best_loss=val["loss"], best_epoch=epoch + 1, bad_epochs=0)
@@ -307,13 +372,17 @@ def fit_policy(
             sb3_logger.record(f"{log_prefix}/{key}", value)
         sb3_logger.record(f"{log_prefix}/samples_per_s", samples / max(time.perf_counter() - start, 1e-9))
         sb3_logger.dump(step=epoch + 1)
-        bar.set_postfix_str(f"val loss {val['loss']:.3f}, {samples / max(time.perf_counter() - start, 1e-9):.0f} samples/s")
+        bar.set_postfix_str(
+            f"val loss {val['loss']:.3f}, {samples / max(time.perf_counter() - start, 1e-9):.0f} samples/s"
+        )
         bar.update(1)
         if checkpoint is not None:
-            partial = checkpoint.with_name(checkpoint.name + ".partial")
-            torch.save({"network": network.state_dict(), "optimizer": optimizer.state_dict(),
-                        "state": {**state, "seconds": elapsed}}, partial)
-            partial.replace(checkpoint)
+            saved = {
+                "network": network.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "state": {**state, "seconds": elapsed},
+            }
+            write_atomically(checkpoint, functools.partial(_save_checkpoint, saved))
     bar.close()
     seconds = state["seconds"] + time.perf_counter() - start
     network.load_state_dict(state["best"])
@@ -330,21 +399,15 @@ def fit_policy(
     )
 
 
+def _save_checkpoint(saved: dict[str, Any], path: Path) -> None:
+    torch.save(saved, path)
+
+
 def make_sb3_logger(folder: Path) -> Any:
     """SB3's logger writing stdout, CSV and TensorBoard, as every training stage does."""
     from stable_baselines3.common.logger import configure
 
     return configure(str(folder), ["stdout", "csv", "tensorboard"])
-
-
-def _prepare(config: BCConfig) -> None:
-    out = Path(config.out)
-    if (out / "model.zip").exists() and not (config.overwrite or config.resume):
-        raise FileExistsError(f"{out} already holds a policy: pass --overwrite to replace it, or choose another --out")
-    if config.overwrite and out.exists():
-        shutil.rmtree(out)
-    if not config.resume and (out / CHECKPOINT_FILE).exists():
-        (out / CHECKPOINT_FILE).unlink()
 
 
 def train_bc(config: BCConfig) -> BCResult:
@@ -354,35 +417,57 @@ def train_bc(config: BCConfig) -> BCResult:
     env = make_env(scenario)
     try:
         check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))
-        _prepare(config)
-        out = Path(config.out)
-        out.mkdir(parents=True, exist_ok=True)
-        extra = {"buffer_size": 1_000} if config.algorithm == "sac" else {}  # BC never fills a replay buffer
-        model = new_model(scenario, config.algorithm, env, seed=config.fit.seed, network=config.network, **extra)
-        checkpoint = out / CHECKPOINT_FILE
+        run = open_run(
+            config.out,
+            "bc",
+            config.identity(),
+            overwrite=config.overwrite,
+            resume=config.resume,
+            marker=MODEL_FILE,
+            what="a BC policy",
+        )
+        model = new_model(
+            scenario, config.algorithm, env, seed=config.fit.seed, network=config.network, for_bc=True
+        )
+        checkpoint = run.work / CHECKPOINT_FILE
         result = fit_policy(
-            model, config.algorithm, demos.observations, demos.actions, demos.episode_index, config.fit,
-            sb3_logger=make_sb3_logger(out / "logs"), checkpoint=checkpoint, progress=config.progress,
+            model,
+            config.algorithm,
+            demos.observations,
+            demos.actions,
+            demos.episode_index,
+            config.fit,
+            sb3_logger=make_sb3_logger(run.work / "logs"),
+            checkpoint=checkpoint,
+            progress=config.progress,
         )
     finally:
         env.close()
-    card = {
-        "kind": "bc",
-        "algorithm": config.algorithm,
-        "network": config.network if scenario.observation == "kinematics" else "pilotnet",
-        "scenario": scenario.to_dict(),
-        "observation_space": str(model.observation_space),
-        "action_space": str(model.action_space),
-        "dataset": {"path": str(config.dataset), "expert": demos.metadata.get("expert"), "episodes": demos.n_episodes,
-                    "frames": len(demos.actions), "seeds": [int(demos.seeds.min()), int(demos.seeds.max())]},
-        "training": {**asdict(config.fit), "epochs_run": result.epochs, "best_epoch": result.best_epoch,
-                     "best_val_loss": result.best_val_loss, "val_accuracy": result.val_accuracy,
-                     "val_action_mse": result.val_action_mse, "samples_per_s": result.samples_per_s,
-                     "seconds": result.seconds},
-        "history": result.history,
-        **provenance(),
+    dataset = {
+        "path": str(config.dataset),
+        "expert": demos.metadata.get("expert"),
+        "episodes": demos.n_episodes,
+        "frames": len(demos.actions),
+        "seeds": [int(demos.seeds.min()), int(demos.seeds.max())],
     }
-    save_policy(model, out, card)
+    training = {**asdict(config.fit), **result.record()}
+    card = model_card(
+        "bc",
+        model,
+        scenario,
+        config.algorithm,
+        network_name(scenario, config.network),
+        dataset=dataset,
+        training=training,
+        history=result.history,
+    )
+    save_policy(model, run.work, card)
+    run.finish()
     checkpoint.unlink(missing_ok=True)
-    logger.info("BC policy saved to %s (best epoch %d, val loss %.4f)", out, result.best_epoch, result.best_val_loss)
-    return BCResult(out=out, fit=result)
+    logger.info(
+        "BC policy saved to %s (best epoch %d, val loss %.4f)",
+        run.out,
+        result.best_epoch,
+        result.best_val_loss,
+    )
+    return BCResult(out=run.out, fit=result)

@@ -10,15 +10,15 @@ Examples:
     drive dataset info datasets/highway-fast-rule
     drive train bc --dataset datasets/highway-fast-rule --out policies/highway-fast-bc
     drive train bc --dataset datasets/highway-fast-pursuit --for sac --out policies/highway-fast-cont-bc
-    drive train dagger --scenario highway-fast --expert rule --init policies/highway-fast-bc --rounds 5 \
+    drive train dagger --scenario highway-fast --expert rule --init policies/highway-fast-bc --rounds 5 \\
         --episodes-per-round 50 --beta linear --out policies/highway-fast-dagger
-    drive finetune ppo --init policies/highway-fast-bc --scenario highway-fast --timesteps 100000 \
+    drive finetune ppo --init policies/highway-fast-bc --scenario highway-fast --timesteps 100000 \\
         --out policies/highway-fast-ppo-ft
-    drive finetune sac --init policies/highway-fast-cont-bc --scenario highway-fast --action continuous \
+    drive finetune sac --init policies/highway-fast-cont-bc --scenario highway-fast --action continuous \\
         --timesteps 100000 --out policies/highway-fast-sac-ft
     drive finetune ppo --init none --critic-warmup 0 --timesteps 100000 --out policies/highway-fast-ppo-scratch
     drive pipeline --config configs/quick.toml
-    drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast --episodes 1000 \
+    drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast --episodes 1000 \\
         --out reports/highway-fast --workers 2 --fail-above collision_rate=0.05
     drive report compare reports/highway-fast reports/highway-fast-ppo --out reports/merged
     python -m drive --help
@@ -28,16 +28,19 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import gc
 import inspect
 import json
 import logging
 import sys
 import textwrap
+import types
+import typing
 from pathlib import Path
-from typing import get_args
+from typing import Any
 
-from drive.envs import ACTIONS, OBSERVATIONS, SCENARIOS, ScenarioConfig
+from drive.envs import ActionKind, ObservationKind, ScenarioConfig
 
 logger = logging.getLogger("drive")
 
@@ -55,6 +58,42 @@ def _field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def _option(
+    parser: Any, flag: str, config: Any, name: str, *, default_text: str | None = None, **kwargs: Any
+) -> None:
+    """An option for the field `name` of the config dataclass `config`: its help is the field's docstring, its
+    default the dataclass default, its choices a Literal type's values, its type the annotation's.
+
+    `default_text` replaces the "(default: ...)" note where the default is decided at run time.
+    """
+    field = config.__dataclass_fields__[name]
+    hint = typing.get_type_hints(config)[name]
+    options = (
+        [a for a in typing.get_args(hint) if a is not type(None)]
+        if typing.get_origin(hint) in (types.UnionType, typing.Union)
+        else [hint]
+    )
+    kind = options[0]
+    if hint is bool:
+        kwargs.setdefault("action", "store_true")
+    elif typing.get_origin(kind) is typing.Literal:
+        kwargs.setdefault("choices", typing.get_args(kind))
+    elif kind in (int, float):
+        kwargs.setdefault("type", kind)
+    if (
+        "default" not in kwargs
+        and field.default is not dataclasses.MISSING
+        and not isinstance(field.default, Path)
+    ):
+        kwargs["default"] = field.default
+    help_text = _field_docs(config)[name]
+    if default_text is not None:
+        help_text += f" (default: {default_text})"
+    elif kwargs.get("default") not in (None, False):
+        help_text += " (default: %(default)s)"
+    parser.add_argument(flag, help=help_text, **kwargs)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors that point at --help instead of dumping the usage."""
 
@@ -63,40 +102,71 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
-    docs = _field_docs(ScenarioConfig)
     group = parser.add_argument_group("scenario")
-    group.add_argument("--scenario", choices=SCENARIOS, default="highway-fast", help=docs["name"] + " (default: %(default)s)")
-    group.add_argument("--observation", choices=OBSERVATIONS, default=None, help=docs["observation"] + " (default: the policy's, else kinematics)")
-    group.add_argument("--action", choices=ACTIONS, default=None, help=docs["action"] + " (default: the expert's kind, else discrete)")
-    group.add_argument("--observed-vehicles", type=int, default=15, help=docs["observed_vehicles"] + " (default: %(default)s)")
-    group.add_argument("--vehicles", type=int, dest="vehicles_count", help=docs["vehicles_count"])
-    group.add_argument("--density", type=float, dest="vehicles_density", help=docs["vehicles_density"])
-    group.add_argument("--lanes", type=int, dest="lanes_count", help=docs["lanes_count"])
-    group.add_argument("--duration", type=float, dest="duration_s", help=docs["duration_s"])
-    group.add_argument("--policy-frequency", type=int, dest="policy_frequency_hz", help=docs["policy_frequency_hz"])
-    group.add_argument("--simulation-frequency", type=int, dest="simulation_frequency_hz", help=docs["simulation_frequency_hz"])
-    group.add_argument("--target-speeds", dest="target_speeds_mps", help=docs["target_speeds_mps"] + "; comma-separated, e.g. 10,15,20,25,30")
-    group.add_argument("--sim", choices=("fast", "stock"), default="fast", help=docs["sim"] + " (default: %(default)s)")
+    _option(group, "--scenario", ScenarioConfig, "name", dest="scenario")
+    _option(
+        group,
+        "--observation",
+        ScenarioConfig,
+        "observation",
+        default=None,
+        default_text="the policy's, else kinematics",
+    )
+    _option(
+        group,
+        "--action",
+        ScenarioConfig,
+        "action",
+        default=None,
+        default_text="the expert's or policy's kind, else discrete",
+    )
+    _option(group, "--observed-vehicles", ScenarioConfig, "observed_vehicles")
+    _option(group, "--vehicles", ScenarioConfig, "vehicles_count", dest="vehicles_count")
+    _option(group, "--density", ScenarioConfig, "vehicles_density", dest="vehicles_density")
+    _option(group, "--lanes", ScenarioConfig, "lanes_count", dest="lanes_count")
+    _option(group, "--duration", ScenarioConfig, "duration_s", dest="duration_s")
+    _option(group, "--policy-frequency", ScenarioConfig, "policy_frequency_hz", dest="policy_frequency_hz")
+    _option(
+        group,
+        "--simulation-frequency",
+        ScenarioConfig,
+        "simulation_frequency_hz",
+        dest="simulation_frequency_hz",
+    )
+    _option(
+        group,
+        "--target-speeds",
+        ScenarioConfig,
+        "target_speeds_mps",
+        dest="target_speeds_mps",
+        type=str,
+        metavar="M/S,M/S,...",
+        default_text="highway-env's 20,25,30; comma-separated, e.g. 10,15,20,25,30",
+    )
+    _option(group, "--sim", ScenarioConfig, "sim")
 
 
 def _add_engine_options(parser: argparse.ArgumentParser) -> None:
     from drive.collect import CollectConfig
 
-    docs = _field_docs(CollectConfig)
     group = parser.add_argument_group("where episodes run")
-    group.add_argument("--backend", choices=("local", "ray"), default="local", help=docs["backend"] + " (default: %(default)s)")
-    group.add_argument("--ray-address", help=docs["ray_address"])
+    _option(group, "--backend", CollectConfig, "backend")
+    _option(group, "--ray-address", CollectConfig, "ray_address")
 
 
 def _scenario_from_args(
-    args: argparse.Namespace, default_action: str = "discrete", default_observation: str = "kinematics"
+    args: argparse.Namespace,
+    default_action: ActionKind = "discrete",
+    default_observation: ObservationKind = "kinematics",
 ) -> ScenarioConfig:
     speeds = None
     if args.target_speeds_mps:
         try:
             speeds = tuple(float(s) for s in args.target_speeds_mps.split(","))
         except ValueError:
-            raise ValueError(f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers") from None
+            raise ValueError(
+                f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers"
+            ) from None
     return ScenarioConfig(
         name=args.scenario,
         observation=args.observation or default_observation,
@@ -117,7 +187,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from drive.collect import CollectConfig, collect
     from drive.experts import EXPERTS
 
-    expert_actions = EXPERTS[args.expert].actions if args.expert in EXPERTS else ("discrete",)
+    expert_actions: tuple[ActionKind, ...] = (
+        EXPERTS[args.expert].actions if args.expert in EXPERTS else ("discrete",)
+    )
     config = CollectConfig(
         scenario=_scenario_from_args(args, default_action=expert_actions[0]),
         expert=args.expert,
@@ -134,8 +206,10 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     result = collect(config)
-    print(f"{result.path}: added {result.n_added} episodes ({result.n_frames_added} frames) in {result.seconds:.1f} s; "
-          f"{result.n_episodes} episodes in total")
+    print(
+        f"{result.path}: added {result.n_added} episodes ({result.n_frames_added} frames) in {result.seconds:.1f} s; "
+        f"{result.n_episodes} episodes in total"
+    )
     return 0
 
 
@@ -147,49 +221,69 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
         return 0
     print(f"dataset     {args.path}")
-    disturbed = f", executed actions disturbed by noise {summary['action_noise']:g}" if summary["action_noise"] else ""
+    disturbed = (
+        f", executed actions disturbed by noise {summary['action_noise']:g}"
+        if summary["action_noise"]
+        else ""
+    )
     print(f"expert      {summary['expert']} on {summary['scenario']}{disturbed}")
     print(f"episodes    {summary['episodes']}")
     print(f"frames      {summary['frames']}")
-    print(f"return      {summary['return_mean']:.2f} ± {summary['return_std']:.2f} (min {summary['return_min']:.2f}, max {summary['return_max']:.2f})")
+    print(
+        f"return      {summary['return_mean']:.2f} ± {summary['return_std']:.2f} (min {summary['return_min']:.2f}, max {summary['return_max']:.2f})"
+    )
     print(f"collisions  {summary['collisions']} ({100 * summary['collision_rate']:.1f}% of episodes)")
     print(f"speed       {summary['mean_speed_mps']:.2f} m/s mean")
     if "action_histogram" in summary:
         names = ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"]
         total = max(sum(summary["action_histogram"]), 1)
-        print("actions     " + ", ".join(
-            f"{names[i] if i < len(names) else i}: {c} ({100 * c / total:.0f}%)" for i, c in enumerate(summary["action_histogram"])
-        ))
+        print(
+            "actions     "
+            + ", ".join(
+                f"{names[i] if i < len(names) else i}: {c} ({100 * c / total:.0f}%)"
+                for i, c in enumerate(summary["action_histogram"])
+            )
+        )
     else:
-        print(f"actions     min {summary['action_min']}, max {summary['action_max']}, mean {summary['action_mean']}")
+        print(
+            f"actions     min {summary['action_min']}, max {summary['action_max']}, mean {summary['action_mean']}"
+        )
     return 0
 
 
 def _add_fit_options(parser: argparse.ArgumentParser, class_balance: float | None = None) -> None:
     from drive.bc import FitConfig
 
-    docs = _field_docs(FitConfig)
     group = parser.add_argument_group("fitting")
-    group.add_argument("--epochs", type=int, default=FitConfig.n_epochs, help=docs["n_epochs"] + " (default: %(default)s)")
-    group.add_argument("--batch-size", type=int, default=FitConfig.batch_size, help=docs["batch_size"] + " (default: %(default)s)")
-    group.add_argument("--lr", type=float, default=FitConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
-    group.add_argument("--ent-weight", type=float, default=FitConfig.ent_weight, help=docs["ent_weight"] + " (default: %(default)s)")
-    group.add_argument("--l2-weight", type=float, default=FitConfig.l2_weight, help=docs["l2_weight"] + " (default: %(default)s)")
-    group.add_argument("--class-balance", type=float, default=FitConfig.class_balance if class_balance is None else class_balance,
-                       help=docs["class_balance"] + " (default: %(default)s)")
-    group.add_argument("--val-fraction", type=float, default=FitConfig.val_fraction, help=docs["val_fraction"] + " (default: %(default)s)")
-    group.add_argument("--patience", type=int, default=FitConfig.patience, help=docs["patience"] + " (default: %(default)s)")
+    _option(group, "--epochs", FitConfig, "n_epochs", dest="epochs")
+    _option(group, "--batch-size", FitConfig, "batch_size")
+    _option(group, "--lr", FitConfig, "learning_rate", dest="lr")
+    _option(group, "--ent-weight", FitConfig, "ent_weight")
+    _option(group, "--l2-weight", FitConfig, "l2_weight")
+    if class_balance is None:
+        _option(group, "--class-balance", FitConfig, "class_balance")
+    else:
+        _option(group, "--class-balance", FitConfig, "class_balance", default=class_balance)
+    _option(group, "--val-fraction", FitConfig, "val_fraction")
+    _option(group, "--patience", FitConfig, "patience")
     group.add_argument("--no-augment", action="store_true", help="turn off image augmentation")
-    group.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
+    _option(group, "--seed", FitConfig, "seed")
 
 
 def _fit_from_args(args: argparse.Namespace):
     from drive.bc import FitConfig
 
     return FitConfig(
-        n_epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, ent_weight=args.ent_weight,
-        l2_weight=args.l2_weight, class_balance=args.class_balance, val_fraction=args.val_fraction,
-        patience=args.patience, augment=not args.no_augment, seed=args.seed,
+        n_epochs=args.epochs,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        ent_weight=args.ent_weight,
+        l2_weight=args.l2_weight,
+        class_balance=args.class_balance,
+        val_fraction=args.val_fraction,
+        patience=args.patience,
+        augment=not args.no_augment,
+        seed=args.seed,
     )
 
 
@@ -197,59 +291,100 @@ def _cmd_train_bc(args: argparse.Namespace) -> int:
     from drive.bc import BCConfig, train_bc
 
     config = BCConfig(
-        dataset=Path(args.dataset), out=Path(args.out), algorithm=args.algorithm, network=args.network, fit=_fit_from_args(args),
-        overwrite=args.overwrite, resume=args.resume, progress=not args.no_progress,
+        dataset=Path(args.dataset),
+        out=Path(args.out),
+        algorithm=args.algorithm,
+        network=args.network,
+        fit=_fit_from_args(args),
+        overwrite=args.overwrite,
+        resume=args.resume,
+        progress=not args.no_progress,
     )
     result = train_bc(config)
     fit = result.fit
-    quality = f"val accuracy {fit.val_accuracy:.3f}" if fit.val_accuracy is not None else f"val action MSE {fit.val_action_mse:.4f}"
-    print(f"{result.out}: {fit.epochs} epochs (best {fit.best_epoch}), val loss {fit.best_val_loss:.4f}, {quality}, "
-          f"{fit.samples_per_s:.0f} samples/s, {fit.seconds:.0f} s")
+    quality = (
+        f"val accuracy {fit.val_accuracy:.3f}"
+        if fit.val_accuracy is not None
+        else f"val action MSE {fit.val_action_mse:.4f}"
+    )
+    print(
+        f"{result.out}: {fit.epochs} epochs (best {fit.best_epoch}), val loss {fit.best_val_loss:.4f}, {quality}, "
+        f"{fit.samples_per_s:.0f} samples/s, {fit.seconds:.0f} s"
+    )
     return 0
 
 
 def _cmd_train_dagger(args: argparse.Namespace) -> int:
     from drive.dagger import DAggerConfig, run_dagger
+    from drive.policies import policy_kinds
 
-    action, observation = _policy_kinds([args.init])
+    action, observation = policy_kinds([args.init])
     config = DAggerConfig(
         scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
-        expert=args.expert, init=Path(args.init), dataset=Path(args.dataset) if args.dataset else None, out=Path(args.out),
-        n_rounds=args.rounds, n_episodes_per_round=args.episodes_per_round, beta=args.beta, beta_value=args.beta_value,
-        n_eval_episodes=args.eval_episodes, fit=_fit_from_args(args), n_workers=args.workers, backend=args.backend,
-        ray_address=args.ray_address, overwrite=args.overwrite,
+        expert=args.expert,
+        init=Path(args.init),
+        dataset=Path(args.dataset) if args.dataset else None,
+        out=Path(args.out),
+        n_rounds=args.rounds,
+        n_episodes_per_round=args.episodes_per_round,
+        beta=args.beta,
+        beta_value=args.beta_value,
+        n_eval_episodes=args.eval_episodes,
+        fit=_fit_from_args(args),
+        n_workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        overwrite=args.overwrite,
         progress=not args.no_progress,
     )
     result = run_dagger(config)
     for row in result.rounds:
-        print(f"round {row['round']}: beta {row['beta']:.2f}, {row['dataset_episodes']} episodes, collisions "
-              f"{100 * row['collision_rate']:.1f}% [{100 * row['collision_rate_ci_low']:.1f}, {100 * row['collision_rate_ci_high']:.1f}], "
-              f"return {row['return_mean']:.2f}, score {row['score']:.3f}")
+        print(
+            f"round {row['round']}: beta {row['beta']:.2f}, {row['dataset_episodes']} episodes, collisions "
+            f"{100 * row['collision_rate']:.1f}% [{100 * row['collision_rate_ci_low']:.1f}, {100 * row['collision_rate_ci_high']:.1f}], "
+            f"return {row['return_mean']:.2f}, score {row['score']:.3f}"
+        )
     print(f"{result.out}: final policy (model.zip, model_card.json), rounds.csv, dataset/")
     return 0
 
 
 def _cmd_finetune(args: argparse.Namespace) -> int:
     from drive.finetune import FinetuneConfig, finetune
+    from drive.policies import policy_kinds
 
     init = None if args.init == "none" else Path(args.init)
-    action, observation = _policy_kinds([args.init] if init else [])
-    if args.algorithm == "sac" and not args.action and init is None:
-        action = "continuous"
+    action, observation = policy_kinds([args.init] if init else [], algorithm=args.algorithm)
     config = FinetuneConfig(
         algorithm=args.algorithm,
         scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
-        init=init, out=Path(args.out), total_timesteps=args.timesteps, n_envs=args.envs, seed=args.seed,
-        network=args.network, learning_rate=args.lr, gamma=args.gamma, critic_warmup_steps=args.critic_warmup, kl_weight=args.kl_weight,
-        kl_decay_steps=args.kl_decay_steps, demo_dataset=Path(args.demo_dataset) if args.demo_dataset else None,
-        demo_ratio=args.demo_ratio if args.algorithm == "sac" else 0.0, n_steps=args.n_steps, batch_size=args.batch_size,
-        eval_every=args.eval_every, n_eval_episodes=args.eval_episodes, n_eval_workers=args.eval_workers,
-        best_by=args.best_by, overwrite=args.overwrite, progress=not args.no_progress,
+        init=init,
+        out=Path(args.out),
+        total_timesteps=args.timesteps,
+        n_envs=args.envs,
+        seed=args.seed,
+        network=args.network,
+        learning_rate=args.lr,
+        gamma=args.gamma,
+        critic_warmup_steps=args.critic_warmup,
+        kl_weight=args.kl_weight,
+        kl_decay_steps=args.kl_decay_steps,
+        demo_dataset=Path(args.demo_dataset) if args.demo_dataset else None,
+        demo_ratio=args.demo_ratio,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        eval_every=args.eval_every,
+        n_eval_episodes=args.eval_episodes,
+        n_eval_workers=args.eval_workers,
+        best_by=args.best_by,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
     )
     result = finetune(config)
     for row in result.curve:
-        print(f"step {row['step']:>7}: return {row['return_mean']:.2f} [{row['return_ci_low']:.2f}, {row['return_ci_high']:.2f}], "
-              f"collisions {100 * row['collision_rate']:.1f}%, score {row['score']:.3f}")
+        print(
+            f"step {row['step']:>7}: return {row['return_mean']:.2f} [{row['return_mean_ci_low']:.2f}, {row['return_mean_ci_high']:.2f}], "
+            f"collisions {100 * row['collision_rate']:.1f}%, score {row['score']:.3f}"
+        )
     print(f"{result.out}: best model (model.zip, model_card.json), curve.csv, checkpoints/, logs/")
     return 0
 
@@ -263,8 +398,10 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
     print(f"{'policy':>16}  {'collisions':>20}  {'return':>7}  {'score':>6}  {'autonomy':>8}")
     for label, values in summary["policies"].items():
         low, high = values["collision_rate_ci"]
-        print(f"{label:>16}  {100 * values['collision_rate']:5.1f}% [{100 * low:4.1f}, {100 * high:5.1f}]  "
-              f"{values['return_mean']:7.2f}  {values['score']:6.3f}  {values['autonomy_pct']:7.1f}%")
+        print(
+            f"{label:>16}  {100 * values['collision_rate']:5.1f}% [{100 * low:4.1f}, {100 * high:5.1f}]  "
+            f"{values['return_mean']:7.2f}  {values['score']:6.3f}  {values['autonomy_pct']:7.1f}%"
+        )
     print(f"report: {report / 'report.html'} (summary.md, summary.json)")
     return 0
 
@@ -276,33 +413,24 @@ def _metric_bounds(items: list[str], flag: str) -> dict[str, float]:
         try:
             bounds[metric] = float(value)
         except ValueError:
-            raise ValueError(f"{flag} {item!r} is not METRIC=NUMBER, e.g. {flag} collision_rate=0.05") from None
+            raise ValueError(
+                f"{flag} {item!r} is not METRIC=NUMBER, e.g. {flag} collision_rate=0.05"
+            ) from None
     return bounds
-
-
-def _policy_kinds(specs: list[str]) -> tuple[str, str]:
-    """Default action and observation kinds: the first policy's (an expert's kind, or a model card's scenario)."""
-    from drive.experts import EXPERTS
-    from drive.policies import read_card
-
-    for spec in specs:
-        spec = spec.split("=", 1)[-1]  # LABEL=PATH
-        if spec in EXPERTS:
-            return EXPERTS[spec].actions[0], "kinematics"
-        scenario = read_card(Path(spec)).get("scenario")
-        if scenario:
-            return scenario.get("action", "discrete"), scenario.get("observation", "kinematics")
-    return "discrete", "kinematics"
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from drive.evaluate import GATE_METRICS, EvalConfig, check_gates, evaluate
+    from drive.policies import policy_kinds
 
-    below, above = _metric_bounds(args.fail_below, "--fail-below"), _metric_bounds(args.fail_above, "--fail-above")
+    below, above = (
+        _metric_bounds(args.fail_below, "--fail-below"),
+        _metric_bounds(args.fail_above, "--fail-above"),
+    )
     unknown = sorted((set(below) | set(above)) - GATE_METRICS)
     if unknown:
         raise ValueError(f"cannot gate on {', '.join(unknown)}: use one of {', '.join(sorted(GATE_METRICS))}")
-    action, observation = _policy_kinds(args.policy)
+    action, observation = policy_kinds(args.policy)
     config = EvalConfig(
         scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
         policies=tuple(args.policy),
@@ -319,10 +447,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     )
     result = evaluate(config)
     for label, values in result.summary["policies"].items():
-        print(f"{label:>24}: collisions {100 * values['collision_rate']:.1f}% "
-              f"[{100 * values['collision_rate_ci'][0]:.1f}, {100 * values['collision_rate_ci'][1]:.1f}], "
-              f"return {values['return_mean']:.2f}, score {values['score']:.3f}, speed {values['mean_speed_mps']:.1f} m/s, "
-              f"autonomy {values['autonomy_pct']:.1f}%")
+        print(
+            f"{label:>24}: collisions {100 * values['collision_rate']:.1f}% "
+            f"[{100 * values['collision_rate_ci'][0]:.1f}, {100 * values['collision_rate_ci'][1]:.1f}], "
+            f"return {values['return_mean']:.2f}, score {values['score']:.3f}, speed {values['mean_speed_mps']:.1f} m/s, "
+            f"autonomy {values['autonomy_pct']:.1f}%"
+        )
     print(f"report: {result.out / 'report.html'} (summary.json, summary.md, episodes.csv/.parquet, videos/)")
     failures = check_gates(result.summary, below, above)
     for failure in failures:
@@ -335,7 +465,9 @@ def _cmd_report_compare(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     summary = compare_reports([Path(p) for p in args.reports], out, overwrite=args.overwrite)
-    print(f"{out / 'report.html'}: {len(summary['policies'])} policies on seeds {summary['seeds'][0]}-{summary['seeds'][1]}")
+    print(
+        f"{out / 'report.html'}: {len(summary['policies'])} policies on seeds {summary['seeds'][0]}-{summary['seeds'][1]}"
+    )
     return 0
 
 
@@ -344,24 +476,24 @@ def build_parser() -> argparse.ArgumentParser:
     from drive.evaluate import EvalConfig
 
     parser = _Parser(
-        prog="drive", description="Imitation-then-RL driving on highway-env.",
+        prog="drive",
+        description="Imitation-then-RL driving on highway-env.",
         epilog=__doc__.split("Examples:")[1] if __doc__ else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    docs = _field_docs(CollectConfig)
     collect = commands.add_parser("collect", help="record an expert's demonstrations as a LeRobot dataset")
-    collect.add_argument("--expert", default="rule", help=docs["expert"] + " (default: %(default)s)")
-    collect.add_argument("--episodes", type=int, default=200, help=docs["n_episodes"] + " (default: %(default)s)")
-    collect.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
-    collect.add_argument("--action-noise", type=float, default=0.0, help=docs["action_noise"] + " (default: %(default)s)")
-    collect.add_argument("--out", help=docs["out"] + " (default: datasets/SCENARIO-EXPERT)")
-    collect.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
-    collect.add_argument("--resume", action="store_true", help=docs["resume"])
-    collect.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
-    collect.add_argument("--commit-every", type=int, default=25, help=docs["commit_every"] + " (default: %(default)s)")
+    _option(collect, "--expert", CollectConfig, "expert")
+    _option(collect, "--episodes", CollectConfig, "n_episodes", dest="episodes")
+    _option(collect, "--seed", CollectConfig, "seed")
+    _option(collect, "--action-noise", CollectConfig, "action_noise")
+    _option(collect, "--out", CollectConfig, "out", default_text="datasets/SCENARIO-EXPERT")
+    _option(collect, "--workers", CollectConfig, "n_workers", dest="workers")
+    _option(collect, "--resume", CollectConfig, "resume")
+    _option(collect, "--overwrite", CollectConfig, "overwrite")
+    _option(collect, "--commit-every", CollectConfig, "commit_every")
     collect.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_scenario_options(collect)
     _add_engine_options(collect)
@@ -371,91 +503,122 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = commands.add_parser("train", help="train policies by imitation: bc, dagger")
     train_commands = train.add_subparsers(dest="train_command", required=True, metavar="METHOD")
-    docs = _field_docs(BCConfig)
     bc = train_commands.add_parser("bc", help="behavioural cloning of a dataset into an SB3 policy")
-    bc.add_argument("--dataset", required=True, help=docs["dataset"])
-    bc.add_argument("--out", required=True, help=docs["out"])
-    bc.add_argument("--for", dest="algorithm", choices=("ppo", "sac"), default="ppo", help=docs["algorithm"] + " (default: %(default)s)")
-    bc.add_argument("--network", choices=("attention", "mlp"), default="attention", help=docs["network"] + " (default: %(default)s)")
-    bc.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
-    bc.add_argument("--resume", action="store_true", help=docs["resume"])
+    _option(bc, "--dataset", BCConfig, "dataset", required=True)
+    _option(bc, "--out", BCConfig, "out", required=True)
+    _option(bc, "--for", BCConfig, "algorithm", dest="algorithm")
+    _option(bc, "--network", BCConfig, "network")
+    _option(bc, "--overwrite", BCConfig, "overwrite")
+    _option(bc, "--resume", BCConfig, "resume")
     bc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_fit_options(bc)
     bc.set_defaults(func=_cmd_train_bc)
 
     from drive.dagger import CLASS_BALANCE, DAggerConfig
 
-    docs = _field_docs(DAggerConfig)
-    dagger = train_commands.add_parser("dagger", help="DAgger: the learner drives, the expert labels, retrain each round")
-    dagger.add_argument("--expert", default="rule", help=docs["expert"] + " (default: %(default)s)")
-    dagger.add_argument("--init", required=True, help=docs["init"])
-    dagger.add_argument("--dataset", help=docs["dataset"])
-    dagger.add_argument("--out", required=True, help=docs["out"])
-    dagger.add_argument("--rounds", type=int, default=5, help=docs["n_rounds"] + " (default: %(default)s)")
-    dagger.add_argument("--episodes-per-round", type=int, default=50, help=docs["n_episodes_per_round"] + " (default: %(default)s)")
-    dagger.add_argument("--beta", choices=("linear", "exponential", "constant"), default="linear", help=docs["beta"] + " (default: %(default)s)")
-    dagger.add_argument("--beta-value", type=float, default=0.5, help=docs["beta_value"] + " (default: %(default)s)")
-    dagger.add_argument("--eval-episodes", type=int, default=100, help=docs["n_eval_episodes"] + " (default: %(default)s)")
-    dagger.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
-    dagger.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    dagger = train_commands.add_parser(
+        "dagger", help="DAgger: the learner drives, the expert labels, retrain each round"
+    )
+    _option(dagger, "--expert", DAggerConfig, "expert")
+    _option(dagger, "--init", DAggerConfig, "init", required=True)
+    _option(dagger, "--dataset", DAggerConfig, "dataset")
+    _option(dagger, "--out", DAggerConfig, "out", required=True)
+    _option(dagger, "--rounds", DAggerConfig, "n_rounds", dest="rounds")
+    _option(dagger, "--episodes-per-round", DAggerConfig, "n_episodes_per_round", dest="episodes_per_round")
+    _option(dagger, "--beta", DAggerConfig, "beta")
+    _option(dagger, "--beta-value", DAggerConfig, "beta_value")
+    _option(dagger, "--eval-episodes", DAggerConfig, "n_eval_episodes", dest="eval_episodes")
+    _option(dagger, "--workers", DAggerConfig, "n_workers", dest="workers")
+    _option(dagger, "--overwrite", DAggerConfig, "overwrite")
     dagger.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_fit_options(dagger, class_balance=CLASS_BALANCE)
     _add_scenario_options(dagger)
     _add_engine_options(dagger)
     dagger.set_defaults(func=_cmd_train_dagger)
 
-    from drive.finetune import BestBy, FinetuneConfig
+    from drive.finetune import FinetuneConfig
 
-    docs = _field_docs(FinetuneConfig)
-    ft = commands.add_parser("finetune", help="fine-tune a pretrained policy with PPO or SAC (or train from scratch)")
-    ft.add_argument("algorithm", choices=("ppo", "sac"), help=docs["algorithm"])
-    ft.add_argument("--init", required=True, help=docs["init"] + " Pass 'none' for from scratch.")
-    ft.add_argument("--out", required=True, help=docs["out"])
-    ft.add_argument("--timesteps", type=int, default=FinetuneConfig.total_timesteps, help=docs["total_timesteps"] + " (default: %(default)s)")
-    ft.add_argument("--envs", type=int, default=FinetuneConfig.n_envs, help=docs["n_envs"] + " (default: %(default)s)")
-    ft.add_argument("--seed", type=int, default=0, help=docs["seed"] + " (default: %(default)s)")
-    ft.add_argument("--network", choices=("attention", "mlp"), default="attention", help=docs["network"] + " (default: %(default)s)")
-    ft.add_argument("--lr", type=float, default=FinetuneConfig.learning_rate, help=docs["learning_rate"] + " (default: %(default)s)")
-    ft.add_argument("--gamma", type=float, default=FinetuneConfig.gamma, help=docs["gamma"] + " (default: %(default)s)")
-    ft.add_argument("--critic-warmup", type=int, default=FinetuneConfig.critic_warmup_steps, help=docs["critic_warmup_steps"] + " (default: %(default)s)")
-    ft.add_argument("--kl-weight", "--bc-weight", dest="kl_weight", type=float, default=FinetuneConfig.kl_weight,
-                    help=docs["kl_weight"] + " --bc-weight names the same for SAC. (default: %(default)s)")
-    ft.add_argument("--kl-decay-steps", type=int, default=FinetuneConfig.kl_decay_steps, help=docs["kl_decay_steps"] + " (default: %(default)s)")
-    ft.add_argument("--demo-dataset", help=docs["demo_dataset"])
-    ft.add_argument("--demo-ratio", type=float, default=FinetuneConfig.demo_ratio, help=docs["demo_ratio"] + " (default: %(default)s)")
-    ft.add_argument("--n-steps", type=int, default=FinetuneConfig.n_steps, help=docs["n_steps"] + " (default: %(default)s)")
-    ft.add_argument("--batch-size", type=int, default=FinetuneConfig.batch_size, help=docs["batch_size"] + " (default: %(default)s)")
-    ft.add_argument("--eval-every", type=int, default=FinetuneConfig.eval_every, help=docs["eval_every"] + " (default: %(default)s)")
-    ft.add_argument("--eval-episodes", type=int, default=FinetuneConfig.n_eval_episodes, help=docs["n_eval_episodes"] + " (default: %(default)s)")
-    ft.add_argument("--eval-workers", type=int, default=FinetuneConfig.n_eval_workers, help=docs["n_eval_workers"] + " (default: %(default)s)")
-    ft.add_argument("--best-by", choices=get_args(BestBy), default=FinetuneConfig.best_by, help=docs["best_by"] + " (default: %(default)s)")
-    ft.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    ft = commands.add_parser(
+        "finetune", help="fine-tune a pretrained policy with PPO or SAC (or train from scratch)"
+    )
+    _option(ft, "algorithm", FinetuneConfig, "algorithm", default=None, default_text="none, name one")
+    _option(ft, "--init", FinetuneConfig, "init", required=True, default_text="none to train from scratch")
+    _option(ft, "--out", FinetuneConfig, "out", required=True)
+    _option(ft, "--timesteps", FinetuneConfig, "total_timesteps", dest="timesteps")
+    _option(ft, "--envs", FinetuneConfig, "n_envs", dest="envs")
+    _option(ft, "--seed", FinetuneConfig, "seed")
+    _option(ft, "--network", FinetuneConfig, "network")
+    _option(ft, "--lr", FinetuneConfig, "learning_rate", dest="lr")
+    _option(ft, "--gamma", FinetuneConfig, "gamma")
+    _option(ft, "--critic-warmup", FinetuneConfig, "critic_warmup_steps", dest="critic_warmup")
+    _option(ft, "--kl-weight", FinetuneConfig, "kl_weight", dest="kl_weight")
+    ft.add_argument(
+        "--bc-weight",
+        dest="kl_weight",
+        type=float,
+        default=argparse.SUPPRESS,
+        help="the same as --kl-weight, under the name that fits SAC's regulariser",
+    )
+    _option(ft, "--kl-decay-steps", FinetuneConfig, "kl_decay_steps")
+    _option(ft, "--demo-dataset", FinetuneConfig, "demo_dataset")
+    _option(ft, "--demo-ratio", FinetuneConfig, "demo_ratio")
+    _option(ft, "--n-steps", FinetuneConfig, "n_steps")
+    _option(ft, "--batch-size", FinetuneConfig, "batch_size")
+    _option(ft, "--eval-every", FinetuneConfig, "eval_every")
+    _option(ft, "--eval-episodes", FinetuneConfig, "n_eval_episodes", dest="eval_episodes")
+    _option(ft, "--eval-workers", FinetuneConfig, "n_eval_workers", dest="eval_workers")
+    _option(ft, "--best-by", FinetuneConfig, "best_by")
+    _option(ft, "--overwrite", FinetuneConfig, "overwrite")
     ft.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_scenario_options(ft)
     ft.set_defaults(func=_cmd_finetune)
 
-    docs = _field_docs(EvalConfig)
-    evaluation = commands.add_parser("eval", help="safety and comfort of policies on held-out seeds, as a report")
-    evaluation.add_argument("--policy", action="append", required=True, help=docs["policies"] + " Repeat for several.")
-    evaluation.add_argument("--episodes", type=int, default=1000, help=docs["n_episodes"] + " (default: %(default)s)")
-    evaluation.add_argument("--first-seed", type=int, default=0, help=docs["first_seed"] + " (default: %(default)s)")
-    evaluation.add_argument("--out", help=docs["out"] + " (default: reports/SCENARIO)")
-    evaluation.add_argument("--workers", type=int, default=1, help=docs["n_workers"] + " (default: %(default)s)")
-    evaluation.add_argument("--autonomy-mode", choices=("counting", "takeover", "both"), default="both",
-                            help=docs["autonomy_mode"] + " (default: %(default)s)")
-    evaluation.add_argument("--videos", type=int, default=2, help=docs["n_videos"] + " (default: %(default)s)")
-    evaluation.add_argument("--fail-below", action="append", default=[], metavar="METRIC=VALUE",
-                            help="exit with status 3 when any policy's METRIC (a summary.json key) is below VALUE")
-    evaluation.add_argument("--fail-above", action="append", default=[], metavar="METRIC=VALUE",
-                            help="exit with status 3 when any policy's METRIC is above VALUE, e.g. collision_rate=0.05")
-    evaluation.add_argument("--overwrite", action="store_true", help=docs["overwrite"])
+    evaluation = commands.add_parser(
+        "eval", help="safety and comfort of policies on held-out seeds, as a report"
+    )
+    _option(
+        evaluation,
+        "--policy",
+        EvalConfig,
+        "policies",
+        dest="policy",
+        action="append",
+        required=True,
+        default=None,
+        default_text="none; repeat for several",
+    )
+    _option(evaluation, "--episodes", EvalConfig, "n_episodes", dest="episodes")
+    _option(evaluation, "--first-seed", EvalConfig, "first_seed")
+    _option(evaluation, "--out", EvalConfig, "out", default_text="reports/SCENARIO")
+    _option(evaluation, "--workers", EvalConfig, "n_workers", dest="workers")
+    _option(evaluation, "--autonomy-mode", EvalConfig, "autonomy_mode")
+    _option(evaluation, "--videos", EvalConfig, "n_videos", dest="videos")
+    evaluation.add_argument(
+        "--fail-below",
+        action="append",
+        default=[],
+        metavar="METRIC=VALUE",
+        help="exit with status 3 when any policy's METRIC (a summary.json key) is below VALUE",
+    )
+    evaluation.add_argument(
+        "--fail-above",
+        action="append",
+        default=[],
+        metavar="METRIC=VALUE",
+        help="exit with status 3 when any policy's METRIC is above VALUE, e.g. collision_rate=0.05",
+    )
+    _option(evaluation, "--overwrite", EvalConfig, "overwrite")
     evaluation.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_scenario_options(evaluation)
     _add_engine_options(evaluation)
     evaluation.set_defaults(func=_cmd_eval)
 
-    pipeline = commands.add_parser("pipeline", help="collect, BC, DAgger, fine-tuning, baselines and the report, cached")
-    pipeline.add_argument("--config", required=True, help="pipeline TOML, e.g. configs/quick.toml or configs/full.toml")
+    pipeline = commands.add_parser(
+        "pipeline", help="collect, BC, DAgger, fine-tuning, baselines and the report, cached"
+    )
+    pipeline.add_argument(
+        "--config", required=True, help="pipeline TOML, e.g. configs/quick.toml or configs/full.toml"
+    )
     pipeline.add_argument("--run-dir", help="run directory (default: runs/NAME from the config)")
     pipeline.add_argument("--no-progress", action="store_true", help="hide progress bars")
     pipeline.set_defaults(func=_cmd_pipeline)
@@ -470,7 +633,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     dataset = commands.add_parser("dataset", help="inspect datasets")
     dataset_commands = dataset.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
-    info = dataset_commands.add_parser("info", help="episodes, frames, actions, returns and collisions of a dataset")
+    info = dataset_commands.add_parser(
+        "info", help="episodes, frames, actions, returns and collisions of a dataset"
+    )
     info.add_argument("path", help="dataset directory")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
     info.set_defaults(func=_cmd_dataset_info)
@@ -479,16 +644,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
     from drive.dataset import DatasetError
 
     try:
         return int(args.func(args) or 0)
-    except (ValueError, DatasetError, FileNotFoundError, FileExistsError, PermissionError, FloatingPointError) as error:
+    except (
+        ValueError,
+        DatasetError,
+        FileNotFoundError,
+        FileExistsError,
+        PermissionError,
+        FloatingPointError,
+    ) as error:
         print(f"drive {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"drive {args.command}: interrupted; committed episodes are kept (resume with --resume)", file=sys.stderr)
+        print(
+            f"drive {args.command}: interrupted; committed episodes are kept (resume with --resume)",
+            file=sys.stderr,
+        )
         return 130
     finally:
         # Free pyarrow's readers while Arrow is alive: left to the interpreter's teardown, their threads can

@@ -8,7 +8,6 @@ cloned policy makes, without querying the expert on the learner's states as DAgg
 from __future__ import annotations
 
 import logging
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +20,8 @@ import drive
 from drive.dataset import DatasetError, DatasetSpec, read_metadata, recover, write_episodes
 from drive.envs import ScenarioConfig, make_env
 from drive.experts import check_expert_fits, expert_settings
-from drive.rollout import Backend, Episode, ExpertSource, labelled, run_episodes
+from drive.rollout import Backend, Episode, ExpertSource, LabellingPolicy, labelled, run_episodes
+from drive.runs import open_run
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -82,12 +82,12 @@ class CollectResult:
 
 
 def _dataset_spec(config: CollectConfig) -> DatasetSpec:
-    env = make_env(config.scenario)
+    env: Any = make_env(config.scenario)
     try:
         obs_shape = tuple(env.observation_space.shape)
         discrete = config.scenario.action == "discrete"
         return DatasetSpec(
-            fps=int(config.scenario.resolved()["policy_frequency"]),
+            fps=config.scenario.effective_policy_frequency_hz,
             observation_shape=obs_shape,
             image_shape=(obs_shape[2], obs_shape[1]) if config.scenario.observation == "image" else None,
             action_kind=config.scenario.action,
@@ -107,62 +107,74 @@ def _dataset_spec(config: CollectConfig) -> DatasetSpec:
         env.close()
 
 
+def _dataset_identity(config: CollectConfig) -> dict[str, Any]:
+    """What a resumed collection must share with the dataset it adds to (the simulation core aside)."""
+    scenario = {k: v for k, v in config.scenario.to_dict().items() if k != "sim"}
+    return {
+        "scenario": scenario,
+        "expert": config.expert,
+        "expert_settings": expert_settings(config.expert, config.scenario),
+        "action_noise": config.action_noise,
+    }
+
+
+def _recorded_identity(config: CollectConfig) -> Any:
+    """The identity a dataset's metadata records, for `open_run`."""
+
+    def read(path: Path) -> dict[str, Any]:
+        meta = read_metadata(path)
+        current = _dataset_identity(config)
+        scenario = {
+            k: v for k, v in ScenarioConfig.from_dict(meta["scenario"]).to_dict().items() if k != "sim"
+        }
+        # Datasets recorded before the settings or the noise were kept have neither: they resume as before.
+        return {
+            "scenario": scenario,
+            "expert": meta["expert"],
+            "expert_settings": meta.get("expert_settings", current["expert_settings"]),
+            "action_noise": meta.get("action_noise", 0.0),
+        }
+
+    return read
+
+
 def _prepare_output(config: CollectConfig) -> list[int]:
-    """Check the output directory and return the seeds still to record."""
+    """Open the dataset folder and return the seeds still to record."""
     out = Path(config.out)
     recover(out)
+    run = open_run(
+        out,
+        "dataset",
+        _dataset_identity(config),
+        overwrite=config.overwrite,
+        resume=config.resume,
+        saved_identity=_recorded_identity(config),
+        what="a dataset",
+        error=DatasetError,
+    )
     wanted = scenario_seeds("train", config.seed, config.n_episodes)
-    if out.exists() and any(out.iterdir()):
-        if config.overwrite:
-            shutil.rmtree(out)
-            return wanted
-        if not config.resume:
-            raise DatasetError(f"{out} already holds a dataset: pass --resume to add to it or --overwrite to replace it")
-        meta = read_metadata(out)
-        settings = expert_settings(config.expert, config.scenario)
-        # Datasets recorded before the settings or the noise were kept have neither: they resume as before.
-        if (ScenarioConfig.from_dict(meta["scenario"]) != config.scenario or meta["expert"] != config.expert
-                or meta.get("expert_settings", settings) != settings
-                or meta.get("action_noise", 0.0) != config.action_noise):
-            raise DatasetError(
-                f"{out} was recorded with expert {meta['expert']!r} on {meta['scenario']['name']!r} with other "
-                "settings: resume with the same options, or use --overwrite or another --out"
-            )
-        done = set(meta["seeds"])
-        return [s for s in wanted if s not in done]
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        probe = out.parent / f".{out.name}.probe"
-        probe.touch()
-        probe.unlink()
-    except OSError as error:
-        raise DatasetError(f"cannot write to {out.parent} ({error.strerror}): choose another --out") from error
-    if out.exists():
-        out.rmdir()  # an empty directory: the dataset is created fresh
-    return wanted
+    if not run.resumed:
+        return wanted
+    done = set(read_metadata(out)["seeds"])
+    return [s for s in wanted if s not in done]
 
 
-class DisturbedExpert:
-    """Executes the expert's action disturbed by noise, and reports the expert's own as each step's label."""
+class DisturbedExpert(LabellingPolicy):
+    """Executes the expert's action disturbed by noise, and reports the expert's own as each step's label.
+    The expert drove every step, disturbed: no learner acted, and the episode is a plain demonstration."""
 
     def __init__(self, expert: Any, noise: float, n_actions: int | None, rng: np.random.Generator) -> None:
-        self.expert, self.noise, self.n_actions, self.rng = expert, noise, n_actions, rng
-        self.labels: list[np.ndarray] = []
-        self._expert_state = None
+        super().__init__(expert, round_number=0)
+        self.noise, self.n_actions, self.rng = noise, n_actions, rng
 
-    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True) -> tuple[Any, Any]:
-        label, self._expert_state = self.expert.predict(obs, state=self._expert_state, deterministic=True)
+    def choose(self, obs: Any, label: Any) -> tuple[Any, bool]:
         label = np.asarray(label)
-        self.labels.append(label.copy())
         if self.n_actions is not None:  # discrete: a random meta-action with probability `noise`
             action = self.rng.integers(self.n_actions) if self.rng.random() < self.noise else label
-            return np.asarray(action, dtype=np.int64), state
-        action = np.clip(label + self.rng.normal(0.0, self.noise, size=label.shape), -1.0, 1.0)
-        return action.astype(np.float32), state
-
-    def episode_extras(self) -> dict[str, Any]:
-        # The expert drove every step, disturbed: no learner acted, and the episode is a plain demonstration.
-        return {"labels": np.asarray(self.labels), "learner_acted": np.zeros(len(self.labels), dtype=bool), "round": 0}
+            return np.asarray(action, dtype=np.int64), False
+        return np.clip(label + self.rng.normal(0.0, self.noise, size=label.shape), -1.0, 1.0).astype(
+            np.float32
+        ), False
 
 
 @dataclass(frozen=True)
@@ -186,13 +198,24 @@ def collect(config: CollectConfig) -> CollectResult:
     disturbed = config.action_noise > 0
     if disturbed:
         task += f", actions disturbed (noise {config.action_noise:g})"
-    source = DisturbedExpertSource(config.expert, config.action_noise) if disturbed else ExpertSource(config.expert)
+    source = (
+        DisturbedExpertSource(config.expert, config.action_noise)
+        if disturbed
+        else ExpertSource(config.expert)
+    )
     start = time.perf_counter()
     pending: list[Episode] = []
     frames = 0
     bar = tqdm(total=len(seeds), unit="ep", desc=f"collect {config.expert}", disable=not config.progress)
-    for episode in run_episodes(config.scenario, source, seeds, n_workers=config.n_workers, record_frames=False,
-                                backend=config.backend, ray_address=config.ray_address):
+    for episode in run_episodes(
+        config.scenario,
+        source,
+        seeds,
+        n_workers=config.n_workers,
+        record_frames=False,
+        backend=config.backend,
+        ray_address=config.ray_address,
+    ):
         pending.append(labelled(episode, config.scenario.action == "discrete") if disturbed else episode)
         frames += len(episode)
         elapsed = max(time.perf_counter() - start, 1e-9)

@@ -9,9 +9,7 @@ reference for the schedules.
 
 from __future__ import annotations
 
-import json
 import logging
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,11 +28,19 @@ from drive.dataset import (
     write_episodes,
 )
 from drive.envs import ScenarioConfig, make_env
-from drive.evaluate import EvalConfig, evaluate
+from drive.evaluate import validation_row
 from drive.experts import check_expert_fits, expert_settings
-from drive.policies import PolicyError, PolicySource, load_model, read_card, save_policy
-from drive.rollout import Backend, ExpertSource, labelled, run_episodes
-from drive.runs import differences, identity, provenance, write_csv, write_json
+from drive.policies import (
+    PolicySource,
+    check_fits,
+    copy_policy,
+    load_model,
+    model_card,
+    read_card,
+    save_policy,
+)
+from drive.rollout import Backend, ExpertSource, LabellingPolicy, labelled, run_episodes
+from drive.runs import Run, copy_tree, identity, open_run, write_csv
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -99,17 +105,23 @@ class DAggerConfig:
     def __post_init__(self) -> None:
         check_expert_fits(self.expert, self.scenario)
         if self.expert in ("idle", "random"):
-            raise ValueError(f"{self.expert} is a reference policy, not an expert: label with rule, pursuit, planner or vi")
+            raise ValueError(
+                f"{self.expert} is a reference policy, not an expert: label with rule, pursuit, planner or vi"
+            )
         for name in ("n_rounds", "n_episodes_per_round", "n_eval_episodes", "n_workers"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name.removeprefix('n_').replace('_', ' ')} is {getattr(self, name)}: use at least 1")
+                raise ValueError(
+                    f"{name.removeprefix('n_').replace('_', ' ')} is {getattr(self, name)}: use at least 1"
+                )
         if not 0.0 <= self.beta_value <= 1.0:
             raise ValueError(f"beta value is {self.beta_value}: use a probability in [0, 1]")
 
     def identity(self) -> dict[str, Any]:
         # The labeller's thresholds too: a resume must not mix labels from two versions of an expert.
-        return {**identity(self, ("n_workers", "overwrite", "progress", "backend", "ray_address")),
-                "expert_settings": expert_settings(self.expert, self.scenario)}
+        return {
+            **identity(self, ("n_workers", "overwrite", "progress", "backend", "ray_address")),
+            "expert_settings": expert_settings(self.expert, self.scenario),
+        }
 
 
 @dataclass(frozen=True)
@@ -118,30 +130,19 @@ class DAggerResult:
     rounds: list[dict[str, Any]]
 
 
-class MixturePolicy:
+class MixturePolicy(LabellingPolicy):
     """Acts as the expert with probability beta, else as the learner; always asks the expert for its label."""
 
-    def __init__(self, learner: Any, expert: Any, beta: float, round_number: int, rng: np.random.Generator) -> None:
-        self.learner, self.expert, self.beta, self.round = learner, expert, beta, round_number
-        self.rng = rng
-        self.labels: list[Any] = []
-        self.learner_acted: list[bool] = []
-        self._expert_state = None
+    def __init__(
+        self, learner: Any, expert: Any, beta: float, round_number: int, rng: np.random.Generator
+    ) -> None:
+        super().__init__(expert, round_number)
+        self.learner, self.beta, self.rng = learner, beta, rng
 
-    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True) -> tuple[Any, Any]:
-        label, self._expert_state = self.expert.predict(obs, state=self._expert_state, deterministic=True)
+    def choose(self, obs: Any, label: Any) -> tuple[Any, bool]:
         learner_action, _ = self.learner.predict(obs, deterministic=True)
         learner_acts = bool(self.rng.random() >= self.beta)
-        self.labels.append(np.asarray(label).copy())
-        self.learner_acted.append(learner_acts)
-        return (learner_action if learner_acts else label), state
-
-    def episode_extras(self) -> dict[str, Any]:
-        return {
-            "labels": np.asarray(self.labels),
-            "learner_acted": np.asarray(self.learner_acted, dtype=bool),
-            "round": self.round,
-        }
+        return (learner_action if learner_acts else label), learner_acts
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,13 @@ class MixtureSource:
     def build(self, scenario: ScenarioConfig, env: Any, seed: int) -> MixturePolicy:
         learner = PolicySource(self.learner).build(scenario, env, seed)
         expert = ExpertSource(self.expert).build(scenario, env, seed)
-        return MixturePolicy(learner, expert, self.beta, self.round_number, np.random.default_rng([seed, self.round_number, 0xDA66E]))
+        return MixturePolicy(
+            learner,
+            expert,
+            self.beta,
+            self.round_number,
+            np.random.default_rng([seed, self.round_number, 0xDA66E]),
+        )
 
 
 def _round_figures(demos: Demonstrations, round_number: int, discrete: bool) -> tuple[float, float]:
@@ -180,113 +187,149 @@ def _round_figures(demos: Demonstrations, round_number: int, discrete: bool) -> 
 def _dataset_spec(path: Path) -> DatasetSpec:
     meta = read_metadata(path)
     return DatasetSpec(
-        fps=int(meta["fps"]), observation_shape=tuple(meta["observation_shape"]),
+        fps=int(meta["fps"]),
+        observation_shape=tuple(meta["observation_shape"]),
         image_shape=tuple(meta["image_shape"]) if meta.get("image_shape") else None,
-        action_kind=meta["action_kind"], action_dim=int(meta["action_dim"]), n_actions=meta.get("n_actions"),
+        action_kind=meta["action_kind"],
+        action_dim=int(meta["action_dim"]),
+        n_actions=meta.get("n_actions"),
         metadata={k: v for k, v in meta.items() if k not in ("seeds",)},
     )
 
 
-def _start(config: DAggerConfig) -> tuple[dict[str, Any], Path]:
-    """Create or resume the run folder; returns the state and the aggregate dataset's path."""
-    out = Path(config.out)
-    state_file = out / STATE_FILE
-    if config.overwrite and out.exists():
-        shutil.rmtree(out)
-    if state_file.is_file():
-        state = json.loads(state_file.read_text())
-        if state["config"] != config.identity():
-            raise ValueError(f"{out} holds a DAgger run with other settings ({differences(state['config'], config.identity())}): "
-                             "pass --overwrite to start again, or another --out")
-        if state["completed_round"] >= config.n_rounds:
-            raise FileExistsError(f"{out} already holds a finished DAgger run: pass --overwrite to redo it")
-        logger.info("resuming %s after round %d", out, state["completed_round"])
-        return state, out / "dataset"
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} exists and is not a DAgger run: choose another --out or pass --overwrite")
-    card = read_card(Path(config.init))
-    source = Path(config.dataset) if config.dataset else Path(card.get("dataset", {}).get("path", ""))
-    if not source or not (source / "meta").is_dir():
-        raise DatasetError(f"no initial demonstrations: the init policy's card names {source or 'none'}; pass --dataset")
+def _start(config: DAggerConfig) -> tuple[Run, Path]:
+    """Create or resume the run folder; returns the run and the aggregate dataset's path."""
+    run = open_run(config.out, "dagger", config.identity(), overwrite=config.overwrite, what="a DAgger run")
+    dataset = run.work / "dataset"
+    if "completed_round" in run.state:
+        logger.info("resuming %s after round %d", run.out, run.state["completed_round"])
+        return run, dataset
+    source = Path(config.dataset) if config.dataset else None
+    if source is None:
+        recorded = read_card(Path(config.init)).get("dataset", {}).get("path")
+        source = Path(recorded) if recorded else None
+    if source is None or not (source / "meta").is_dir():
+        raise DatasetError(
+            f"no initial demonstrations: the init policy's card names {source or 'none'}; pass --dataset"
+        )
     scenario = ScenarioConfig.from_dict(read_metadata(source)["scenario"])
     if scenario != config.scenario:
-        raise DatasetError(f"{source} was recorded on other scenario settings than --scenario asks: "
-                           f"{scenario.to_dict()} vs {config.scenario.to_dict()}")
-    out.mkdir(parents=True, exist_ok=True)
-    dataset = out / "dataset"
-    partial = out / ".dataset.partial"
-    if partial.exists():
-        shutil.rmtree(partial)
-    shutil.copytree(source, partial)  # round 0: the demonstrations, copied so the source stays untouched
-    partial.rename(dataset)
-    state = {"config": config.identity(), "completed_round": 0, "policy": str(config.init), "rounds": []}
-    write_json(state_file, state)
-    return state, dataset
+        raise DatasetError(
+            f"{source} was recorded on other scenario settings than --scenario asks: "
+            f"{scenario.to_dict()} vs {config.scenario.to_dict()}"
+        )
+    # Round 0: the demonstrations, copied so the source stays untouched (replacing a copy that a run killed
+    # before it recorded round 0 left).
+    copy_tree(source, dataset)
+    run.state.update(completed_round=0, policy=str(config.init), rounds=[])
+    run.save()
+    return run, dataset
 
 
 def run_dagger(config: DAggerConfig) -> DAggerResult:
     """Run the remaining DAgger rounds; the final policy lands in `config.out` with its model card."""
-    state, dataset = _start(config)
-    out = Path(config.out)
-    env = make_env(config.scenario)
+    run, dataset = _start(config)
+    state, out = run.state, run.work
     discrete = config.scenario.action == "discrete"
-    init_model = load_model(Path(config.init))
-    algorithm = read_card(Path(config.init)).get("algorithm", "ppo")
-    for kind in ("observation_space", "action_space"):
-        if getattr(init_model, kind) != getattr(env, kind):
-            raise PolicyError(f"{config.init} has {kind.replace('_', ' ')} {getattr(init_model, kind)} but the scenario "
-                              f"has {getattr(env, kind)}: start from a policy trained on this scenario")
-    env.close()
+    init_card = read_card(Path(config.init))
+    algorithm = init_card.get("algorithm", "ppo")
+    env = make_env(config.scenario)
+    try:
+        check_fits(
+            load_model(Path(config.init)),
+            env,
+            str(config.init),
+            "start from a policy trained on this scenario",
+        )
+    finally:
+        env.close()
     sb3_logger = make_sb3_logger(out / "logs")
     spec = _dataset_spec(dataset)
-    bar = tqdm(total=config.n_rounds, initial=state["completed_round"], desc="dagger rounds", unit="round", disable=not config.progress)
+    bar = tqdm(
+        total=config.n_rounds,
+        initial=state["completed_round"],
+        desc="dagger rounds",
+        unit="round",
+        disable=not config.progress,
+    )
     for round_number in range(state["completed_round"] + 1, config.n_rounds + 1):
         start = time.perf_counter()
         beta = beta_for_round(config.beta, round_number, config.n_rounds, config.beta_value)
-        seeds = scenario_seeds("dagger", (round_number - 1) * config.n_episodes_per_round, config.n_episodes_per_round)
+        seeds = scenario_seeds(
+            "dagger", (round_number - 1) * config.n_episodes_per_round, config.n_episodes_per_round
+        )
         recorded = set(read_metadata(dataset)["seeds"])
         source = MixtureSource(state["policy"], config.expert, beta, round_number)
-        episodes = list(run_episodes(config.scenario, source, [s for s in seeds if s not in recorded],
-                                     n_workers=config.n_workers, record_frames=False, backend=config.backend,
-                                     ray_address=config.ray_address))
-        write_episodes(dataset, spec, [labelled(e, discrete) for e in episodes],
-                       task=f"drive {config.scenario.name}: DAgger round {round_number}, {config.expert} labels")
+        episodes = list(
+            run_episodes(
+                config.scenario,
+                source,
+                [s for s in seeds if s not in recorded],
+                n_workers=config.n_workers,
+                record_frames=False,
+                backend=config.backend,
+                ray_address=config.ray_address,
+            )
+        )
+        write_episodes(
+            dataset,
+            spec,
+            [labelled(e, discrete) for e in episodes],
+            task=f"drive {config.scenario.name}: DAgger round {round_number}, {config.expert} labels",
+        )
         rollout_s = time.perf_counter() - start
         demos = load_demonstrations(dataset)
         learner_share, agreement = _round_figures(demos, round_number, discrete)
         model = load_model(Path(state["policy"]))
         check_demonstrations(demos, config.scenario, model, algorithm, str(dataset))
-        fit = fit_policy(model, algorithm, demos.observations, demos.actions, demos.episode_index, config.fit,
-                         sb3_logger=sb3_logger, log_prefix=f"dagger/round_{round_number}", progress=False)
-        round_dir = out / "rounds" / f"round-{round_number}"
-        card = {
-            "kind": "dagger", "algorithm": algorithm, "network": read_card(Path(config.init)).get("network"), "scenario": config.scenario.to_dict(), "round": round_number,
-            "beta": beta, "expert": config.expert, "expert_settings": state["config"]["expert_settings"],
-            "init": str(config.init),
-            "observation_space": str(model.observation_space), "action_space": str(model.action_space),
-            "dataset": {"path": str(dataset), "episodes": demos.n_episodes, "frames": len(demos.actions)},
-            "training": {**asdict(config.fit), "epochs_run": fit.epochs, "best_val_loss": fit.best_val_loss,
-                         "val_accuracy": fit.val_accuracy, "val_action_mse": fit.val_action_mse},
-            **provenance(),
-        }
-        save_policy(model, round_dir, card)
-        eval_dir = round_dir / "eval"
-        summary = evaluate(EvalConfig(
-            scenario=config.scenario, policies=(str(round_dir),), n_episodes=config.n_eval_episodes, out=eval_dir,
-            n_workers=config.n_workers, autonomy_mode="counting", n_videos=0, seed_range="validation", overwrite=True,
+        fit = fit_policy(
+            model,
+            algorithm,
+            demos.observations,
+            demos.actions,
+            demos.episode_index,
+            config.fit,
+            sb3_logger=sb3_logger,
+            log_prefix=f"dagger/round_{round_number}",
             progress=False,
-            backend=config.backend, ray_address=config.ray_address, reference_cache=out / "reference-distances.json",
-        )).summary["policies"][round_dir.name]
+        )
+        round_dir = out / "rounds" / f"round-{round_number}"
+        card = model_card(
+            "dagger",
+            model,
+            config.scenario,
+            algorithm,
+            init_card.get("network"),
+            round=round_number,
+            beta=beta,
+            expert=config.expert,
+            expert_settings=state["config"]["expert_settings"],
+            init=str(config.init),
+            training={**asdict(config.fit), **fit.record()},
+            dataset={"path": str(dataset), "episodes": demos.n_episodes, "frames": len(demos.actions)},
+        )
+        save_policy(model, round_dir, card)
+        evaluation = validation_row(
+            config.scenario,
+            round_dir,
+            n_episodes=config.n_eval_episodes,
+            n_workers=config.n_workers,
+            backend=config.backend,
+            ray_address=config.ray_address,
+            reference_cache=out / "reference-distances.json",
+        )
         row = {
-            "round": round_number, "beta": beta,
-            "episodes_added": len(np.unique(demos.seeds[demos.rounds == round_number])), "dataset_episodes": demos.n_episodes,
-            "dataset_frames": len(demos.actions), "learner_share": learner_share,
+            "round": round_number,
+            "beta": beta,
+            "episodes_added": len(np.unique(demos.seeds[demos.rounds == round_number])),
+            "dataset_episodes": demos.n_episodes,
+            "dataset_frames": len(demos.actions),
+            "learner_share": learner_share,
             "expert_agreement" if discrete else "expert_action_mae": agreement,
-            "val_loss": fit.best_val_loss, "collision_rate": summary["collision_rate"],
-            "collision_rate_ci_low": summary["collision_rate_ci"][0], "collision_rate_ci_high": summary["collision_rate_ci"][1],
-            "return_mean": summary["return_mean"], "return_ci_low": summary["return_ci"][0],
-            "return_ci_high": summary["return_ci"][1], "score": summary["score"],
-            "rollout_s": rollout_s, "round_s": time.perf_counter() - start,
+            "val_loss": fit.best_val_loss,
+            **evaluation,
+            "rollout_s": rollout_s,
+            "round_s": time.perf_counter() - start,
         }
         for key, value in row.items():
             if isinstance(value, (int, float)):
@@ -296,14 +339,18 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         state["completed_round"] = round_number
         state["policy"] = str(round_dir)
         write_csv(out / ROUNDS_FILE, state["rounds"])
-        write_json(out / STATE_FILE, state)
+        run.save()
         bar.set_postfix_str(f"collisions {100 * row['collision_rate']:.1f}%, return {row['return_mean']:.2f}")
         bar.update(1)
-        logger.info("round %d: beta %.2f, collisions %.1f%%, return %.2f, %.0f s", round_number, beta,
-                    100 * row["collision_rate"], row["return_mean"], row["round_s"])
+        logger.info(
+            "round %d: beta %.2f, collisions %.1f%%, return %.2f, %.0f s",
+            round_number,
+            beta,
+            100 * row["collision_rate"],
+            row["return_mean"],
+            row["round_s"],
+        )
     bar.close()
-    final = Path(state["policy"])
-    for name in ("model.zip", "model_card.json"):
-        shutil.copy2(final / name, out / f".{name}.partial")
-        (out / f".{name}.partial").replace(out / name)
-    return DAggerResult(out=out, rounds=state["rounds"])
+    copy_policy(Path(state["policy"]), run.out)
+    run.finish()
+    return DAggerResult(out=run.out, rounds=state["rounds"])

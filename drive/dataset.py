@@ -98,7 +98,9 @@ class DatasetSpec:
             "dagger.round": {"dtype": "int64", "shape": (1,), "names": None},
             "dagger.learner_acted": {"dtype": "bool", "shape": (1,), "names": None},
             "dagger.executed_action": {
-                "dtype": "int64" if self.action_kind == "discrete" else "float32", "shape": (self.action_dim,), "names": None,
+                "dtype": "int64" if self.action_kind == "discrete" else "float32",
+                "shape": (self.action_dim,),
+                "names": None,
             },
         }
         for name in _STATE_SIGNALS:
@@ -106,7 +108,11 @@ class DatasetSpec:
             features[f"ego.{name}"] = {"dtype": dtype, "shape": (1,), "names": None}
         if self.image_shape is not None:
             h, w = self.image_shape
-            features["observation.image"] = {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channel"]}
+            features["observation.image"] = {
+                "dtype": "image",
+                "shape": (h, w, 3),
+                "names": ["height", "width", "channel"],
+            }
         return features
 
 
@@ -119,7 +125,9 @@ def _frames(episode: Episode, spec: DatasetSpec, task: str) -> Iterable[dict]:
         frame: dict[str, Any] = {
             "action": np.atleast_1d(episode.actions[t]).astype(action_dtype),
             "dagger.round": np.array([extras.get("round", 0)], dtype=np.int64).reshape(1),
-            "dagger.learner_acted": np.array([extras["learner_acted"][t] if "learner_acted" in extras else False], dtype=bool),
+            "dagger.learner_acted": np.array(
+                [extras["learner_acted"][t] if "learner_acted" in extras else False], dtype=bool
+            ),
             "dagger.executed_action": np.atleast_1d(executed).astype(action_dtype),
             "next.reward": np.array([episode.rewards[t]], dtype=np.float32),
             "next.done": np.array([done[t]], dtype=bool),
@@ -133,7 +141,9 @@ def _frames(episode: Episode, spec: DatasetSpec, task: str) -> Iterable[dict]:
         if spec.image_shape is None:
             frame["observation.state"] = episode.observations[t].reshape(-1).astype(np.float32)
         else:
-            frame["observation.state"] = np.array([episode.ego[n][t] for n in _STATE_SIGNALS], dtype=np.float32)
+            frame["observation.state"] = np.array(
+                [episode.ego[n][t] for n in _STATE_SIGNALS], dtype=np.float32
+            )
             # The newest frame of highway-env's (stack, W, H) grayscale stack, stored as an RGB image.
             newest = episode.observations[t][-1].T  # (H, W)
             frame["observation.image"] = np.repeat(newest[:, :, None], 3, axis=2).astype(np.uint8)
@@ -185,7 +195,9 @@ def read_metadata(path: Path) -> dict[str, Any]:
     if not (path / "meta" / "info.json").exists():
         raise DatasetError(f"{path} is not a LeRobot dataset (no meta/info.json): check the path")
     if not meta_file.exists():
-        raise DatasetError(f"{path} is a LeRobot dataset without drive's metadata ({DRIVE_META}): collect it with `drive collect`")
+        raise DatasetError(
+            f"{path} is a LeRobot dataset without drive's metadata ({DRIVE_META}): collect it with `drive collect`"
+        )
     return json.loads(meta_file.read_text())
 
 
@@ -208,12 +220,23 @@ def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task
         _copy_for_update(path, stage)
         dataset = LeRobotDataset.resume(repo_id, root=stage)
     else:
-        meta = dict(spec.metadata, seeds=[], observation_shape=list(spec.observation_shape),
-                    image_shape=list(spec.image_shape) if spec.image_shape else None,
-                    action_kind=spec.action_kind, action_dim=spec.action_dim, n_actions=spec.n_actions, fps=spec.fps)
+        meta = dict(
+            spec.metadata,
+            seeds=[],
+            observation_shape=list(spec.observation_shape),
+            image_shape=list(spec.image_shape) if spec.image_shape else None,
+            action_kind=spec.action_kind,
+            action_dim=spec.action_dim,
+            n_actions=spec.n_actions,
+            fps=spec.fps,
+        )
         stage.parent.mkdir(parents=True, exist_ok=True)
         dataset = LeRobotDataset.create(
-            repo_id, fps=spec.fps, features=spec.lerobot_features(), root=stage, robot_type="highway-env",
+            repo_id,
+            fps=spec.fps,
+            features=spec.lerobot_features(),
+            root=stage,
+            robot_type="highway-env",
             use_videos=False,
         )
     for episode in episodes:

@@ -41,7 +41,17 @@ _HIGHWAY_ENV_IDS: dict[str, str] = {
 
 # The kinematics observation: one row per vehicle, ego first, then the nearest vehicles (sorted by
 # distance along the lane, behind included, because lane changes need the follower in the target lane).
-KINEMATICS_FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h", "lat_off", "ang_off")
+KINEMATICS_FEATURES: tuple[str, ...] = (
+    "presence",
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "cos_h",
+    "sin_h",
+    "lat_off",
+    "ang_off",
+)
 # Fixed normalisation ranges (m, m/s): every value maps linearly to [-1, 1]. Fixed rather than derived
 # from the road, so experts and learners can decode the observation without the simulator.
 KINEMATICS_RANGES: dict[str, tuple[float, float]] = {
@@ -93,7 +103,9 @@ class ScenarioConfig:
         if self.name not in SCENARIOS:
             raise ValueError(f"unknown scenario {self.name!r}: choose one of {', '.join(SCENARIOS)}")
         if self.observation not in OBSERVATIONS:
-            raise ValueError(f"unknown observation {self.observation!r}: choose one of {', '.join(OBSERVATIONS)}")
+            raise ValueError(
+                f"unknown observation {self.observation!r}: choose one of {', '.join(OBSERVATIONS)}"
+            )
         if self.sim not in ("fast", "stock"):
             raise ValueError(f"unknown simulation core {self.sim!r}: choose fast or stock")
         if self.action not in ACTIONS:
@@ -103,7 +115,9 @@ class ScenarioConfig:
         if self.name not in _TRAFFIC_KNOB_SCENARIOS:
             for knob in ("vehicles_count", "vehicles_density", "lanes_count"):
                 if getattr(self, knob) is not None:
-                    raise ValueError(f"{knob} applies only to {' and '.join(_TRAFFIC_KNOB_SCENARIOS)}, not {self.name}")
+                    raise ValueError(
+                        f"{knob} applies only to {' and '.join(_TRAFFIC_KNOB_SCENARIOS)}, not {self.name}"
+                    )
         for knob in ("vehicles_count", "lanes_count", "policy_frequency_hz", "simulation_frequency_hz"):
             value = getattr(self, knob)
             if value is not None and value < 1:
@@ -115,7 +129,9 @@ class ScenarioConfig:
         if self.target_speeds_mps is not None:
             speeds = tuple(float(s) for s in self.target_speeds_mps)
             if len(speeds) < 2 or list(speeds) != sorted(speeds) or speeds[0] < 0:
-                raise ValueError("target_speeds_mps must be at least two increasing speeds >= 0, e.g. 10,15,20,25,30")
+                raise ValueError(
+                    "target_speeds_mps must be at least two increasing speeds >= 0, e.g. 10,15,20,25,30"
+                )
             object.__setattr__(self, "target_speeds_mps", speeds)
         if self.action == "continuous" and self.name not in _TRAFFIC_KNOB_SCENARIOS:
             # highway-env 1.12 writes merge's and roundabout's rewards for meta-actions only.
@@ -196,7 +212,9 @@ class ScenarioConfig:
     @property
     def target_speeds(self) -> np.ndarray:
         """The meta-action cruise set-points in effect, m/s (discrete actions)."""
-        return np.asarray(self.resolved()["action"].get("target_speeds", _default_target_speeds()), dtype=float)
+        return np.asarray(
+            self.resolved()["action"].get("target_speeds", _default_target_speeds()), dtype=float
+        )
 
     @property
     def episode_duration_s(self) -> float | None:
@@ -205,8 +223,33 @@ class ScenarioConfig:
         return float(duration) if duration is not None else None
 
     @property
+    def effective_policy_frequency_hz(self) -> int:
+        """Decisions per second in effect (defaults included)."""
+        return int(self.resolved()["policy_frequency"])
+
+    @property
+    def effective_simulation_frequency_hz(self) -> int:
+        """Simulation frames per second in effect (defaults included)."""
+        return int(self.resolved()["simulation_frequency"])
+
+    @property
+    def effective_lanes_count(self) -> int:
+        """Lanes of the road: the setting in effect on the highway scenarios, 2 on merge and roundabout."""
+        return int(self.resolved().get("lanes_count", 2))
+
+    @property
     def policy_dt_s(self) -> float:
-        return 1.0 / float(self.resolved()["policy_frequency"])
+        return 1.0 / self.effective_policy_frequency_hz
+
+
+# Settings of a resolved highway-env config (a report's `scenario_config`) that say how the ego acts, not what
+# traffic it meets: reports that differ only in them compare the same traffic.
+_ACTING_KEYS = ("action", "policy_frequency")
+
+
+def traffic_settings(highway_config: dict[str, Any]) -> dict[str, Any]:
+    """A resolved highway-env config without the settings of how the ego acts."""
+    return {k: v for k, v in highway_config.items() if k not in _ACTING_KEYS}
 
 
 def offered_combinations() -> list[tuple[str, str, str]]:
@@ -226,7 +269,7 @@ def _default_target_speeds() -> np.ndarray:
     return np.asarray(MDPVehicle.DEFAULT_TARGET_SPEEDS, dtype=float)
 
 
-def _highway_env_class(name: str) -> type:
+def _highway_env_class(name: str) -> Any:
     import highway_env  # noqa: F401  (registers highway-env's ids)
 
     spec = gym.spec(_HIGHWAY_ENV_IDS[name])

@@ -9,11 +9,11 @@ folder, so a killed evaluation resumes where it stopped; the report appears only
 from __future__ import annotations
 
 import contextlib
+import functools
 import heapq
 import json
 import logging
 import os
-import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -24,8 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 import drive
-from drive.envs import ScenarioConfig, make_env
-from drive.frames import hook_road_step
+from drive.envs import ScenarioConfig
 from drive.metrics import (
     HIGHER_IS_BETTER,
     MetricsConfig,
@@ -38,7 +37,7 @@ from drive.metrics import (
 from drive.policies import PolicySource
 from drive.report import write_report
 from drive.rollout import Backend, Episode, ExpertSource, run_episodes
-from drive.runs import provenance, write_json
+from drive.runs import open_run, provenance, write_atomically, write_json
 from drive.seeding import SeedUse, scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -143,7 +142,9 @@ class TakeoverSource:
     config: MetricsConfig
 
     def build(self, scenario: ScenarioConfig, env: Any, seed: int) -> TakeoverSupervisor:
-        return TakeoverSupervisor(ExpertSource(self.fallback).build(scenario, env, seed), self.config.intervention_s, self.config)
+        return TakeoverSupervisor(
+            ExpertSource(self.fallback).build(scenario, env, seed), self.config.intervention_s, self.config
+        )
 
 
 def _label(spec: str, taken: set[str]) -> str:
@@ -154,12 +155,25 @@ def _label(spec: str, taken: set[str]) -> str:
     return label
 
 
-def _episodes(config: EvalConfig, source: Any, seeds: list[int], desc: str, scenario: ScenarioConfig | None = None, supervisor: Any = None) -> Iterator[Episode]:
+def _episodes(
+    config: EvalConfig,
+    source: Any,
+    seeds: list[int],
+    desc: str,
+    scenario: ScenarioConfig | None = None,
+    supervisor: Any = None,
+) -> Iterator[Episode]:
     bar = tqdm(total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True)
     try:
         yield from run_episodes(
-            scenario or config.scenario, source, seeds, n_workers=config.n_workers, supervisor=supervisor,
-            on_episode=lambda _: bar.update(1), backend=config.backend, ray_address=config.ray_address,
+            scenario or config.scenario,
+            source,
+            seeds,
+            n_workers=config.n_workers,
+            supervisor=supervisor,
+            on_episode=lambda _: bar.update(1),
+            backend=config.backend,
+            ray_address=config.ray_address,
         )
     finally:
         bar.close()
@@ -175,10 +189,16 @@ def _reference_distances(config: EvalConfig, seeds: list[int], work: Path) -> di
         shared = {int(k): v for k, v in json.loads(Path(config.reference_cache).read_text()).items()}
     missing = [s for s in seeds if s not in shared]
     scenario = config.scenario.replace(action="discrete", observation="kinematics")
-    shared.update({
-        episode.seed: float(episode.frames["ds_m"].sum())
-        for episode in _episodes(config, ExpertSource(REFERENCE_DRIVER), missing, f"reference ({REFERENCE_DRIVER})", scenario)
-    } if missing else {})
+    shared.update(
+        {
+            episode.seed: float(episode.frames["ds_m"].sum())
+            for episode in _episodes(
+                config, ExpertSource(REFERENCE_DRIVER), missing, f"reference ({REFERENCE_DRIVER})", scenario
+            )
+        }
+        if missing
+        else {}
+    )
     if config.reference_cache is not None and missing:
         write_json(Path(config.reference_cache), {str(k): v for k, v in sorted(shared.items())})
     distances = {s: shared[s] for s in seeds}
@@ -187,7 +207,13 @@ def _reference_distances(config: EvalConfig, seeds: list[int], work: Path) -> di
 
 
 def _evaluate_part(
-    config: EvalConfig, spec: str, label: str, mode: str, seeds: list[int], references: dict[int, float], work: Path
+    config: EvalConfig,
+    spec: str,
+    label: str,
+    mode: str,
+    seeds: list[int],
+    references: dict[int, float],
+    work: Path,
 ) -> list[dict[str, Any]]:
     """Rows of one policy in one mode; kept frames of its worst and first episodes go under work/frames."""
     part = work / f"rows-{label}-{mode}.json"
@@ -199,11 +225,21 @@ def _evaluate_part(
     duration_s = config.scenario.episode_duration_s
     for episode in _episodes(config, PolicySource(spec), seeds, f"{label} ({mode})", supervisor=supervisor):
         row = episode_metrics(
-            episode.frames, episode.frame_dt_s, episode_duration_s=duration_s, episode_return=episode.episode_return,
-            reference_distance_m=references.get(episode.seed), config=config.metrics,
+            episode.frames,
+            episode.frame_dt_s,
+            episode_duration_s=duration_s,
+            episode_return=episode.episode_return,
+            reference_distance_m=references.get(episode.seed),
+            config=config.metrics,
         )
-        row = {"policy": label, "mode": mode, "seed": episode.seed, "steps": len(episode),
-               "fallback_share": float(episode.fallback_acted.mean()), **row}
+        row = {
+            "policy": label,
+            "mode": mode,
+            "seed": episode.seed,
+            "steps": len(episode),
+            "fallback_share": float(episode.fallback_acted.mean()),
+            **row,
+        }
         rows.append(row)
         if mode == "counting":
             if episode.seed == seeds[0]:
@@ -221,35 +257,27 @@ def _save_frames(path: Path, episode: Episode, metrics: MetricsConfig) -> None:
     """The time series a report plots for one episode: frames, box TTC and the comfort signals."""
     path.parent.mkdir(parents=True, exist_ok=True)
     signals = comfort_signals(episode.frames, metrics)
-    arrays = {**episode.frames, "ttc_s": time_to_collision(episode.frames, metrics)}
+    arrays: dict[str, Any] = {**episode.frames, "ttc_s": time_to_collision(episode.frames, metrics)}
     arrays.update({f"comfort_{k}": v for k, v in signals.items()})
-    partial = path.with_name(path.name + ".partial.npz")
-    np.savez_compressed(partial, **arrays)
-    partial.replace(path)
-
-
-def _prepare(config: EvalConfig) -> Path:
-    out = Path(config.out)
-    if (out / SUMMARY_FILE).exists() and not config.overwrite:
-        raise FileExistsError(f"{out} already holds a report: pass --overwrite to replace it, or choose another --out")
-    work = out.parent / f".{out.name}.partial"
-    identity = work / "identity.json"
-    if work.exists():
-        same = identity.is_file() and json.loads(identity.read_text()) == json.loads(json.dumps(config.identity(), default=str))
-        if same:
-            logger.info("resuming the unfinished evaluation in %s", work)
-            return work
-        shutil.rmtree(work)
-    work.mkdir(parents=True)
-    write_json(identity, config.identity())
-    return work
+    write_atomically(path, lambda partial: np.savez_compressed(partial, **arrays))
 
 
 def evaluate(config: EvalConfig) -> EvalResult:
     """Run the evaluation and write the report folder (see `drive.report.write_report`)."""
     for spec in config.policies:
         PolicySource(spec).validate(config.scenario)
-    work = _prepare(config)
+    run = open_run(
+        config.out,
+        "eval",
+        config.identity(),
+        overwrite=config.overwrite,
+        staged=True,
+        marker=SUMMARY_FILE,
+        what="a report",
+    )
+    if run.resumed:
+        logger.info("resuming the unfinished evaluation in %s", run.work)
+    work = run.work
     seeds = scenario_seeds(config.seed_range, config.first_seed, config.n_episodes)
     start = time.monotonic()
     modes = ["counting", "takeover"] if config.autonomy_mode == "both" else [config.autonomy_mode]
@@ -264,7 +292,9 @@ def evaluate(config: EvalConfig) -> EvalResult:
     else:
         references = _reference_distances(config, seeds, work)
     parts = {
-        labels[spec]: {mode: _evaluate_part(config, spec, labels[spec], mode, seeds, references, work) for mode in modes}
+        labels[spec]: {
+            mode: _evaluate_part(config, spec, labels[spec], mode, seeds, references, work) for mode in modes
+        }
         for spec in config.policies
     }
     meta = {
@@ -283,16 +313,57 @@ def evaluate(config: EvalConfig) -> EvalResult:
     rows = [row for modes_rows in parts.values() for mode_rows in modes_rows.values() for row in mode_rows]
     videos = _render_worst(config, labels, parts, work)
     write_report(work, summary, rows, videos)
-    out = Path(config.out)
-    if out.exists():
-        shutil.rmtree(out)
-    for name in ("identity.json", "reference.json"):
-        (work / name).unlink(missing_ok=True)
+    (work / "reference.json").unlink(missing_ok=True)
     for part in work.glob("rows-*.json"):
         part.unlink()
-    work.replace(out)
-    logger.info("evaluated %d policies on %d seeds in %.0f s", len(config.policies), len(seeds), time.monotonic() - start)
-    return EvalResult(out=out, summary=summary)
+    run.finish()
+    logger.info(
+        "evaluated %d policies on %d seeds in %.0f s",
+        len(config.policies),
+        len(seeds),
+        time.monotonic() - start,
+    )
+    return EvalResult(out=run.out, summary=summary)
+
+
+# Figures of a validation row, each with its 95% interval as NAME_ci_low and NAME_ci_high.
+ROW_FIGURES = ("collision_rate", "return_mean", "score", "mean_speed_mps")
+
+
+def validation_row(
+    scenario: ScenarioConfig,
+    policy: Path,
+    *,
+    n_episodes: int,
+    n_workers: int,
+    reference_cache: Path,
+    backend: Backend = "local",
+    ray_address: str | None = None,
+) -> dict[str, float]:
+    """Evaluate a checkpoint (a policy folder) on validation seeds, counting mode, no videos, as training does to
+    choose checkpoints; the report goes to `policy/eval`. Returns ROW_FIGURES and their intervals as one flat row."""
+    summary = evaluate(
+        EvalConfig(
+            scenario=scenario,
+            policies=(str(policy),),
+            n_episodes=n_episodes,
+            out=Path(policy) / "eval",
+            n_workers=n_workers,
+            autonomy_mode="counting",
+            n_videos=0,
+            seed_range="validation",
+            overwrite=True,
+            progress=False,
+            backend=backend,
+            ray_address=ray_address,
+            reference_cache=reference_cache,
+        )
+    ).summary["policies"][Path(policy).name]
+    row: dict[str, float] = {}
+    for name in ROW_FIGURES:
+        row[name] = summary[name]
+        row[f"{name}_ci_low"], row[f"{name}_ci_high"] = summary[f"{name}_ci"]
+    return row
 
 
 # ------------------------------------------------------------------------------------------------ video
@@ -311,69 +382,83 @@ def _quiet_stderr() -> Iterator[None]:
             os.close(saved)
 
 
-def render_video(scenario: ScenarioConfig, spec: str, seed: int, path: Path) -> list[Path]:
-    """Re-drive one episode offscreen and write it as MP4 (and WebM, which browsers play inline).
+def video_episode(config: EvalConfig, spec: str, seed: int, mode: str) -> Episode:
+    """The evaluated episode of `spec` on `seed` in `mode`, driven again through the one episode loop with the
+    same supervisor and rendered frame by frame; rendering changes nothing in the simulation."""
+    supervisor = TakeoverSource(config.fallback, config.metrics) if mode == "takeover" else None
+    return next(run_episodes(config.scenario, PolicySource(spec), [seed], supervisor=supervisor, render=True))
 
-    Rendering does not change the simulation, so the video shows exactly the evaluated episode.
-    """
+
+def _write_frames(
+    images: tuple[np.ndarray, ...], codec: str, fps: int, size: tuple[int, int], path: Path
+) -> None:
     import cv2
 
-    env = make_env(scenario, render_mode="rgb_array")
-    images: list[np.ndarray] = []
-    try:
-        policy = PolicySource(spec).build(scenario, env, seed)
-        obs, _ = env.reset(seed=seed)
-        images.append(env.render())
-        hook_road_step(env.unwrapped.road, lambda dt: images.append(env.render()))
-        done, state = False, None
-        while not done:
-            action, state = policy.predict(obs, state=state, deterministic=True)
-            obs, _, term, trunc, _ = env.step(action)
-            done = term or trunc
-    finally:
-        env.close()
+    with _quiet_stderr():
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*codec), fps, size)
+    if not writer.isOpened():
+        raise OSError(f"OpenCV cannot write {codec} video here")
+    for image in images:
+        writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
+def write_video(images: tuple[np.ndarray, ...], fps: int, path: Path) -> list[Path]:
+    """Write RGB frames as MP4 (and WebM, which browsers play inline); returns the files written."""
     height, width = images[0].shape[:2]
-    fps = scenario.resolved()["simulation_frequency"]
     written = []
     for suffix, codec in ((".mp4", "mp4v"), (".webm", "VP90")):
         target = path.with_suffix(suffix)
-        partial = target.with_name(target.stem + ".partial" + suffix)
-        with _quiet_stderr():
-            writer = cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*codec), fps, (width, height))
-        if not writer.isOpened():
-            logger.warning("OpenCV cannot write %s video here; skipped %s", codec, target.name)
+        try:
+            write_atomically(target, functools.partial(_write_frames, images, codec, fps, (width, height)))
+        except OSError as error:
+            logger.warning("%s; skipped %s", error, target.name)
             continue
-        for image in images:
-            writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-        writer.release()
-        partial.replace(target)
         written.append(target)
     return written
 
 
-def _render_worst(config: EvalConfig, labels: dict[str, str], parts: dict[str, Any], work: Path) -> dict[str, list[dict[str, Any]]]:
+def _render_worst(
+    config: EvalConfig, labels: dict[str, str], parts: dict[str, Any], work: Path
+) -> dict[str, list[dict[str, Any]]]:
     """Videos of each policy's worst episodes by score: label -> [{seed, score, mp4, webm}]."""
     videos: dict[str, list[dict[str, Any]]] = {}
     if config.n_videos == 0:
         return videos
     for spec, label in labels.items():
-        rows = parts[label].get("counting") or parts[label].get("takeover")
-        worst = sorted(rows, key=lambda r: (r["score"], r["seed"]))[: config.n_videos]
+        mode = "counting" if "counting" in parts[label] else "takeover"
+        worst = sorted(parts[label][mode], key=lambda r: (r["score"], r["seed"]))[: config.n_videos]
         videos[label] = []
         for row in worst:
             target = work / "videos" / f"{label}-{row['seed']}"
             target.parent.mkdir(parents=True, exist_ok=True)
             if not target.with_suffix(".mp4").exists():
-                render_video(config.scenario, spec, row["seed"], target)
-            videos[label].append({
-                "seed": row["seed"], "score": row["score"], "collision": row["collision"],
-                "mp4": f"videos/{target.name}.mp4", "webm": f"videos/{target.name}.webm",
-            })
+                episode = video_episode(config, spec, row["seed"], mode)
+                if len(episode) != row["steps"] or episode.episode_return != row["return"]:
+                    raise RuntimeError(
+                        f"{label} on seed {row['seed']} drove differently when rendered ({len(episode)} "
+                        f"steps, return {episode.episode_return}; evaluated: {row['steps']}, {row['return']})"
+                    )
+                write_video(episode.images, config.scenario.effective_simulation_frequency_hz, target)
+            videos[label].append(
+                {
+                    "seed": row["seed"],
+                    "score": row["score"],
+                    "collision": row["collision"],
+                    "mp4": f"videos/{target.name}.mp4",
+                    "webm": f"videos/{target.name}.webm",
+                }
+            )
     return videos
 
 
 # summary.json numbers a gate can test.
-GATE_METRICS: set[str] = set(HIGHER_IS_BETTER) | {"interventions", "km_per_intervention", "distance_km", "takeover_collision_rate"}
+GATE_METRICS: set[str] = set(HIGHER_IS_BETTER) | {
+    "interventions",
+    "km_per_intervention",
+    "distance_km",
+    "takeover_collision_rate",
+}
 
 
 def check_gates(summary: dict[str, Any], below: dict[str, float], above: dict[str, float]) -> list[str]:
@@ -389,5 +474,3 @@ def check_gates(summary: dict[str, Any], below: dict[str, float], above: dict[st
             if value is None or value > bound:
                 failures.append(f"{label}: {metric} = {value} is above {bound}")
     return failures
-
-

@@ -16,10 +16,9 @@ score unless `best_by` says return), checkpoints, and resumes from the last chec
 from __future__ import annotations
 
 import functools
-import json
 import logging
-import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -33,24 +32,32 @@ from tqdm import tqdm
 from drive.bc import make_sb3_logger
 from drive.dataset import DatasetError, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
-from drive.evaluate import EvalConfig, evaluate
+from drive.evaluate import ROW_FIGURES, validation_row
 from drive.policies import (
-    MODEL_FILE,
+    ALGORITHMS,
     Algorithm,
     Network,
     PolicyError,
+    actor_network,
+    check_algorithm_fits,
+    check_fits,
+    copy_policy,
     load_model,
+    load_replay_buffer,
+    model_card,
     new_model,
     read_card,
     save_policy,
+    save_replay_buffer,
     set_training_threads,
 )
-from drive.runs import differences, identity, provenance, write_csv, write_json
+from drive.runs import Run, identity, open_run, write_csv
 from drive.seeding import SEED_RANGES
 
 logger = logging.getLogger(__name__)
 
 CURVE_FILE = "curve.csv"
+REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 BestBy = Literal["return", "score"]
 
 
@@ -81,9 +88,8 @@ class FinetuneConfig:
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off)."""
     kl_weight: float = 1.0
     """Initial weight of the regulariser toward the pretrained policy (0: off): for PPO the KL divergence,
-    for SAC the squared distance between the two actors' actions on replay states. On by default: on
-    highway-fast, PPO from DAgger without it (lr 1e-4) lost 7% of its return within 5,000 steps; with it
-    (lr 3e-5) no evaluation of 3 training seeds fell more than 2.5% (docs/RESULTS.md)."""
+    for SAC the squared distance between the two actors' actions on replay states (docs/RESULTS.md says
+    why it is on by default)."""
     kl_decay_steps: int = 50_000
     """Steps over which the KL weight decays linearly to zero."""
     demo_dataset: Path | None = None
@@ -101,28 +107,29 @@ class FinetuneConfig:
     n_eval_workers: int = 2
     """Worker processes for the evaluations."""
     best_by: BestBy = "score"
-    """Which evaluation keeps a model as the best: score, drive eval's highway score, which is zero for an
-    episode with a collision, a road departure or no progress and also weighs time-to-collision, speed
-    compliance and comfort (ties broken by return); or return (ties broken by fewer collisions). Score by
-    default: on highway-fast, in 4 fine-tuning runs whose two picks differed, the score-picked checkpoints
-    crashed in 46 of 2,000 held-out episodes and the return-picked ones in 78 (docs/RESULTS.md)."""
+    """Which validation evaluation keeps a model as the best: score (drive eval's highway score, zero for an
+    episode with a collision, a road departure or no progress; ties broken by return) or return (ties broken
+    by fewer collisions). docs/RESULTS.md compares the two."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
     progress: bool = True
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
-        if self.algorithm not in ("ppo", "sac"):
-            raise ValueError(f"algorithm {self.algorithm!r}: use ppo or sac")
-        if self.algorithm == "sac" and self.scenario.action != "continuous":
-            raise ValueError("SAC needs continuous actions: pass --action continuous")
+        check_algorithm_fits(self.algorithm, self.scenario)
+        if not ALGORITHMS[self.algorithm].off_policy:
+            object.__setattr__(self, "demo_ratio", 0.0)  # only a replay buffer replays demonstrations
         for name in ("total_timesteps", "n_envs", "eval_every", "n_eval_episodes", "n_steps", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} is {getattr(self, name)}: use at least 1")
         if self.critic_warmup_steps < 0 or self.critic_warmup_steps >= self.total_timesteps:
-            raise ValueError(f"critic warm-up of {self.critic_warmup_steps} steps must be >= 0 and below the {self.total_timesteps}-step budget")
+            raise ValueError(
+                f"critic warm-up of {self.critic_warmup_steps} steps must be >= 0 and below the {self.total_timesteps}-step budget"
+            )
         if self.critic_warmup_steps and self.init is None:
-            raise ValueError("critic warm-up needs a pretrained actor: pass --critic-warmup 0 with --init none")
+            raise ValueError(
+                "critic warm-up needs a pretrained actor: pass --critic-warmup 0 with --init none"
+            )
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
         if self.best_by not in get_args(BestBy):
@@ -148,7 +155,9 @@ def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndar
     dataset's label (what the expert would have done) can differ from it."""
     demos = load_demonstrations(path)
     if demos.actions.ndim != 2:
-        raise DatasetError(f"{path} holds discrete actions; SAC's demonstrations must be continuous (collect with pursuit)")
+        raise DatasetError(
+            f"{path} holds discrete actions; SAC's demonstrations must be continuous (collect with pursuit)"
+        )
     same_episode = demos.episode_index[1:] == demos.episode_index[:-1]
     keep = np.flatnonzero(same_episode)  # steps followed by another step of the same episode
     crashed_last = np.flatnonzero(demos.crashed & demos.dones)  # terminal steps: no bootstrap needed
@@ -157,7 +166,9 @@ def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndar
     return {
         "observations": obs,
         "next_observations": next_obs,
-        "actions": np.concatenate([demos.executed_actions[keep], demos.executed_actions[crashed_last]]).astype(np.float32),
+        "actions": np.concatenate(
+            [demos.executed_actions[keep], demos.executed_actions[crashed_last]]
+        ).astype(np.float32),
         "rewards": np.concatenate([demos.rewards[keep], demos.rewards[crashed_last]]).astype(np.float32),
         "dones": np.concatenate([np.zeros(len(keep)), np.ones(len(crashed_last))]).astype(np.float32),
     }
@@ -185,16 +196,19 @@ class DemoMixReplayBuffer(ReplayBuffer):
         if n_demo == batch_size:
             return demo
         online = super().sample(batch_size - n_demo, env)
-        return ReplayBufferSamples(*(torch.cat([a, b]) if a is not None else None for a, b in zip(demo, online, strict=True)))
+        return ReplayBufferSamples(*(torch.cat([a, b]) for a, b in zip(demo, online, strict=True)))  # type: ignore[list-item]
 
 
 # --------------------------------------------------------------------------------------------- guards
 
 
 def _actor_parameters(model: Any, algorithm: Algorithm) -> list[torch.nn.Parameter]:
-    if algorithm == "sac":
-        return list(model.actor.parameters())
-    policy = model.policy
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    policy = actor_network(model, algorithm)
+    if not isinstance(policy, ActorCriticPolicy):  # an actor of its own (SAC)
+        return list(policy.parameters())
+    # An actor-critic policy: its actor is the policy head, the action net and the features it reads.
     params = list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters())
     if hasattr(policy, "log_std"):
         params.append(policy.log_std)
@@ -210,29 +224,31 @@ def _set_actor_frozen(model: Any, algorithm: Algorithm, frozen: bool) -> None:
         parameter.requires_grad_(not frozen)
 
 
-def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], bar: Any) -> Any:
+def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
+
+    pull = ALGORITHMS[config.algorithm].pull
 
     class Guard(BaseCallback):
         """Progress, the regulariser toward the pretrained policy, and the periodic evaluations with checkpoints."""
 
         def _on_step(self) -> bool:
             bar.update(self.num_timesteps - bar.n)
-            if config.algorithm == "sac" and reference is not None:
-                self._pull_sac_actor()
-            if self.num_timesteps >= state["next_eval"]:
-                _evaluate_now(config, self.model, state)
+            if pull == "action_distance" and reference is not None:
+                self._pull_actor_actions()
+            if self.num_timesteps >= run.state["next_eval"]:
+                _evaluate_now(config, self.model, run)
             return True
 
-        def _pull_sac_actor(self) -> None:
-            """SAC: one extra actor step on replay states toward the pretrained actor's actions (a BC term,
-            as in TD3+BC). A KL to the BC actor, whose stds are tiny, would fight SAC's entropy target."""
+        def _pull_actor_actions(self) -> None:
+            """One extra actor step on replay states toward the pretrained actor's actions (a BC term, as in
+            TD3+BC). For SAC a KL to the BC actor, whose stds are tiny, would fight its entropy target."""
             weight = _kl_weight(config, self.num_timesteps)
-            actor = self.model.actor
-            buffer = self.model.replay_buffer
+            model: Any = self.model
+            actor, buffer = model.actor, model.replay_buffer
             if weight <= 0 or buffer.size() == 0 or not any(p.requires_grad for p in actor.parameters()):
                 return
-            states = buffer.sample(config.batch_size, env=self.model._vec_normalize_env).observations
+            states = buffer.sample(config.batch_size, env=model._vec_normalize_env).observations
             with torch.no_grad():
                 target = reference.actor._predict(states, deterministic=True)
             loss = weight * ((actor._predict(states, deterministic=True) - target) ** 2).sum(dim=1).mean()
@@ -245,15 +261,20 @@ def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], ba
         def _on_rollout_end(self) -> None:
             actor_moves = any(p.requires_grad for p in _actor_parameters(self.model, config.algorithm))
             # During the critic warm-up the actor is frozen: nothing to regularise.
-            if config.algorithm == "ppo" and reference is not None and actor_moves and _kl_weight(config, self.num_timesteps) > 0:
-                self._states = self.model.rollout_buffer.observations.copy()
+            if (
+                pull == "kl"
+                and reference is not None
+                and actor_moves
+                and _kl_weight(config, self.num_timesteps) > 0
+            ):
+                self._states = self.model.rollout_buffer.observations.copy()  # type: ignore[attr-defined]
 
         def _on_rollout_start(self) -> None:
             states = getattr(self, "_states", None)
             if states is None:
                 return
             weight = _kl_weight(config, self.num_timesteps)
-            policy = self.model.policy
+            policy: Any = self.model.policy
             flat = torch.as_tensor(states.reshape(-1, *states.shape[2:]))
             order = torch.randperm(len(flat))
             losses = []
@@ -262,7 +283,10 @@ def _callbacks(config: FinetuneConfig, reference: Any, state: dict[str, Any], ba
                 with torch.no_grad():
                     target = reference.policy.get_distribution(batch).distribution
                 current = policy.get_distribution(batch).distribution
-                loss = weight * torch.distributions.kl_divergence(target, current).reshape(len(batch), -1).sum(1).mean()
+                loss = (
+                    weight
+                    * torch.distributions.kl_divergence(target, current).reshape(len(batch), -1).sum(1).mean()
+                )
                 policy.optimizer.zero_grad()
                 loss.backward()
                 policy.optimizer.step()
@@ -288,42 +312,48 @@ def _rank(row: dict[str, Any], best_by: BestBy) -> tuple[float, float]:
     return row["return_mean"], -row["collision_rate"]
 
 
-def _evaluate_now(config: FinetuneConfig, model: Any, state: dict[str, Any]) -> None:
+def _evaluate_now(config: FinetuneConfig, model: Any, run: Run) -> None:
     """Evaluate the current model on validation seeds; checkpoint it; keep it if it is the best so far."""
-    out = Path(config.out)
+    out, state = run.work, run.state
     step = int(model.num_timesteps)
     checkpoint = out / "checkpoints" / f"step-{step}"
-    card = {"kind": "finetune-checkpoint", "algorithm": config.algorithm, "scenario": config.scenario.to_dict(), "step": step}
-    save_policy(model, checkpoint, card)
-    summary = evaluate(EvalConfig(
-        scenario=config.scenario, policies=(str(checkpoint),), n_episodes=config.n_eval_episodes,
-        out=checkpoint / "eval", n_workers=config.n_eval_workers, autonomy_mode="counting", n_videos=0,
-        seed_range="validation", overwrite=True, progress=False, reference_cache=out / "reference-distances.json",
-    )).summary["policies"][checkpoint.name]
+    save_policy(
+        model,
+        checkpoint,
+        {
+            "kind": "finetune-checkpoint",
+            "algorithm": config.algorithm,
+            "scenario": config.scenario.to_dict(),
+            "step": step,
+        },
+    )
     row = {
-        "step": step, "return_mean": summary["return_mean"], "return_ci_low": summary["return_ci"][0],
-        "return_ci_high": summary["return_ci"][1], "collision_rate": summary["collision_rate"],
-        "collision_rate_ci_low": summary["collision_rate_ci"][0], "collision_rate_ci_high": summary["collision_rate_ci"][1],
-        "score": summary["score"], "mean_speed_mps": summary["mean_speed_mps"],
+        "step": step,
+        **validation_row(
+            config.scenario,
+            checkpoint,
+            n_episodes=config.n_eval_episodes,
+            n_workers=config.n_eval_workers,
+            reference_cache=out / "reference-distances.json",
+        ),
     }
-    for key in ("return_mean", "collision_rate", "score", "mean_speed_mps"):
+    for key in ROW_FIGURES:
         model.logger.record(f"eval/{key}", row[key])
     model.logger.dump(step=step)
     state["curve"].append(row)
     best = state.get("best")
     if best is None or _rank(row, config.best_by) > _rank(best, config.best_by):
         state["best"] = row
-        target = out / "best"
-        if target.exists():
-            shutil.rmtree(target)
-        shutil.copytree(checkpoint, target, ignore=shutil.ignore_patterns("eval"))
+        copy_policy(checkpoint, out / "best")
     state["next_eval"] = step + config.eval_every
     state["last_checkpoint"] = str(checkpoint)
-    if config.algorithm == "sac":
-        model.save_replay_buffer(out / "checkpoints" / "replay_buffer.pkl")
+    if ALGORITHMS[config.algorithm].off_policy:
+        save_replay_buffer(model, out / "checkpoints" / REPLAY_BUFFER_FILE)
     write_csv(out / CURVE_FILE, state["curve"])
-    write_json(out / "finetune-state.json", state)
-    logger.info("step %d: return %.2f, collisions %.1f%%", step, row["return_mean"], 100 * row["collision_rate"])
+    run.save()
+    logger.info(
+        "step %d: return %.2f, collisions %.1f%%", step, row["return_mean"], 100 * row["collision_rate"]
+    )
 
 
 # ------------------------------------------------------------------------------------------- training
@@ -334,7 +364,8 @@ def _vec_env(config: FinetuneConfig) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     return make_vec_env(
-        functools.partial(make_env, config.scenario), n_envs=config.n_envs,
+        functools.partial(make_env, config.scenario),
+        n_envs=config.n_envs,
         vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
         vec_env_kwargs={"start_method": "spawn"} if config.n_envs > 1 else None,
     )
@@ -352,12 +383,22 @@ def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
     model.env.seed(SEED_RANGES["rl"].start + 1_000 * config.seed + offset)
 
 
-def _algorithm_kwargs(config: FinetuneConfig) -> dict[str, Any]:
-    if config.algorithm == "ppo":
-        return {"learning_rate": config.learning_rate, "gamma": config.gamma, "n_steps": config.n_steps,
-                "batch_size": config.batch_size, "n_epochs": 10, "ent_coef": 0.0}
+def _ppo_kwargs(config: FinetuneConfig) -> dict[str, Any]:
     return {
-        "learning_rate": config.learning_rate, "gamma": config.gamma, "batch_size": config.batch_size,
+        "learning_rate": config.learning_rate,
+        "gamma": config.gamma,
+        "n_steps": config.n_steps,
+        "batch_size": config.batch_size,
+        "n_epochs": 10,
+        "ent_coef": 0.0,
+    }
+
+
+def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+    return {
+        "learning_rate": config.learning_rate,
+        "gamma": config.gamma,
+        "batch_size": config.batch_size,
         "buffer_size": max(config.total_timesteps, 1_000),
         # From scratch SAC explores with 1,000 random steps; a pretrained actor drives from the first step
         # and the critic warm-up takes the place of those random steps.
@@ -367,37 +408,77 @@ def _algorithm_kwargs(config: FinetuneConfig) -> dict[str, Any]:
     }
 
 
+# Each algorithm's SB3 settings for fine-tuning (the rest of what it is lives in drive.policies.ALGORITHMS).
+ALGORITHM_KWARGS: dict[str, Callable[[FinetuneConfig], dict[str, Any]]] = {
+    "ppo": _ppo_kwargs,
+    "sac": _sac_kwargs,
+}
+
+
 def _check_init(config: FinetuneConfig, pretrained: Any, env: Any) -> None:
-    card = read_card(Path(config.init))
-    trained_for = card.get("algorithm", "ppo")
+    assert config.init is not None
+    trained_for = read_card(config.init).get("algorithm", "ppo")
     if trained_for != config.algorithm:
-        raise PolicyError(f"{config.init} is a {trained_for.upper()} policy ({pretrained.action_space}) and cannot start "
-                          f"{config.algorithm.upper()} on {env.action_space}: train BC --for {config.algorithm}")
-    for kind in ("observation_space", "action_space"):
-        if getattr(pretrained, kind) != getattr(env, kind):
-            raise PolicyError(f"{config.init} has {kind.replace('_', ' ')} {getattr(pretrained, kind)} but the scenario "
-                              f"has {getattr(env, kind)}: fine-tune it on the scenario it was trained for")
+        raise PolicyError(
+            f"{config.init} is a {trained_for.upper()} policy ({pretrained.action_space}) and cannot start "
+            f"{config.algorithm.upper()} on {env.action_space}: train BC --for {config.algorithm}"
+        )
+    check_fits(pretrained, env, str(config.init), "fine-tune it on the scenario it was trained for")
+
+
+def _attach_demonstrations(model: Any, config: FinetuneConfig) -> None:
+    """Seed an off-policy model's replay buffer with the demonstrations (the init card's dataset by default)."""
+    recorded = read_card(Path(config.init)).get("dataset", {}).get("path") if config.init else None
+    source = config.demo_dataset or recorded
+    if not source or not Path(source).is_dir():
+        # A card records its dataset's path as given at training time, often relative to another folder.
+        given_by = "--demo-dataset" if config.demo_dataset else "the init card"
+        where = f" (looked for {source}, from {given_by})" if source else ""
+        raise DatasetError(
+            f"the demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0"
+        )
+    model.replay_buffer.demos = _demo_transitions(Path(source), config.scenario)
+    model.replay_buffer.demo_ratio = config.demo_ratio
+
+
+def _network(config: FinetuneConfig, init_card: dict[str, Any]) -> Network:
+    """A pretrained policy keeps its own network; from scratch, the one asked for."""
+    return (init_card.get("network") or "attention") if config.init is not None else config.network
+
+
+def _resume_or_build(
+    config: FinetuneConfig, run: Run, env: Any, pretrained: Any, init_card: dict[str, Any]
+) -> Any:
+    """The model at the run's last checkpoint, or a new one that starts from the pretrained actor's weights."""
+    checkpoints = run.work / "checkpoints"
+    if run.state["last_checkpoint"]:
+        model = load_model(Path(run.state["last_checkpoint"]), env=env)
+        if ALGORITHMS[config.algorithm].off_policy and (checkpoints / REPLAY_BUFFER_FILE).is_file():
+            load_replay_buffer(model, checkpoints / REPLAY_BUFFER_FILE)
+        logger.info("resuming %s at step %d", run.out, model.num_timesteps)
+        return model
+    model = new_model(
+        config.scenario,
+        config.algorithm,
+        env,
+        seed=config.seed,
+        network=_network(config, init_card),
+        **ALGORITHM_KWARGS[config.algorithm](config),
+    )
+    if pretrained is not None:
+        actor = actor_network(pretrained, config.algorithm)
+        actor_network(model, config.algorithm).load_state_dict(actor.state_dict())
+    return model
 
 
 def finetune(config: FinetuneConfig) -> FinetuneResult:
     """Fine-tune (or train from scratch) and save the best evaluated model to `config.out`."""
-    from stable_baselines3 import PPO, SAC
-
-    out = Path(config.out)
-    state_file = out / "finetune-state.json"
-    if config.overwrite and out.exists():
-        shutil.rmtree(out)
-    state: dict[str, Any] = {"config": config.identity(), "curve": [], "next_eval": 0, "best": None, "last_checkpoint": None}
-    if state_file.is_file():
-        saved = json.loads(state_file.read_text())
-        if saved["config"] != config.identity():
-            raise ValueError(f"{out} holds a fine-tuning run with other settings ({differences(saved['config'], config.identity())}): "
-                             "pass --overwrite or another --out")
-        if saved.get("finished"):
-            raise FileExistsError(f"{out} already holds a finished run: pass --overwrite to redo it")
-        state = saved
-    elif out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} exists and is not a fine-tuning run: choose another --out or pass --overwrite")
+    run = open_run(
+        config.out, "finetune", config.identity(), overwrite=config.overwrite, what="a fine-tuning run"
+    )
+    run.state = {"curve": [], "next_eval": 0, "best": None, "last_checkpoint": None, **run.state}
+    out, state = run.work, run.state
+    init_card = read_card(Path(config.init)) if config.init is not None else {}
     set_training_threads()
     probe = make_env(config.scenario)
     pretrained = None
@@ -406,40 +487,28 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         _check_init(config, pretrained, probe)
     probe.close()
     env = _vec_env(config)
-    classes = {"ppo": PPO, "sac": SAC}
-    if state["last_checkpoint"]:
-        model = classes[config.algorithm].load(Path(state["last_checkpoint"]) / MODEL_FILE, env=env, device="cpu")
-        if config.algorithm == "sac" and (out / "checkpoints" / "replay_buffer.pkl").is_file():
-            model.load_replay_buffer(out / "checkpoints" / "replay_buffer.pkl")
-        logger.info("resuming %s at step %d", out, model.num_timesteps)
-    else:
-        network = (read_card(Path(config.init)).get("network") or "attention") if config.init is not None else config.network
-        model = new_model(config.scenario, config.algorithm, env, seed=config.seed, network=network, **_algorithm_kwargs(config))
-        if pretrained is not None:
-            if config.algorithm == "ppo":
-                model.policy.load_state_dict(pretrained.policy.state_dict())
-            else:
-                model.actor.load_state_dict(pretrained.actor.state_dict())
-    if config.algorithm == "sac" and config.demo_ratio > 0:
-        recorded = read_card(Path(config.init)).get("dataset", {}).get("path") if config.init else None
-        source = config.demo_dataset or recorded
-        if not source or not Path(source).is_dir():
-            # A card records its dataset's path as given at training time, often relative to another folder.
-            given_by = "--demo-dataset" if config.demo_dataset else "the init card"
-            where = f" (looked for {source}, from {given_by})" if source else ""
-            raise DatasetError(f"SAC's demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0")
-        model.replay_buffer.demos = _demo_transitions(Path(source), config.scenario)
-        model.replay_buffer.demo_ratio = config.demo_ratio
+    model = _resume_or_build(config, run, env, pretrained, init_card)
+    if ALGORITHMS[config.algorithm].off_policy and config.demo_ratio > 0:
+        _attach_demonstrations(model, config)
     _seed_episodes(model, config)
     model.set_logger(make_sb3_logger(out / "logs"))
     reference = load_model(Path(config.init)) if config.init is not None and config.kl_weight > 0 else None
-    bar = tqdm(total=config.total_timesteps, initial=int(model.num_timesteps), desc=f"{config.algorithm} steps",
-               unit="step", disable=not config.progress, dynamic_ncols=True)
-    callback = _callbacks(config, reference, state, bar)
+    bar = tqdm(
+        total=config.total_timesteps,
+        initial=int(model.num_timesteps),
+        desc=f"{config.algorithm} steps",
+        unit="step",
+        disable=not config.progress,
+        dynamic_ncols=True,
+    )
+    callback = _callbacks(config, reference, run, bar)
     start = time.perf_counter()
     if model.num_timesteps == 0:
-        _evaluate_now(config, model, state)  # step 0: the pretrained policy's own level, the no-collapse baseline
-    warmup_left = max(0, config.critic_warmup_steps - int(model.num_timesteps)) if config.init is not None else 0
+        # Step 0: the pretrained policy's own level, the no-collapse baseline.
+        _evaluate_now(config, model, run)
+    warmup_left = (
+        max(0, config.critic_warmup_steps - int(model.num_timesteps)) if config.init is not None else 0
+    )
     if warmup_left:
         _set_actor_frozen(model, config.algorithm, True)
         model.learn(warmup_left, callback=callback, reset_num_timesteps=False)
@@ -448,23 +517,21 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     if remaining > 0:
         model.learn(remaining, callback=callback, reset_num_timesteps=False)
     if state["curve"][-1]["step"] != model.num_timesteps:
-        _evaluate_now(config, model, state)
+        _evaluate_now(config, model, run)
     bar.close()
     env.close()
-    seconds = time.perf_counter() - start
-    best = Path(out / "best")
-    card = {
-        "kind": "finetune", "algorithm": config.algorithm, "scenario": config.scenario.to_dict(),
-        "network": read_card(Path(config.init)).get("network") if config.init else config.network,
-        "init": str(config.init) if config.init else None, "observation_space": str(model.observation_space),
-        "action_space": str(model.action_space), "best": state["best"], "curve": state["curve"],
-        "training": {**config.identity(), "seconds_this_session": seconds},
-        "dataset": read_card(Path(config.init)).get("dataset") if config.init else None,
-        **provenance(),
-    }
-    shutil.copy2(best / MODEL_FILE, out / f".{MODEL_FILE}.partial")
-    (out / f".{MODEL_FILE}.partial").replace(out / MODEL_FILE)
-    write_json(out / "model_card.json", card)
-    state["finished"] = True
-    write_json(state_file, state)
-    return FinetuneResult(out=out, curve=state["curve"])
+    card = model_card(
+        "finetune",
+        model,
+        config.scenario,
+        config.algorithm,
+        _network(config, init_card),
+        init=str(config.init) if config.init else None,
+        best=state["best"],
+        curve=state["curve"],
+        training={**config.identity(), "seconds_this_session": time.perf_counter() - start},
+        dataset=init_card.get("dataset") if config.init else None,
+    )
+    copy_policy(out / "best", run.out, card)
+    run.finish()
+    return FinetuneResult(out=run.out, curve=state["curve"])

@@ -1,6 +1,6 @@
 """drive's safety and comfort metric suite (../shared/METRICS.md), as pure functions of recorded frames.
 
-Inputs are the per-simulation-frame arrays of `drive.frames`; nothing here touches a simulator. Sources:
+Inputs are the per-simulation-frame arrays of `drive.sim.frames`; nothing here touches a simulator. Sources:
 nuPlan's closed-loop metrics, CARLA's driving score, and the autonomy figure of Bojarski et al. 2016
 (arXiv 1604.07316). `episode_metrics` gives one row per episode; `summarize_policy` pools the rows of one
 policy with Wilson intervals for rates and bootstrap intervals over episodes for means.
@@ -128,7 +128,9 @@ def comfort_violations(signals: dict[str, np.ndarray], config: MetricsConfig) ->
     )
 
 
-def _box_corners(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+def _box_corners(
+    x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray
+) -> np.ndarray:
     """(..., 4, 2) corners of oriented boxes."""
     c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
     dl = np.array([0.5, 0.5, -0.5, -0.5]) * length[..., None]
@@ -165,16 +167,22 @@ def time_to_collision(frames: Frames, config: MetricsConfig) -> np.ndarray:
     speed, heading = frames["speed_mps"][:, None], frames["heading_rad"][:, None]
     ego_x = frames["x_m"][:, None] + speed * np.cos(heading) * taus  # (F, T)
     ego_y = frames["y_m"][:, None] + speed * np.sin(heading) * taus
-    ego = _box_corners(ego_x, ego_y, np.broadcast_to(heading, ego_x.shape), *(
-        np.broadcast_to(frames[k][:, None], ego_x.shape) for k in ("length_m", "width_m")
-    ))  # (F, T, 4, 2)
+    ego = _box_corners(
+        ego_x,
+        ego_y,
+        np.broadcast_to(heading, ego_x.shape),
+        *(np.broadcast_to(frames[k][:, None], ego_x.shape) for k in ("length_m", "width_m")),
+    )  # (F, T, 4, 2)
     nb_speed, nb_heading = frames["nb_speed_mps"][..., None], frames["nb_heading_rad"][..., None]
     nb_x = frames["nb_x_m"][..., None] + nb_speed * np.cos(nb_heading) * taus  # (F, K, T)
     nb_y = frames["nb_y_m"][..., None] + nb_speed * np.sin(nb_heading) * taus
     shape = nb_x.shape
-    others = _box_corners(nb_x, nb_y, np.broadcast_to(nb_heading, shape), *(
-        np.broadcast_to(frames[k][..., None], shape) for k in ("nb_length_m", "nb_width_m")
-    ))  # (F, K, T, 4, 2)
+    others = _box_corners(
+        nb_x,
+        nb_y,
+        np.broadcast_to(nb_heading, shape),
+        *(np.broadcast_to(frames[k][..., None], shape) for k in ("nb_length_m", "nb_width_m")),
+    )  # (F, K, T, 4, 2)
     with np.errstate(invalid="ignore"):
         hit = boxes_overlap(ego[:, None], others)  # (F, K, T); NaN padding never overlaps
     hit &= (bearing_deg(frames) < 150)[..., None]
@@ -205,7 +213,8 @@ def ping_pong_times(changes: list[tuple[float, int, int]], window_s: float) -> l
 
 def _run_exceeds(condition: np.ndarray, t: np.ndarray, duration_s: float) -> list[int]:
     """Frames where `condition` has held continuously for more than `duration_s` (first frame of each run)."""
-    out, start = [], None
+    out: list[int] = []
+    start = None
     for i, c in enumerate(condition):
         if not c:
             start = None
@@ -226,16 +235,24 @@ def backward_progress(frames: Frames, dt_s: float, window_s: float = 1.0) -> np.
     return np.maximum(-window, 0.0)
 
 
-def autonomy_triggers(frames: Frames, dt_s: float, config: MetricsConfig, ttc: np.ndarray | None = None) -> list[tuple[float, str]]:
+def autonomy_triggers(
+    frames: Frames, dt_s: float, config: MetricsConfig, ttc: np.ndarray | None = None
+) -> list[tuple[float, str]]:
     """Every (time s, kind) at which METRICS.md's safety driver would intervene, in time order."""
     t = frames["t_s"]
     if ttc is None:
         ttc = time_to_collision(frames, config)
     triggers: list[tuple[float, str]] = []
     off_centre = np.abs(frames["target_lane_offset_m"]) > config.lane_keeping_offset_m
-    triggers += [(float(t[i]), "lane_keeping") for i in _run_exceeds(off_centre, t, config.lane_keeping_grace_s)]
+    triggers += [
+        (float(t[i]), "lane_keeping") for i in _run_exceeds(off_centre, t, config.lane_keeping_grace_s)
+    ]
     triggers += [(float(t[i]), "imminent_collision") for i in np.flatnonzero(ttc < config.imminent_ttc_s)]
-    departure = ~frames["on_road"] | (np.abs(frames["heading_error_rad"]) > math.pi / 2) | (backward_progress(frames, dt_s) >= 2.0)
+    departure = (
+        ~frames["on_road"]
+        | (np.abs(frames["heading_error_rad"]) > math.pi / 2)
+        | (backward_progress(frames, dt_s) >= 2.0)
+    )
     triggers += [(float(t[i]), "road_departure") for i in np.flatnonzero(departure)]
     pings = ping_pong_times(lane_changes(frames), config.ping_pong_s)
     triggers += [(b, "erratic_lateral") for a, b in zip(pings, pings[1:]) if b - a <= config.erratic_window_s]
@@ -267,7 +284,13 @@ def count_interventions(triggers: list[tuple[float, str]], hold_s: float) -> lis
 def collision_details(frames: Frames, config: MetricsConfig) -> dict[str, Any]:
     """Collision, at-fault and severity, judged on the frame before contact (METRICS.md, after nuPlan)."""
     crashed = np.flatnonzero(frames["crashed"])
-    none = {"collision": False, "at_fault_collision": False, "collision_kind": "", "collision_severity_mps": math.nan, "severe_collision": False}
+    none = {
+        "collision": False,
+        "at_fault_collision": False,
+        "collision_kind": "",
+        "collision_severity_mps": math.nan,
+        "severe_collision": False,
+    }
     if not len(crashed):
         return none
     c = int(crashed[0])
@@ -281,8 +304,12 @@ def collision_details(frames: Frames, config: MetricsConfig) -> dict[str, Any]:
     bearing = bearing_deg(frames)[frame, k]
     kind = "front" if bearing <= 30 else "rear" if bearing >= 150 else "lateral"
     partner_speed = frames["nb_speed_mps"][frame, k]
-    ego_velocity = frames["speed_mps"][frame] * np.array([math.cos(frames["heading_rad"][frame]), math.sin(frames["heading_rad"][frame])])
-    partner_velocity = partner_speed * np.array([math.cos(frames["nb_heading_rad"][frame, k]), math.sin(frames["nb_heading_rad"][frame, k])])
+    ego_velocity = frames["speed_mps"][frame] * np.array(
+        [math.cos(frames["heading_rad"][frame]), math.sin(frames["heading_rad"][frame])]
+    )
+    partner_velocity = partner_speed * np.array(
+        [math.cos(frames["nb_heading_rad"][frame, k]), math.sin(frames["nb_heading_rad"][frame, k])]
+    )
     severity = float(np.linalg.norm(ego_velocity - partner_velocity))
     at_fault = (
         kind == "front"
@@ -331,7 +358,7 @@ def episode_metrics(
     """One episode's metrics (METRICS.md) from its frame recording.
 
     Args:
-        frames: the per-frame arrays of `drive.frames.FrameRecorder`.
+        frames: the per-frame arrays of `drive.sim.frames.FrameRecorder`.
         dt_s: seconds between frames.
         episode_duration_s: the scenario's full episode length (for completion); None where the road's end
             ends the episode, and completion is then the progress ratio.
@@ -347,7 +374,11 @@ def episode_metrics(
     headway = time_headway(frames)
     collision = collision_details(frames, config)
     distance_m = float(frames["ds_m"].sum())
-    progress = 1.0 if not reference_distance_m or reference_distance_m <= 0 else min(1.0, max(0.0, distance_m / reference_distance_m))
+    progress = (
+        1.0
+        if not reference_distance_m or reference_distance_m <= 0
+        else min(1.0, max(0.0, distance_m / reference_distance_m))
+    )
     excess = np.maximum(0.0, frames["speed_mps"] - frames["speed_limit_mps"]).sum() * dt_s
     speed_compliance = max(0.0, 1.0 - excess / (config.speed_excess_norm_mps * elapsed_s))
     signals = comfort_signals(frames, config)
@@ -461,9 +492,25 @@ MEANS: dict[str, str] = {
 # Where a higher value is better; used to mark the better policy and to read gates.
 HIGHER_IS_BETTER: dict[str, bool] = {
     **{name: name in ("ttc_pass_rate", "making_progress_rate", "comfort_rate") for name in RATES},
-    **{name: name in ("return_mean", "score", "score_graded", "driving_score", "mean_speed_mps", "speed_vs_traffic",
-                      "progress_ratio", "completion", "speed_compliance", "direction_multiplier", "min_ttc_s",
-                      "min_headway_s", "comfort_pct") for name in MEANS},
+    **{
+        name: name
+        in (
+            "return_mean",
+            "score",
+            "score_graded",
+            "driving_score",
+            "mean_speed_mps",
+            "speed_vs_traffic",
+            "progress_ratio",
+            "completion",
+            "speed_compliance",
+            "direction_multiplier",
+            "min_ttc_s",
+            "min_headway_s",
+            "comfort_pct",
+        )
+        for name in MEANS
+    },
     "autonomy_pct": True,
     "autonomy_takeover_pct": True,
     "collisions_per_1000_km": False,
@@ -473,7 +520,9 @@ HIGHER_IS_BETTER: dict[str, bool] = {
 
 def _autonomy(rows: list[dict[str, Any]], hold_s: float) -> float:
     elapsed = sum(r["elapsed_s"] for r in rows)
-    return 100.0 * (1.0 - sum(r["interventions"] for r in rows) * hold_s / elapsed) if elapsed > 0 else math.nan
+    return (
+        100.0 * (1.0 - sum(r["interventions"] for r in rows) * hold_s / elapsed) if elapsed > 0 else math.nan
+    )
 
 
 def summarize_policy(
@@ -500,14 +549,21 @@ def summarize_policy(
         values = np.array([r[column] for r in rows], dtype=float)
         out[name] = float(values.mean()) if n else math.nan
         out[f"{name}_ci"] = list(bootstrap_interval(values, rng=rng))
-    out["return_ci"] = out.pop("return_mean_ci")
     total_km = sum(r["distance_m"] for r in rows) / 1000.0
     interventions = sum(r["interventions"] for r in rows)
     out["distance_km"] = total_km
-    out["collisions_per_1000_km"] = 1000.0 * sum(r["collision"] for r in rows) / total_km if total_km > 0 else math.nan
+    out["collisions_per_1000_km"] = (
+        1000.0 * sum(r["collision"] for r in rows) / total_km if total_km > 0 else math.nan
+    )
     out["autonomy_pct"] = _autonomy(rows, config.intervention_s)
-    resamples = [_autonomy([rows[i] for i in rng.integers(0, n, n)], config.intervention_s) for _ in range(500)] if n else []
-    out["autonomy_pct_ci"] = [float(np.quantile(resamples, 0.025)), float(np.quantile(resamples, 0.975))] if n else [math.nan] * 2
+    resamples = (
+        [_autonomy([rows[i] for i in rng.integers(0, n, n)], config.intervention_s) for _ in range(500)]
+        if n
+        else []
+    )
+    out["autonomy_pct_ci"] = (
+        [float(np.quantile(resamples, 0.025)), float(np.quantile(resamples, 0.975))] if n else [math.nan] * 2
+    )
     out["interventions"] = interventions
     out["interventions_per_100_km"] = 100.0 * interventions / total_km if total_km > 0 else math.nan
     out["km_per_intervention"] = total_km / interventions if interventions else None
@@ -518,18 +574,35 @@ def summarize_policy(
     return out
 
 
-def paired_differences(rows: list[dict[str, Any]], baseline: list[dict[str, Any]], rng: np.random.Generator) -> dict[str, Any]:
+def paired_differences(
+    rows: list[dict[str, Any]], baseline: list[dict[str, Any]], rng: np.random.Generator
+) -> dict[str, Any]:
     """Per-seed differences to a baseline policy on the same seeds, with bootstrap intervals over seeds."""
     base = {r["seed"]: r for r in baseline}
     out: dict[str, Any] = {}
-    for metric in ("score", "return", "collision", "at_fault_collision", "mean_speed_mps", "min_ttc_s", "comfort_pct"):
-        diffs = np.array([float(r[metric]) - float(base[r["seed"]][metric]) for r in rows if r["seed"] in base])
+    for metric in (
+        "score",
+        "return",
+        "collision",
+        "at_fault_collision",
+        "mean_speed_mps",
+        "min_ttc_s",
+        "comfort_pct",
+    ):
+        diffs = np.array(
+            [float(r[metric]) - float(base[r["seed"]][metric]) for r in rows if r["seed"] in base]
+        )
         out[f"{metric}_diff"] = float(diffs.mean()) if len(diffs) else math.nan
         out[f"{metric}_diff_ci"] = list(bootstrap_interval(diffs, rng=rng))
     return out
 
 
-def summarize_report(meta: dict[str, Any], parts: dict[str, dict[str, list[dict[str, Any]]]], config: MetricsConfig, seed: int = 0) -> dict[str, Any]:
+def summarize_report(
+    meta: dict[str, Any],
+    parts: dict[str, dict[str, list[dict[str, Any]]]],
+    config: MetricsConfig,
+    seed: int = 0,
+) -> dict[str, Any]:
     """summary.json's content: `meta`, then per policy its pooled metrics and paired differences to the first.
 
     Args:
@@ -541,11 +614,13 @@ def summarize_report(meta: dict[str, Any], parts: dict[str, dict[str, list[dict[
     for label in labels:
         counting, takeover = parts[label].get("counting"), parts[label].get("takeover")
         main = counting or takeover
+        assert main is not None, f"{label} has no episodes"
         summary = summarize_policy(main, rng=rng, config=config, takeover_rows=takeover if counting else None)
         if not counting:
             summary["autonomy_takeover_pct"] = summary["autonomy_pct"]
         if label != labels[0]:
             base = parts[labels[0]].get("counting") or parts[labels[0]].get("takeover")
+            assert base is not None, f"{labels[0]} has no episodes"
             summary["paired_vs"] = labels[0]
             summary.update({f"paired_{k}": v for k, v in paired_differences(main, base, rng).items()})
         policies[label] = summary

@@ -8,6 +8,7 @@ skips every stage whose key matches, and a killed run resumes inside the first u
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -22,7 +23,8 @@ from typing import Any
 import drive
 from drive.envs import ScenarioConfig
 from drive.experts import expert_settings
-from drive.runs import identity, provenance, write_json, write_text
+from drive.policies import Algorithm
+from drive.runs import copy_tree, identity, provenance, write_json, write_text
 
 logger = logging.getLogger(__name__)
 
@@ -53,13 +55,17 @@ class PipelineConfig:
         try:
             data = tomllib.loads(Path(path).read_text())
         except FileNotFoundError:
-            raise FileNotFoundError(f"no pipeline config at {path}: see configs/ for quick.toml and full.toml") from None
+            raise FileNotFoundError(
+                f"no pipeline config at {path}: see configs/ for quick.toml and full.toml"
+            ) from None
         except tomllib.TOMLDecodeError as error:
             raise ValueError(f"{path} is not valid TOML ({error})") from None
         known = {f for f in cls.__dataclass_fields__ if f != "source"}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"{path}: unknown section or key {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+            raise ValueError(
+                f"{path}: unknown section or key {', '.join(unknown)} (known: {', '.join(sorted(known))})"
+            )
         if "name" not in data or "scenario" not in data:
             raise ValueError(f"{path} needs a name and a [scenario] table")
         ScenarioConfig(**data["scenario"])  # validates the scenario now, with its own message
@@ -68,7 +74,9 @@ class PipelineConfig:
                 raise ValueError(f"{path}: {section} must be a table, [{section}], not a value")
             unknown = sorted(set(data.get(section, {})) - allowed)
             if unknown:
-                raise ValueError(f"{path}: unknown key {', '.join(unknown)} in [{section}] (known: {', '.join(sorted(allowed))})")
+                raise ValueError(
+                    f"{path}: unknown key {', '.join(unknown)} in [{section}] (known: {', '.join(sorted(allowed))})"
+                )
         return cls(**data, source=Path(path))
 
     def to_dict(self) -> dict[str, Any]:
@@ -77,8 +85,21 @@ class PipelineConfig:
 
 # Fields that say where a stage reads and writes, or how fast it runs, not what it produces: paths under the
 # run folder are covered by the inputs' keys.
-_NOT_SETTINGS = ("out", "init", "dataset", "demo_dataset", "n_workers", "n_eval_workers", "backend", "ray_address",
-                 "resume", "overwrite", "commit_every", "reference_cache", "progress")
+_NOT_SETTINGS = (
+    "out",
+    "init",
+    "dataset",
+    "demo_dataset",
+    "n_workers",
+    "n_eval_workers",
+    "backend",
+    "ray_address",
+    "resume",
+    "overwrite",
+    "commit_every",
+    "reference_cache",
+    "progress",
+)
 
 
 def _settings(config: Any) -> dict[str, Any]:
@@ -97,22 +118,46 @@ def _section_keys() -> dict[str, set[str]]:
     from drive.finetune import FinetuneConfig
 
     fields = lambda config, *set_here: set(config.__dataclass_fields__) - set(set_here)
-    tuning = fields(FinetuneConfig, "algorithm", "scenario", "init", "out", "seed", "n_eval_workers", "overwrite", "progress")
+    tuning = fields(
+        FinetuneConfig,
+        "algorithm",
+        "scenario",
+        "init",
+        "out",
+        "seed",
+        "n_eval_workers",
+        "overwrite",
+        "progress",
+    )
     return {
         "collect": {"expert", "episodes", "action_noise"},
         "bc": fields(FitConfig, "seed"),
-        "dagger": fields(DAggerConfig, "scenario", "expert", "init", "dataset", "out", "fit", "n_workers", "overwrite",
-                         "progress"),
+        "dagger": fields(
+            DAggerConfig,
+            "scenario",
+            "expert",
+            "init",
+            "dataset",
+            "out",
+            "fit",
+            "n_workers",
+            "overwrite",
+            "progress",
+        ),
         "ppo": tuning | {"init"},
         "continuous": {"enabled", "expert", "episodes", "action_noise"},
         "sac": tuning,
         "scratch": {"ppo", "sac"},
-        "eval": fields(EvalConfig, "scenario", "policies", "out", "n_workers", "overwrite", "reference_cache", "progress"),
+        "eval": fields(
+            EvalConfig, "scenario", "policies", "out", "n_workers", "overwrite", "reference_cache", "progress"
+        ),
     }
 
 
 def _key(settings: dict[str, Any], inputs: list[str]) -> str:
-    blob = json.dumps({"settings": settings, "inputs": inputs, "drive": drive.__version__}, sort_keys=True, default=str)
+    blob = json.dumps(
+        {"settings": settings, "inputs": inputs, "drive": drive.__version__}, sort_keys=True, default=str
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -128,7 +173,9 @@ class _Runner:
     def folder(self, name: str) -> Path:
         return self.root / "stages" / name
 
-    def stage(self, name: str, settings: dict[str, Any], inputs: list[str], run: Callable[[Path, bool], None]) -> Path:
+    def stage(
+        self, name: str, settings: dict[str, Any], inputs: list[str], run: Callable[[Path, bool], object]
+    ) -> Path:
         out = self.folder(name)
         key = _key(settings, [self.keys[i] for i in inputs])
         self.keys[name] = key
@@ -138,7 +185,9 @@ class _Runner:
             self.skipped.append(name)
             return out
         started = self.root / "stages" / f".{name}.key"
-        resume = started.is_file() and started.read_text() == key  # same stage, killed part-way: let it resume
+        resume = (
+            started.is_file() and started.read_text() == key
+        )  # same stage, killed part-way: let it resume
         if not resume and out.exists():
             shutil.rmtree(out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -147,7 +196,9 @@ class _Runner:
         start = time.perf_counter()
         run(out, resume)
         self.timings[name] = time.perf_counter() - start
-        write_json(record, {"key": key, "settings": settings, "inputs": inputs, "seconds": self.timings[name]})
+        write_json(
+            record, {"key": key, "settings": settings, "inputs": inputs, "seconds": self.timings[name]}
+        )
         started.unlink()
         return out
 
@@ -157,17 +208,19 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     from drive.bc import BCConfig, FitConfig, train_bc
     from drive.collect import CollectConfig, collect
     from drive.dagger import CLASS_BALANCE, DAggerConfig, run_dagger
-    from drive.evaluate import EvalConfig, evaluate
+    from drive.evaluate import EvalConfig
     from drive.finetune import FinetuneConfig, finetune
     from drive.report import compare_reports
 
     ppo_settings = dict(config.ppo)
     ppo_init = ppo_settings.pop("init", "dagger")
     if ppo_init not in ("bc", "dagger"):
-        raise ValueError(f"[ppo] init = {ppo_init!r}: use \"bc\" or \"dagger\", the policy PPO starts from")
+        raise ValueError(f'[ppo] init = {ppo_init!r}: use "bc" or "dagger", the policy PPO starts from')
     root = Path(root or Path("runs") / config.name)
     root.mkdir(parents=True, exist_ok=True)
-    write_json(root / "config.json", {"config": config.to_dict(), "source": str(config.source), **provenance()})
+    write_json(
+        root / "config.json", {"config": config.to_dict(), "source": str(config.source), **provenance()}
+    )
     scenario = ScenarioConfig(**config.scenario)
     continuous = scenario.replace(action="continuous")
     runner = _Runner(root)
@@ -175,40 +228,81 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     fit = lambda section: FitConfig(seed=config.seed, **section)
 
     def collect_stage(name: str, expert: str, on: ScenarioConfig, settings: dict[str, Any]) -> Path:
-        collection = CollectConfig(scenario=on, expert=expert, n_episodes=settings["episodes"], seed=config.seed,
-                                   action_noise=settings.get("action_noise", 0.0), out=runner.folder(name) / "dataset",
-                                   n_workers=workers, progress=progress)
+        collection = CollectConfig(
+            scenario=on,
+            expert=expert,
+            n_episodes=settings["episodes"],
+            seed=config.seed,
+            action_noise=settings.get("action_noise", 0.0),
+            out=runner.folder(name) / "dataset",
+            n_workers=workers,
+            progress=progress,
+        )
         # The expert's thresholds are part of the key: a retuned expert recollects.
-        return runner.stage(name, {**_settings(collection), "expert_settings": expert_settings(expert, on)}, [],
-                            lambda out, resume: collect(replace(collection, resume=resume and collection.out.exists())))
+        return runner.stage(
+            name,
+            {**_settings(collection), "expert_settings": expert_settings(expert, on)},
+            [],
+            lambda out, resume: collect(replace(collection, resume=resume and collection.out.exists())),
+        )
 
-    def finetune_stage(name: str, algorithm: str, on: ScenarioConfig, init_stage: str | None,
-                       settings: dict[str, Any]) -> Path:
+    def finetune_stage(
+        name: str, algorithm: Algorithm, on: ScenarioConfig, init_stage: str | None, settings: dict[str, Any]
+    ) -> Path:
         """Fine-tune the policy of stage `init_stage`, or train from scratch when it is None."""
         extra = {"critic_warmup_steps": 0, "kl_weight": 0.0} if init_stage is None else {}
         init = runner.folder(init_stage) / "policy" if init_stage else None
-        tuning = FinetuneConfig(algorithm=algorithm, scenario=on, init=init, out=runner.folder(name) / "policy",
-                                seed=config.seed, n_eval_workers=workers, progress=progress, **{**settings, **extra})
+        tuning = FinetuneConfig(
+            algorithm=algorithm,
+            scenario=on,
+            init=init,
+            out=runner.folder(name) / "policy",
+            seed=config.seed,
+            n_eval_workers=workers,
+            progress=progress,
+            **{**settings, **extra},
+        )
         inputs = [init_stage] if init_stage else []
         return runner.stage(name, _settings(tuning), inputs, lambda out, resume: finetune(tuning))
 
     teacher = config.collect.get("expert", "rule")
     collect_stage("collect", teacher, scenario, config.collect)
-    cloning = BCConfig(dataset=runner.folder("collect") / "dataset", out=runner.folder("bc") / "policy", fit=fit(config.bc),
-                       progress=progress)
-    bc = runner.stage("bc", _settings(cloning), ["collect"], lambda out, resume: train_bc(replace(cloning, resume=resume)))
-    aggregation = DAggerConfig(scenario=scenario, expert=teacher, init=bc / "policy", out=runner.folder("dagger") / "policy",
-                               fit=fit({"class_balance": CLASS_BALANCE, **config.bc}), n_workers=workers, progress=progress,
-                               **config.dagger)
+    cloning = BCConfig(
+        dataset=runner.folder("collect") / "dataset",
+        out=runner.folder("bc") / "policy",
+        fit=fit(config.bc),
+        progress=progress,
+    )
+    bc = runner.stage(
+        "bc", _settings(cloning), ["collect"], lambda out, resume: train_bc(replace(cloning, resume=resume))
+    )
+    aggregation = DAggerConfig(
+        scenario=scenario,
+        expert=teacher,
+        init=bc / "policy",
+        out=runner.folder("dagger") / "policy",
+        fit=fit({"class_balance": CLASS_BALANCE, **config.bc}),
+        n_workers=workers,
+        progress=progress,
+        **config.dagger,
+    )
     # The labeller's thresholds are part of the key: a retuned expert relabels.
-    dagger = runner.stage("dagger", {**_settings(aggregation), "expert_settings": expert_settings(teacher, scenario)}, ["bc"],
-                          lambda out, resume: run_dagger(aggregation))
+    dagger = runner.stage(
+        "dagger",
+        {**_settings(aggregation), "expert_settings": expert_settings(teacher, scenario)},
+        ["bc"],
+        lambda out, resume: run_dagger(aggregation),
+    )
     ppo = finetune_stage("ppo-finetune", "ppo", scenario, ppo_init, ppo_settings)
     # Evaluated as LABEL=PATH, so reports name policies by their role.
-    policies: dict[str, list[str]] = {"discrete": [
-        teacher, f"bc={bc / 'policy'}", f"dagger={dagger / 'policy'}",
-        f"ppo-finetuned={ppo / 'policy'}",
-    ]}
+    policies: dict[str, list[str]] = {
+        "discrete": [
+            teacher,
+            f"bc={bc / 'policy'}",
+            f"dagger={dagger / 'policy'}",
+            f"ppo-finetuned={ppo / 'policy'}",
+        ]
+    }
     if config.scratch.get("ppo", True):
         scratch = finetune_stage("ppo-scratch", "ppo", scenario, None, ppo_settings)
         policies["discrete"].append(f"ppo-scratch={scratch / 'policy'}")
@@ -218,36 +312,71 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         if "action_noise" in config.continuous:
             settings["action_noise"] = config.continuous["action_noise"]
         collect_stage("collect-continuous", expert, continuous, settings)
-        actor_cloning = BCConfig(dataset=runner.folder("collect-continuous") / "dataset",
-                                 out=runner.folder("bc-continuous") / "policy", algorithm="sac", fit=fit(config.bc),
-                                 progress=progress)
-        cont_bc = runner.stage("bc-continuous", _settings(actor_cloning), ["collect-continuous"],
-                               lambda out, resume: train_bc(replace(actor_cloning, resume=resume)))
+        actor_cloning = BCConfig(
+            dataset=runner.folder("collect-continuous") / "dataset",
+            out=runner.folder("bc-continuous") / "policy",
+            algorithm="sac",
+            fit=fit(config.bc),
+            progress=progress,
+        )
+        cont_bc = runner.stage(
+            "bc-continuous",
+            _settings(actor_cloning),
+            ["collect-continuous"],
+            lambda out, resume: train_bc(replace(actor_cloning, resume=resume)),
+        )
         sac = finetune_stage("sac-finetune", "sac", continuous, "bc-continuous", config.sac)
-        policies["continuous"] = [expert, f"bc-continuous={cont_bc / 'policy'}", f"sac-finetuned={sac / 'policy'}"]
+        policies["continuous"] = [
+            expert,
+            f"bc-continuous={cont_bc / 'policy'}",
+            f"sac-finetuned={sac / 'policy'}",
+        ]
         if config.scratch.get("sac", True):
-            sac_scratch = finetune_stage("sac-scratch", "sac", continuous, None, {**config.sac, "demo_ratio": 0.0})
+            sac_scratch = finetune_stage(
+                "sac-scratch", "sac", continuous, None, {**config.sac, "demo_ratio": 0.0}
+            )
             policies["continuous"].append(f"sac-scratch={sac_scratch / 'policy'}")
 
     reports = []
     for track, specs in policies.items():
         name = f"eval-{track}"
-        evaluation = EvalConfig(scenario=scenario if track == "discrete" else continuous, policies=tuple(specs),
-                                out=runner.folder(name) / "report", n_workers=workers, progress=progress, **config.eval)
+        evaluation = EvalConfig(
+            scenario=scenario if track == "discrete" else continuous,
+            policies=tuple(specs),
+            out=runner.folder(name) / "report",
+            n_workers=workers,
+            progress=progress,
+            **config.eval,
+        )
         inputs = [stage for stage in runner.keys if stage not in ("collect", "collect-continuous")]
-        report = runner.stage(name, _settings(evaluation), inputs,
-                              lambda out, resume: evaluate(replace(evaluation, overwrite=not resume)))
+        report = runner.stage(
+            name, _settings(evaluation), inputs, functools.partial(_evaluate_stage, evaluation)
+        )
         reports.append(report / "report")
     final = root / "report"
     if len(reports) > 1:
         compare_reports(reports, final, overwrite=True, across_action_kinds=True)
     else:
-        _copy_report(reports[0], final)
+        copy_tree(reports[0], final)
     specs = [spec for track in policies.values() for spec in track]
     write_text(root / HEADLINE_FILE, headline_table(json.loads((final / "summary.json").read_text()), specs))
-    write_json(root / "pipeline.json", {"stages": runner.keys, "seconds": runner.timings, "skipped": runner.skipped,
-                                        "report": str(final), "headline": str(root / HEADLINE_FILE)})
+    write_json(
+        root / "pipeline.json",
+        {
+            "stages": runner.keys,
+            "seconds": runner.timings,
+            "skipped": runner.skipped,
+            "report": str(final),
+            "headline": str(root / HEADLINE_FILE),
+        },
+    )
     return final
+
+
+def _evaluate_stage(evaluation: Any, out: Path, resume: bool) -> None:
+    from drive.evaluate import evaluate
+
+    evaluate(replace(evaluation, overwrite=not resume))
 
 
 def _environment_steps(spec: str) -> str:
@@ -269,8 +398,9 @@ def _environment_steps(spec: str) -> str:
 
 def headline_table(summary: dict[str, Any], specs: list[str]) -> str:
     """The headline results as Markdown: every policy on the same held-out seeds, each figure with its 95% interval."""
+
     def cell(stats: dict[str, Any], key: str, scale: float = 1.0, unit: str = "", digits: int = 2) -> str:
-        low, high = stats[f"{key.removesuffix('_mean')}_ci"]
+        low, high = stats[f"{key}_ci"]
         return f"{scale * stats[key]:.{digits}f}{unit} [{scale * low:.{digits}f}, {scale * high:.{digits}f}]"
 
     first, last = summary["seeds"]
@@ -284,18 +414,10 @@ def headline_table(summary: dict[str, Any], specs: list[str]) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for spec, (label, stats) in zip(specs, summary["policies"].items(), strict=True):
-        lines.append(f"| {label} | {_environment_steps(spec)} | {cell(stats, 'collision_rate', 100, '%', 1)} | "
-                     f"{cell(stats, 'return_mean')} | "
-                     f"{cell(stats, 'score', digits=3)} | {cell(stats, 'autonomy_pct', unit='%', digits=1)} | "
-                     f"{cell(stats, 'comfort_pct', unit='%', digits=1)} |")
+        lines.append(
+            f"| {label} | {_environment_steps(spec)} | {cell(stats, 'collision_rate', 100, '%', 1)} | "
+            f"{cell(stats, 'return_mean')} | "
+            f"{cell(stats, 'score', digits=3)} | {cell(stats, 'autonomy_pct', unit='%', digits=1)} | "
+            f"{cell(stats, 'comfort_pct', unit='%', digits=1)} |"
+        )
     return "\n".join(lines) + "\n"
-
-
-def _copy_report(source: Path, target: Path) -> None:
-    partial = target.with_name(f".{target.name}.partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    shutil.copytree(source, partial)
-    if target.exists():
-        shutil.rmtree(target)
-    partial.replace(target)

@@ -2,12 +2,13 @@
 
 A policy drive trains is a folder with `model.zip` (an SB3 PPO or SAC zip that `PPO.load` / `SAC.load`
 open) and `model_card.json` (what it was trained on, and how). `new_model` builds the same network for
-BC and for PPO/SAC, so fine-tuning loads BC's weights through `state_dict`. This module is the only one
-that knows SB3's save format; every stage loads policies through `load_model` / `PolicySource`.
+BC and for PPO/SAC, so fine-tuning loads BC's weights through `state_dict`. `ALGORITHMS` says what each
+algorithm is to drive. This module is the only one that reads and writes SB3 zips and model cards.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
@@ -18,8 +19,9 @@ from typing import Any, Literal
 
 import gymnasium as gym
 
-from drive.envs import ScenarioConfig
+from drive.envs import ActionKind, ObservationKind, ScenarioConfig
 from drive.rollout import ExpertSource
+from drive.runs import install, provenance, write_atomically, write_json
 from drive.seeding import global_generators_kept
 
 logger = logging.getLogger(__name__)
@@ -31,6 +33,61 @@ CARD_FILE = "model_card.json"
 
 class PolicyError(ValueError):
     """A policy that cannot be loaded or does not fit the scenario; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    """What drive needs to know of one SB3 algorithm to pretrain, fine-tune and save it."""
+
+    sb3_class: str
+    """The class in stable_baselines3 whose `load` opens the policy."""
+    actions: tuple[ActionKind, ...]
+    """Action kinds it can drive."""
+    critic_head: str
+    """`net_arch` key of its value (vf) or Q (qf) head."""
+    actor: str
+    """Attribute of the model holding the network that acts: BC fits it, fine-tuning copies it."""
+    bc_loss: Literal["likelihood", "beta_nll"]
+    """How BC fits the actor: plain likelihood, or beta-NLL for a state-dependent std (see drive.bc)."""
+    pull: Literal["kl", "action_distance"]
+    """Fine-tuning's regulariser toward the pretrained actor (see drive.finetune)."""
+    off_policy: bool
+    """Learns from a replay buffer, which demonstrations can seed."""
+
+
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    "ppo": AlgorithmSpec(
+        "PPO", ("discrete", "continuous"), "vf", "policy", "likelihood", "kl", off_policy=False
+    ),
+    "sac": AlgorithmSpec(
+        "SAC", ("continuous",), "qf", "actor", "beta_nll", "action_distance", off_policy=True
+    ),
+}
+
+
+def sb3_class(name: str) -> Any:
+    """The stable_baselines3 class called `name` (PPO, SAC, ...)."""
+    import stable_baselines3
+
+    return getattr(stable_baselines3, name)
+
+
+def check_algorithm_fits(algorithm: str, scenario: ScenarioConfig) -> None:
+    """Raise PolicyError naming what to do when `algorithm` is unknown or cannot act on `scenario`."""
+    if algorithm not in ALGORITHMS:
+        raise PolicyError(f"unknown algorithm {algorithm!r}: use one of {', '.join(ALGORITHMS)}")
+    actions = ALGORITHMS[algorithm].actions
+    if scenario.action not in actions:
+        fitting = [name for name, spec in ALGORITHMS.items() if scenario.action in spec.actions]
+        raise PolicyError(
+            f"{algorithm.upper()} needs {' or '.join(actions)} actions, and the scenario has {scenario.action} "
+            f"ones: pass --action {actions[0]}, or use {' or '.join(fitting)}"
+        )
+
+
+def actor_network(model: Any, algorithm: str) -> Any:
+    """The torch module of `model` that acts (PPO's whole policy, SAC's actor)."""
+    return getattr(model, ALGORITHMS[algorithm].actor)
 
 
 # drive's networks are small: with rollout workers on the other cores, two intra-op threads made a gradient
@@ -46,7 +103,9 @@ def set_training_threads() -> int:
 
     value = os.environ.get(TORCH_THREADS_VARIABLE, "1")
     if not value.isdigit() or int(value) < 1:
-        raise PolicyError(f"{TORCH_THREADS_VARIABLE}={value!r} is not a thread count: set it to a whole number >= 1")
+        raise PolicyError(
+            f"{TORCH_THREADS_VARIABLE}={value!r} is not a thread count: set it to a whole number >= 1"
+        )
     torch.set_num_threads(int(value))
     return int(value)
 
@@ -73,7 +132,10 @@ def _ego_attention_class() -> type:
             super().__init__(observation_space, features_dim=2 * embed_dim)
             n_features = observation_space.shape[-1]
             self.embed = torch.nn.Sequential(
-                torch.nn.Linear(n_features, 64), torch.nn.ReLU(), torch.nn.Linear(64, embed_dim), torch.nn.ReLU()
+                torch.nn.Linear(n_features, 64),
+                torch.nn.ReLU(),
+                torch.nn.Linear(64, embed_dim),
+                torch.nn.ReLU(),
             )
             self.attention = torch.nn.MultiheadAttention(embed_dim, n_heads, batch_first=True)
 
@@ -101,16 +163,23 @@ def _pilotnet_class() -> type:
             super().__init__(observation_space, features_dim)
             channels = observation_space.shape[0]
             self.cnn = torch.nn.Sequential(
-                torch.nn.Conv2d(channels, 24, 5, stride=2), torch.nn.ELU(),
-                torch.nn.Conv2d(24, 36, 5, stride=2), torch.nn.ELU(),
-                torch.nn.Conv2d(36, 48, 5, stride=2), torch.nn.ELU(),
-                torch.nn.Conv2d(48, 64, 3), torch.nn.ELU(),
-                torch.nn.Conv2d(64, 64, 3), torch.nn.ELU(),
+                torch.nn.Conv2d(channels, 24, 5, stride=2),
+                torch.nn.ELU(),
+                torch.nn.Conv2d(24, 36, 5, stride=2),
+                torch.nn.ELU(),
+                torch.nn.Conv2d(36, 48, 5, stride=2),
+                torch.nn.ELU(),
+                torch.nn.Conv2d(48, 64, 3),
+                torch.nn.ELU(),
+                torch.nn.Conv2d(64, 64, 3),
+                torch.nn.ELU(),
                 torch.nn.Flatten(),
             )
             with torch.no_grad():
                 flat = self.cnn(torch.zeros(1, *observation_space.shape)).shape[1]
-            self.head = torch.nn.Sequential(torch.nn.Linear(flat, 100), torch.nn.ELU(), torch.nn.Linear(100, features_dim), torch.nn.ELU())
+            self.head = torch.nn.Sequential(
+                torch.nn.Linear(flat, 100), torch.nn.ELU(), torch.nn.Linear(100, features_dim), torch.nn.ELU()
+            )
 
         def forward(self, observations: torch.Tensor) -> torch.Tensor:
             # SB3 has scaled uint8 images to [0, 1]; centre them as PilotNet's normalisation layer does.
@@ -119,7 +188,9 @@ def _pilotnet_class() -> type:
     return PilotNet
 
 
-def policy_kwargs(scenario: ScenarioConfig, algorithm: Algorithm, network: Network = "attention") -> dict[str, Any]:
+def policy_kwargs(
+    scenario: ScenarioConfig, algorithm: Algorithm, network: Network = "attention"
+) -> dict[str, Any]:
     """The network spec shared by BC, DAgger and fine-tuning for a scenario and algorithm.
 
     Images get PilotNet; kinematics get ego-attention ("attention") or a plain MLP on the flattened rows ("mlp").
@@ -132,43 +203,91 @@ def policy_kwargs(scenario: ScenarioConfig, algorithm: Algorithm, network: Netwo
         head = [10]
         # ELU in the head too, as in PilotNet: SB3's default tanh saturates on the unbounded ELU features
         # within the first epoch, and the policy then predicts the majority action whatever it sees.
-        kwargs = {"features_extractor_class": _pilotnet_class(), "normalize_images": True, "activation_fn": torch.nn.ELU}
+        kwargs = {
+            "features_extractor_class": _pilotnet_class(),
+            "normalize_images": True,
+            "activation_fn": torch.nn.ELU,
+        }
     elif network == "attention":
         kwargs = {"features_extractor_class": _ego_attention_class()}
-    if algorithm == "ppo":
-        kwargs["net_arch"] = {"pi": head, "vf": head}
-    else:
-        kwargs["net_arch"] = {"pi": head, "qf": head}
+    kwargs["net_arch"] = {"pi": head, ALGORITHMS[algorithm].critic_head: head}
     return kwargs
 
 
+def network_name(scenario: ScenarioConfig, network: Network) -> str:
+    """The network a model card names: PilotNet on images, else the kinematics network asked for."""
+    return "pilotnet" if scenario.observation == "image" else network
+
+
 def new_model(
-    scenario: ScenarioConfig, algorithm: Algorithm, env: gym.Env, *, seed: int, network: Network = "attention",
+    scenario: ScenarioConfig,
+    algorithm: Algorithm,
+    env: gym.Env,
+    *,
+    seed: int,
+    network: Network = "attention",
+    for_bc: bool = False,
     **algorithm_kwargs: Any,
 ) -> Any:
-    """A fresh SB3 PPO or SAC model with drive's network for `scenario`, on the CPU."""
-    if algorithm == "sac" and scenario.action != "continuous":
-        raise PolicyError("SAC needs continuous actions: use --action continuous, or PPO for meta-actions")
-    classes = _algorithm_classes()
+    """A fresh SB3 model of `algorithm` with drive's network for `scenario`, on the CPU.
+
+    `for_bc`: the model only carries a policy for behavioural cloning, so it gets no large replay buffer.
+    """
+    check_algorithm_fits(algorithm, scenario)
+    spec = ALGORITHMS[algorithm]
+    if for_bc and spec.off_policy:
+        algorithm_kwargs = {"buffer_size": 1_000, **algorithm_kwargs}
     policy = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
-    return classes[algorithm](policy, env, policy_kwargs=policy_kwargs(scenario, algorithm, network), seed=seed, device="cpu",
-                              verbose=0, **algorithm_kwargs)
+    return sb3_class(spec.sb3_class)(
+        policy,
+        env,
+        policy_kwargs=policy_kwargs(scenario, algorithm, network),
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        **algorithm_kwargs,
+    )
+
+
+def model_card(
+    kind: str, model: Any, scenario: ScenarioConfig, algorithm: str, network: str | None, **details: Any
+) -> dict[str, Any]:
+    """A policy's model card: what it is and acts on, the stage's `details` (data, training), and provenance."""
+    return {
+        "kind": kind,
+        "algorithm": algorithm,
+        "network": network,
+        "scenario": scenario.to_dict(),
+        "observation_space": str(model.observation_space),
+        "action_space": str(model.action_space),
+        **details,
+        **provenance(),
+    }
 
 
 def save_policy(model: Any, out: Path, card: dict[str, Any]) -> None:
     """Write `model.zip` and `model_card.json` into `out`, each atomically."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    partial = out / "model.partial.zip"
-    model.save(partial)
-    partial.replace(out / MODEL_FILE)
+    write_atomically(out / MODEL_FILE, model.save)
     write_card(out, card)
 
 
-def _algorithm_classes() -> dict[str, type]:
-    from stable_baselines3 import A2C, DQN, PPO, SAC, TD3
+def copy_policy(source: Path, target: Path, card: dict[str, Any] | None = None) -> None:
+    """Copy the policy folder `source`'s model into `target`, with `card` (default: source's card), atomically."""
+    target.mkdir(parents=True, exist_ok=True)
+    install(Path(source) / MODEL_FILE, target / MODEL_FILE)
+    write_card(target, card if card is not None else read_card(source))
 
-    return {"ppo": PPO, "sac": SAC, "dqn": DQN, "a2c": A2C, "td3": TD3}
+
+def save_replay_buffer(model: Any, path: Path) -> None:
+    """Write an off-policy model's replay buffer (SB3's pickle) atomically."""
+    write_atomically(Path(path), model.save_replay_buffer)
+
+
+def load_replay_buffer(model: Any, path: Path) -> None:
+    """Load a replay buffer written by `save_replay_buffer` into `model`."""
+    model.load_replay_buffer(Path(path))
 
 
 def model_path(path: Path) -> Path:
@@ -177,60 +296,97 @@ def model_path(path: Path) -> Path:
     if path.is_dir():
         path = path / MODEL_FILE
     if not path.is_file():
-        raise PolicyError(f"no policy at {path}: pass a drive policy folder (with {MODEL_FILE}) or an SB3 model zip")
+        raise PolicyError(
+            f"no policy at {path}: pass a drive policy folder (with {MODEL_FILE}) or an SB3 model zip"
+        )
     return path
 
 
+def policy_folder(path: Path) -> Path | None:
+    """The drive policy folder of a policy path (a folder, or the model zip inside one), or None for a bare zip."""
+    path = Path(path)
+    folder = path if path.is_dir() else path.parent
+    return folder if (folder / CARD_FILE).is_file() else None
+
+
 def read_card(path: Path) -> dict[str, Any]:
-    """The model card of a drive policy folder, or {} for a bare SB3 zip."""
-    card = Path(path) / CARD_FILE
-    return json.loads(card.read_text()) if Path(path).is_dir() and card.is_file() else {}
+    """The model card of a drive policy (its folder or its zip), or {} for a bare SB3 zip."""
+    folder = policy_folder(path)
+    return json.loads((folder / CARD_FILE).read_text()) if folder is not None else {}
 
 
 def write_card(path: Path, card: dict[str, Any]) -> None:
     """Write a model card next to its model, atomically."""
-    target = Path(path) / CARD_FILE
-    partial = target.with_suffix(".json.partial")
-    partial.write_text(json.dumps(card, indent=2, sort_keys=True, default=str) + "\n")
-    partial.replace(target)
+    write_json(Path(path) / CARD_FILE, card, sort_keys=True)
 
 
-def _algorithm_of(zip_path: Path, card: dict[str, Any]) -> str:
-    if card.get("algorithm"):
-        return str(card["algorithm"])
-    with zipfile.ZipFile(zip_path) as archive:  # SB3 zips name the policy class in their "data" entry
-        data = json.loads(archive.read("data"))
-    policy_class = str(data.get("policy_class", {}).get(":serialized:", "")) + json.dumps(data.get("policy_class", ""))
-    for name in ("sac", "td3", "dqn"):
-        if name in policy_class.lower():
+def _class_of(zip_path: Path, card: dict[str, Any]) -> str:
+    """The SB3 class that saved a zip: the card's algorithm, else the module its policy class was pickled from."""
+    if card.get("algorithm") in ALGORITHMS:
+        return ALGORITHMS[card["algorithm"]].sb3_class
+    import base64
+
+    try:
+        with zipfile.ZipFile(zip_path) as archive:
+            data = json.loads(archive.read("data"))
+        pickled = base64.b64decode(data["policy_class"][":serialized:"])
+    except (zipfile.BadZipFile, KeyError, ValueError, TypeError) as error:
+        raise PolicyError(
+            f"{zip_path} is not an SB3 model zip ({type(error).__name__}: {error}): pass a model saved by SB3"
+        ) from None
+    for name in ("SAC", "TD3", "DQN"):
+        if f"stable_baselines3.{name.lower()}".encode() in pickled:
             return name
-    return "ppo"
+    return "PPO"  # an ActorCriticPolicy, which PPO and A2C share
 
 
-def load_model(path: Path, device: str = "cpu") -> Any:
-    """Open a drive policy folder or an SB3 zip with its algorithm's `load` (PPO, SAC, DQN, A2C, TD3), leaving
-    the caller's global random generators as they were."""
+def load_model(path: Path, device: str = "cpu", *, env: Any = None) -> Any:
+    """Open a drive policy (folder or zip) or an SB3 zip with its algorithm's `load`.
+
+    Without `env` the caller's global random generators are left as they were. With `env` (a VecEnv, to train
+    further), SB3's own behaviour stands: `load` reseeds them and the env with the model's seed, so a resumed
+    training continues as SB3 resumes it."""
     zip_path = model_path(path)
-    card = read_card(Path(path))
-    name = _algorithm_of(zip_path, card)
-    classes = _algorithm_classes()
-    tried = [name] + [n for n in classes if n != name]
-    for candidate in tried:
+    name = _class_of(zip_path, read_card(Path(path)))
+    candidates = [name, "A2C"] if name == "PPO" else [name]
+    errors = []
+    for candidate in candidates:
         try:
-            with global_generators_kept():
-                return classes[candidate].load(zip_path, device=device)
-        except Exception as error:  # noqa: BLE001  (SB3 raises many kinds for a wrong class)
-            last = error
-    raise PolicyError(f"{zip_path} is not an SB3 model zip that PPO, SAC, DQN, A2C or TD3 can open ({last})")
+            with global_generators_kept() if env is None else contextlib.nullcontext():
+                return sb3_class(candidate).load(zip_path, env=env, device=device)
+        except Exception as error:  # noqa: BLE001  (SB3 raises many kinds for a zip it cannot open)
+            errors.append(f"{candidate}.load: {type(error).__name__}: {error}")
+    raise PolicyError(f"{zip_path} could not be opened ({'; '.join(errors)})")
 
 
-def check_fits(model: Any, env: gym.Env, what: str) -> None:
-    """Raise PolicyError naming both sides when the model's spaces differ from the env's."""
+def check_fits(
+    model: Any,
+    env: gym.Env,
+    what: str,
+    advice: str = "use it on the scenario it was trained for (see its model_card.json)",
+) -> None:
+    """Raise PolicyError naming both sides when the model's observation or action space is not the env's."""
     for kind in ("observation_space", "action_space"):
         mine, theirs = getattr(model, kind), getattr(env, kind)
-        if mine.shape != theirs.shape or type(mine) is not type(theirs) or getattr(mine, "n", None) != getattr(theirs, "n", None):
-            raise PolicyError(f"{what} expects {kind.replace('_', ' ')} {mine} but the scenario has {theirs}: "
-                              "evaluate it on the scenario it was trained for (see its model_card.json)")
+        if mine != theirs:
+            raise PolicyError(
+                f"{what} has {kind.replace('_', ' ')} {mine} but the scenario has {theirs}: {advice}"
+            )
+
+
+def policy_kinds(specs: list[str], algorithm: str | None = None) -> tuple[ActionKind, ObservationKind]:
+    """Default action and observation kinds for a command on these policies: the first one's (an expert's kind,
+    or a model card's scenario), else the first kind `algorithm` drives, else discrete kinematics."""
+    from drive.experts import EXPERTS
+
+    for spec in specs:
+        path = spec.split("=", 1)[-1]  # LABEL=PATH
+        if path in EXPERTS:
+            return EXPERTS[path].actions[0], "kinematics"
+        scenario = read_card(Path(path)).get("scenario")
+        if scenario:
+            return scenario.get("action", "discrete"), scenario.get("observation", "kinematics")
+    return (ALGORITHMS[algorithm].actions[0] if algorithm in ALGORITHMS else "discrete"), "kinematics"
 
 
 @dataclass(frozen=True)
@@ -256,7 +412,13 @@ class PolicySource:
     def label(self) -> str:
         if "=" in self.spec:
             return self.spec.split("=", 1)[0]
-        return self.path if self.is_expert else Path(self.path).stem if self.path.endswith(".zip") else Path(self.path).name
+        return (
+            self.path
+            if self.is_expert
+            else Path(self.path).stem
+            if self.path.endswith(".zip")
+            else Path(self.path).name
+        )
 
     def validate(self, scenario: ScenarioConfig) -> None:
         """Fail early, in the main process, with a one-line error."""

@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from drive.envs import traffic_settings
 from drive.metrics import HIGHER_IS_BETTER, MetricsConfig, summarize_report
-from drive.runs import write_json
+from drive.runs import open_run, write_json
 
 logger = logging.getLogger(__name__)
 
@@ -56,17 +57,22 @@ TABLE: tuple[tuple[str, str, str], ...] = (
     ("return_mean", "return", ""),
 )
 # Metrics drawn as bar charts with intervals.
-CHARTS = ("collision_rate", "at_fault_collision_rate", "score", "return_mean", "mean_speed_mps", "autonomy_pct",
-          "comfort_pct", "ttc_pass_rate", "tailgating_share")
+CHARTS = (
+    "collision_rate",
+    "at_fault_collision_rate",
+    "score",
+    "return_mean",
+    "mean_speed_mps",
+    "autonomy_pct",
+    "comfort_pct",
+    "ttc_pass_rate",
+    "tailgating_share",
+)
 COMFORT_NOTE = (
     "highway-env's discrete meta-actions jump the acceleration to about ±8 m/s² and change lane in about 1.4 s, "
     "so almost every lane change breaks nuPlan's comfort bounds: for discrete policies read comfort as economy of "
     "manoeuvres (graded comfort, manoeuvre rates); for continuous policies the bounds hold as they stand."
 )
-
-
-def _ci_key(key: str) -> str:
-    return "return_ci" if key == "return_mean" else f"{key}_ci"
 
 
 def _fmt(value: Any, unit: str = "") -> str:
@@ -82,7 +88,7 @@ def _fmt(value: Any, unit: str = "") -> str:
 
 
 def _cell(values: dict[str, Any], key: str, unit: str) -> str:
-    ci = values.get(_ci_key(key))
+    ci = values.get(f"{key}_ci")
     text = _fmt(values.get(key), unit)
     if ci and ci[0] is not None:
         text += f" [{_fmt(ci[0])}, {_fmt(ci[1])}]"
@@ -91,7 +97,7 @@ def _cell(values: dict[str, Any], key: str, unit: str) -> str:
 
 def _separation(values: dict[str, Any], base: dict[str, Any], key: str) -> str:
     """'better' / 'worse' when this policy's interval does not overlap the first policy's, else ''."""
-    a, b = values.get(_ci_key(key)), base.get(_ci_key(key))
+    a, b = values.get(f"{key}_ci"), base.get(f"{key}_ci")
     if not a or not b or None in a or None in b or values is base:
         return ""
     if a[0] > b[1] or a[1] < b[0]:
@@ -129,13 +135,23 @@ def markdown_summary(summary: dict[str, Any]) -> str:
             mark = {"better": " ▲", "worse": " ▼"}.get(_separation(values, base, key), "")
             cells.append(_cell(values, key, unit) + mark)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "| episodes | " + " | ".join(str(summary["policies"][n]["episodes"]) for n in labels) + " |", ""]
+    lines += [
+        "",
+        "| episodes | " + " | ".join(str(summary["policies"][n]["episodes"]) for n in labels) + " |",
+        "",
+    ]
     if len(labels) > 1:
-        lines += [f"Paired on the shared seeds, each policy minus {labels[0]} (mean difference [95% bootstrap interval]):", "",
-                  "| policy | " + " | ".join(PAIRED) + " |", "|---|" + "---|" * len(PAIRED)]
+        lines += [
+            f"Paired on the shared seeds, each policy minus {labels[0]} (mean difference [95% bootstrap interval]):",
+            "",
+            "| policy | " + " | ".join(PAIRED) + " |",
+            "|---|" + "---|" * len(PAIRED),
+        ]
         for name in labels[1:]:
             values = summary["policies"][name]
-            lines.append(f"| {name} | " + " | ".join(_paired_cell(values, metric) for metric in PAIRED) + " |")
+            lines.append(
+                f"| {name} | " + " | ".join(_paired_cell(values, metric) for metric in PAIRED) + " |"
+            )
         lines.append("")
     lines += [f"Comfort: {COMFORT_NOTE}", ""]
     return "\n".join(lines)
@@ -160,7 +176,7 @@ def _bar_charts(summary: dict[str, Any]) -> str:
     figure, axes = plt.subplots(3, 3, figsize=(11, 8))
     for ax, key in zip(axes.flat, CHARTS):
         values = [summary["policies"][n].get(key) for n in labels]
-        cis = [summary["policies"][n].get(_ci_key(key)) or [None, None] for n in labels]
+        cis = [summary["policies"][n].get(f"{key}_ci") or [None, None] for n in labels]
         heights = [v if v is not None else 0.0 for v in values]
         # A percentile bootstrap interval can sit beside a skewed mean; clip so error bars stay drawable.
         low = [max(0.0, h - (c[0] if c[0] is not None else h)) for h, c in zip(heights, cis)]
@@ -214,7 +230,9 @@ def _time_series(path: Path) -> str:
     return _png(figure)
 
 
-def _html_page(summary: dict[str, Any], rows: list[dict[str, Any]], folder: Path, videos: dict[str, list[dict[str, Any]]]) -> str:
+def _html_page(
+    summary: dict[str, Any], rows: list[dict[str, Any]], folder: Path, videos: dict[str, list[dict[str, Any]]]
+) -> str:
     labels = list(summary["policies"])
     base = summary["policies"][labels[0]]
     esc = html.escape
@@ -227,10 +245,16 @@ def _html_page(summary: dict[str, Any], rows: list[dict[str, Any]], folder: Path
             mark = _separation(values, base, key)
             cells.append(f'<td class="{mark}">{esc(_cell(values, key, unit))}</td>')
         body.append(f"<tr><th>{esc(label)}</th>{''.join(cells)}</tr>")
-    body.append("<tr><th>episodes</th>" + "".join(f"<td>{summary['policies'][n]['episodes']}</td>" for n in labels) + "</tr>")
+    body.append(
+        "<tr><th>episodes</th>"
+        + "".join(f"<td>{summary['policies'][n]['episodes']}</td>" for n in labels)
+        + "</tr>"
+    )
     series = []
     for path in sorted((folder / "frames").glob("*.npz")):
-        series.append(f"<h3>{esc(path.stem)}</h3><img alt='{esc(path.stem)} time series' src='data:image/png;base64,{_time_series(path)}'>")
+        series.append(
+            f"<h3>{esc(path.stem)}</h3><img alt='{esc(path.stem)} time series' src='data:image/png;base64,{_time_series(path)}'>"
+        )
     clips = []
     for label, items in videos.items():
         for item in items:
@@ -245,7 +269,7 @@ def _html_page(summary: dict[str, Any], rows: list[dict[str, Any]], folder: Path
             )
     config = esc(json.dumps(summary.get("metrics_config", {}), indent=1))
     return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>drive eval: {esc(summary['scenario'])}</title>
+<html lang="en"><head><meta charset="utf-8"><title>drive eval: {esc(summary["scenario"])}</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 2em; max-width: 1300px; }}
 table {{ border-collapse: collapse; }} th, td {{ border: 1px solid #ccc; padding: 3px 8px; font-size: 13px; }}
@@ -253,20 +277,20 @@ td.better {{ background: #d9f2d9; }} td.worse {{ background: #f8d7d7; }} img {{ 
 figure {{ display: inline-block; margin: 0 1em 1em 0; }} video {{ max-width: 600px; }}
 </style></head>
 <body>
-<h1>drive eval: {esc(summary['scenario'])}</h1>
-<p>{len(labels)} policies on held-out seeds {summary['seeds'][0]}–{summary['seeds'][1]}, the same seeds for every policy.
+<h1>drive eval: {esc(summary["scenario"])}</h1>
+<p>{len(labels)} policies on held-out seeds {summary["seeds"][0]}–{summary["seeds"][1]}, the same seeds for every policy.
 Intervals are 95%: Wilson for rates, bootstrap over episodes for means. Green/red: the interval does not overlap
-{esc(labels[0])}'s, better/worse. Progress is measured against the {esc(str(summary.get('reference_driver', 'rule')))} expert
-on the same seed; takeover mode hands control to {esc(str(summary.get('fallback', 'rule')))} for 6 s after each trigger.</p>
+{esc(labels[0])}'s, better/worse. Progress is measured against the {esc(str(summary.get("reference_driver", "rule")))} expert
+on the same seed; takeover mode hands control to {esc(str(summary.get("fallback", "rule")))} for 6 s after each trigger.</p>
 <h2>Comparison</h2>
-<table id="comparison"><thead><tr><th>metric</th>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>
+<table id="comparison"><thead><tr><th>metric</th>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>
 <p>{esc(COMFORT_NOTE)}</p>
 {_paired_html(summary)}
 <h2>Metrics with intervals</h2><img alt="bar charts" src="data:image/png;base64,{_bar_charts(summary)}">
 <h2>Distributions over episodes</h2><img alt="distributions" src="data:image/png;base64,{_distributions(rows, labels)}">
 <h2>Time series</h2><p>The first seed of every policy (the same traffic), and each policy's worst episodes.</p>
-{''.join(series)}
-<h2>Worst episodes</h2>{''.join(clips) or '<p>No videos.</p>'}
+{"".join(series)}
+<h2>Worst episodes</h2>{"".join(clips) or "<p>No videos.</p>"}
 <h2>Thresholds used</h2><pre>{config}</pre>
 <script>
 window.addEventListener("load", () => {{
@@ -286,14 +310,20 @@ def _paired_html(summary: dict[str, Any]) -> str:
         return ""
     head = "".join(f"<th>{html.escape(m)}</th>" for m in PAIRED)
     rows = "".join(
-        f"<tr><th>{html.escape(n)}</th>" + "".join(f"<td>{html.escape(_paired_cell(summary['policies'][n], m))}</td>" for m in PAIRED) + "</tr>"
+        f"<tr><th>{html.escape(n)}</th>"
+        + "".join(f"<td>{html.escape(_paired_cell(summary['policies'][n], m))}</td>" for m in PAIRED)
+        + "</tr>"
         for n in labels[1:]
     )
-    return (f"<h2>Paired differences</h2><p>Each policy minus {html.escape(labels[0])} on the same seeds: mean "
-            f"[95% bootstrap interval].</p><table id='paired'><thead><tr><th>policy</th>{head}</tr></thead><tbody>{rows}</tbody></table>")
+    return (
+        f"<h2>Paired differences</h2><p>Each policy minus {html.escape(labels[0])} on the same seeds: mean "
+        f"[95% bootstrap interval].</p><table id='paired'><thead><tr><th>policy</th>{head}</tr></thead><tbody>{rows}</tbody></table>"
+    )
 
 
-def write_report(folder: Path, summary: dict[str, Any], rows: list[dict[str, Any]], videos: dict[str, list[dict[str, Any]]]) -> None:
+def write_report(
+    folder: Path, summary: dict[str, Any], rows: list[dict[str, Any]], videos: dict[str, list[dict[str, Any]]]
+) -> None:
     """Write episodes.csv/.parquet, summary.json, summary.md and report.html into `folder`."""
     import pandas as pd
 
@@ -310,15 +340,9 @@ class ReportError(ValueError):
     """Reports that cannot be merged; the message says why."""
 
 
-# Settings that may differ between reports merged with across_action_kinds: how the policy acts, not the traffic.
-_ACTION_KEYS = ("action", "policy_frequency")
-
-
-def _traffic(scenario_config: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in scenario_config.items() if k not in _ACTION_KEYS}
-
-
-def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False, across_action_kinds: bool = False) -> dict[str, Any]:
+def compare_reports(
+    folders: list[Path], out: Path, *, overwrite: bool = False, across_action_kinds: bool = False
+) -> dict[str, Any]:
     """Merge earlier evaluations on the same scenario and seeds into one report at `out`.
 
     With `across_action_kinds`, reports whose policies act differently (meta-actions and continuous control)
@@ -328,8 +352,6 @@ def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False, 
 
     if len(folders) < 2:
         raise ReportError("compare needs at least two report folders")
-    if out.exists() and not overwrite:
-        raise ReportError(f"{out} exists: pass --overwrite or choose another --out")
     summaries, tables = [], []
     for folder in folders:
         if not (folder / "summary.json").is_file() or not (folder / "episodes.parquet").is_file():
@@ -337,16 +359,31 @@ def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False, 
         summaries.append(json.loads((folder / "summary.json").read_text()))
         tables.append(pd.read_parquet(folder / "episodes.parquet"))
     first = summaries[0]
-    same = lambda key, s: (_traffic(s[key]) == _traffic(first[key])) if key == "scenario_config" and across_action_kinds else s.get(key) == first.get(key)
+    same = lambda key, s: (
+        (traffic_settings(s[key]) == traffic_settings(first[key]))
+        if key == "scenario_config" and across_action_kinds
+        else s.get(key) == first.get(key)
+    )
     for folder, summary in zip(folders[1:], summaries[1:]):
         for key in ("scenario_config", "seeds", "metrics_config"):
             if not same(key, summary):
-                raise ReportError(f"{folder} and {folders[0]} differ in {key}: compare reports of the same scenario, seeds and thresholds")
-    work = out.parent / f".{out.name}.partial"
-    if work.exists():
-        shutil.rmtree(work)
-    (work / "frames").mkdir(parents=True)
-    (work / "videos").mkdir()
+                raise ReportError(
+                    f"{folder} and {folders[0]} differ in {key}: compare reports of the same scenario, seeds and thresholds"
+                )
+    identity = {"compared": [str(f) for f in folders], "across_action_kinds": across_action_kinds}
+    run = open_run(
+        out,
+        "compare",
+        identity,
+        overwrite=overwrite,
+        staged=True,
+        marker="summary.json",
+        what="a report",
+        error=ReportError,
+    )
+    work = run.work
+    (work / "frames").mkdir(parents=True, exist_ok=True)
+    (work / "videos").mkdir(exist_ok=True)
     parts: dict[str, dict[str, list[dict[str, Any]]]] = {}
     videos: dict[str, list[dict[str, Any]]] = {}
     specs: dict[str, str] = {}
@@ -377,11 +414,12 @@ def compare_reports(folders: list[Path], out: Path, *, overwrite: bool = False, 
     meta["compared"] = [str(f) for f in folders]
     if across_action_kinds:
         meta["scenario_configs"] = [s["scenario_config"] for s in summaries]
-    metrics = MetricsConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in first["metrics_config"].items()})
+    thresholds: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in first["metrics_config"].items()
+    }
+    metrics = MetricsConfig(**thresholds)
     summary = summarize_report(meta, parts, metrics)
     rows = [r for modes in parts.values() for mode_rows in modes.values() for r in mode_rows]
     write_report(work, summary, rows, videos)
-    if out.exists():
-        shutil.rmtree(out)
-    work.replace(out)
+    run.finish()
     return summary

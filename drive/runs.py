@@ -1,4 +1,9 @@
-"""Run directories and files: atomic JSON writes, and the provenance every run keeps (versions, git commit)."""
+"""Run directories: the one lifecycle every stage's output folder follows, atomic writes, and provenance.
+
+`open_run` decides what an existing output folder means (refuse, replace with `overwrite`, continue an
+unfinished run with `resume` after checking that its settings are the same), keeps the run's state file, and
+`Run.finish` marks it done; `write_json`, `write_text`, `write_csv` and `install` write files atomically.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,10 @@ import dataclasses
 import json
 import math
 import platform
+import shutil
 import subprocess
+from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -63,42 +71,226 @@ def differences(saved: dict[str, Any], current: dict[str, Any], prefix: str = ""
     return "; ".join(parts)
 
 
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON so that a reader sees the old file or the new one, never half of one."""
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(json.dumps(finite(data), indent=2, default=_json_default, allow_nan=False) + "\n")
+def partial_path(path: Path) -> Path:
+    """Where `path` is written before it is renamed into place (same folder, same suffix)."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def write_atomically(path: Path, write: Callable[[Path], object]) -> None:
+    """Call `write(partial)` and rename the result to `path`, so a reader sees the old file or the new one,
+    never half of one."""
+    partial = partial_path(path)
+    write(partial)
     partial.replace(path)
+
+
+def write_json(path: Path, data: Any, *, sort_keys: bool = False) -> None:
+    """Write JSON atomically; NaN and infinity become null."""
+    text = (
+        json.dumps(finite(data), indent=2, default=_json_default, allow_nan=False, sort_keys=sort_keys) + "\n"
+    )
+    write_text(path, text)
 
 
 def write_text(path: Path, text: str) -> None:
-    """Write a text file atomically like `write_json`."""
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text)
-    partial.replace(path)
+    """Write a text file atomically."""
+    write_atomically(Path(path), lambda partial: partial.write_text(text))
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    """Write rows (dicts with the same keys) as CSV, atomically like `write_json`."""
-    partial = path.with_name(path.name + ".partial")
-    with partial.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    partial.replace(path)
+    """Write rows (dicts with the same keys) as CSV, atomically."""
+
+    def write(partial: Path) -> None:
+        with partial.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+
+    write_atomically(Path(path), write)
+
+
+def install(source: Path, target: Path) -> None:
+    """Copy the file `source` to `target` atomically."""
+    write_atomically(Path(target), lambda partial: shutil.copy2(source, partial))
+
+
+def copy_tree(source: Path, target: Path) -> None:
+    """Copy the folder `source` to `target`, replacing what is there, so that `target` is the old folder or
+    the complete new one, never part of it (but for the instant between the old one's removal and the rename)."""
+    partial = Path(target).with_name(f".{Path(target).name}.partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    shutil.copytree(source, partial)
+    if Path(target).exists():
+        shutil.rmtree(target)
+    partial.replace(target)
+
+
+class RunError(ValueError):
+    """An output folder that cannot be used as asked; the message says what to do."""
+
+
+@dataclass
+class Run:
+    """One stage's output folder while the stage writes it.
+
+    Attributes:
+        out: the folder the finished output lives in.
+        work: the folder the stage writes into: `out` itself, or for a staged run a hidden sibling that
+            `finish` renames to `out`, so the output appears only when complete.
+        state: the stage's own record (its progress), saved with `save`; `state["config"]` is the identity.
+        resumed: whether an unfinished run was found and continues.
+    """
+
+    out: Path
+    work: Path
+    kind: str
+    state: dict[str, Any]
+    resumed: bool
+    state_file: Path
+
+    def save(self) -> None:
+        """Write the state file atomically."""
+        write_json(self.state_file, self.state)
+
+    def finish(self) -> None:
+        """Mark the run finished; a staged run's work folder replaces `out` in one rename."""
+        self.state["finished"] = True
+        self.save()
+        if self.work != self.out:
+            if self.out.exists():
+                shutil.rmtree(self.out)
+            self.work.replace(self.out)
+            self.state_file = self.out / self.state_file.name
+
+
+def _state_name(kind: str) -> str:
+    return f"{kind}-state.json"
+
+
+def _holds_something(folder: Path) -> bool:
+    return folder.is_dir() and any(folder.iterdir())
+
+
+def open_run(
+    out: Path,
+    kind: str,
+    identity: dict[str, Any],
+    *,
+    overwrite: bool = False,
+    resume: bool = True,
+    staged: bool = False,
+    marker: str | None = None,
+    saved_identity: Callable[[Path], dict[str, Any] | None] | None = None,
+    what: str | None = None,
+    error: type[Exception] = RunError,
+) -> Run:
+    """Open the output folder `out` of a `kind` run (bc, dagger, finetune, eval, dataset) with these settings.
+
+    - `overwrite`: an earlier run at `out` is deleted and the run starts again (a staged run keeps unfinished
+      work with the same settings, which gives the same result, and replaces `out` when it finishes).
+    - An unfinished run with the same settings continues when `resume` is set; with other settings, or when
+      `resume` is not set, the error names the differing settings and the options that would proceed.
+    - A finished run, or a folder holding anything else, is refused.
+
+    Args:
+        identity: the settings a continued run must share with the run it continues (plain JSON data).
+        staged: write into a hidden sibling folder and rename it to `out` on `finish` (reports).
+        marker: a file whose presence means `out` holds a finished output of this kind even without a
+            state file (outputs written before drive kept one).
+        saved_identity: for outputs that record their settings themselves (a dataset's metadata): returns
+            them for a folder that holds such an output, else None. Such runs never finish.
+        what: how messages name the output, e.g. "a DAgger run" (default "a {kind} run").
+        error: the exception class of refusals.
+    """
+    out = Path(out)
+    what = what or f"a {kind} run"
+    identity = json.loads(json.dumps(identity, default=str))
+    work = out.parent / f".{out.name}.partial" if staged else out
+    state_file = work / _state_name(kind)
+    holds_output = lambda folder: (
+        (folder / _state_name(kind)).is_file() or bool(marker and (folder / marker).is_file())
+    )
+    if out.exists() and not out.is_dir():
+        raise error(f"{out} is a file, not a folder: choose another --out")
+    if overwrite and out.exists() and not staged:
+        shutil.rmtree(out)
+    if staged and _holds_something(out) and not overwrite:
+        held = f"already holds {what}" if holds_output(out) else f"exists and is not {what}"
+        raise error(f"{out} {held}: pass --overwrite to replace it, or choose another --out")
+    state: dict[str, Any] | None
+    if saved_identity is not None:
+        saved = saved_identity(out) if _holds_something(out) else None
+        state = {"config": saved} if saved is not None else None
+    else:
+        state = json.loads(state_file.read_text()) if state_file.is_file() else None
+        if state is None and not staged and holds_output(out):
+            state = {"config": identity, "finished": True}
+    if state is not None and state.get("config") != identity:
+        if not staged:
+            raise error(
+                f"{out} holds {what} with other settings ({differences(state.get('config') or {}, identity)}): "
+                "pass --overwrite to start again, or choose another --out"
+            )
+        state = None  # a staged run's unfinished work for other settings: nothing a user asked to keep
+    if state is not None:
+        if state.get("finished"):
+            raise error(
+                f"{out} already holds {what}, finished: pass --overwrite to redo it, or choose another --out"
+            )
+        if not resume:
+            raise error(
+                f"{out} already holds {what}: pass --resume to continue it, or --overwrite to replace it"
+            )
+        return Run(out=out, work=work, kind=kind, state=state, resumed=True, state_file=state_file)
+    if staged and work.exists():
+        shutil.rmtree(work)
+    elif _holds_something(work):
+        raise error(
+            f"{out} exists and is not {what}: choose another --out, or pass --overwrite to replace it"
+        )
+    run = Run(out=out, work=work, kind=kind, state={"config": identity}, resumed=False, state_file=state_file)
+    try:
+        if saved_identity is None:
+            work.mkdir(parents=True, exist_ok=True)
+            run.save()
+        else:  # its writer creates the output: only check that it can
+            out.parent.mkdir(parents=True, exist_ok=True)
+            probe = out.parent / f".{out.name}.probe"
+            probe.touch()
+            probe.unlink()
+            if out.exists():
+                out.rmdir()
+    except OSError as failure:
+        raise error(f"cannot write to {out.parent} ({failure.strerror}): choose another --out") from None
+    return run
 
 
 def provenance() -> dict[str, Any]:
     """Package versions, Python, platform and the git commit of the working tree (None outside git)."""
-    versions = {}
+    versions: dict[str, str | None] = {}
     for name in _PACKAGES:
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = None
     try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, cwd=Path(__file__).parent
-        ).stdout.strip() or None
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                timeout=10,
+                cwd=Path(__file__).parent,
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         commit = None
-    return {"versions": versions, "python": platform.python_version(), "platform": platform.platform(), "git_commit": commit}
+    return {
+        "versions": versions,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "git_commit": commit,
+    }

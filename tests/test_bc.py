@@ -53,7 +53,11 @@ def test_bc_trains_a_ppo_policy_that_ppo_load_opens(datasets, tmp_path):
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(int(action))
     card = json.loads((result.out / "model_card.json").read_text())
-    assert card["algorithm"] == "ppo" and card["dataset"]["episodes"] == 6 and card["scenario"]["name"] == "highway-fast"
+    assert (
+        card["algorithm"] == "ppo"
+        and card["dataset"]["episodes"] == 6
+        and card["scenario"]["name"] == "highway-fast"
+    )
     assert card["training"]["epochs_run"] == 3 and len(card["history"]) == 3
     assert (result.out / "logs" / "progress.csv").is_file()
     assert any(p.name.startswith("events.out.tfevents") for p in (result.out / "logs").iterdir())
@@ -66,7 +70,14 @@ def test_bc_is_deterministic_for_a_seed(datasets, tmp_path):
     _, wa = _weights(a.out)
     _, wb = _weights(b.out)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    c = train_bc(BCConfig(dataset=datasets["discrete"], out=tmp_path / "c", fit=FitConfig(n_epochs=3, batch_size=64, seed=1), progress=False))
+    c = train_bc(
+        BCConfig(
+            dataset=datasets["discrete"],
+            out=tmp_path / "c",
+            fit=FitConfig(n_epochs=3, batch_size=64, seed=1),
+            progress=False,
+        )
+    )
     _, wc = _weights(c.out)
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
 
@@ -80,8 +91,17 @@ def test_a_resumed_fit_equals_an_uninterrupted_one(datasets, tmp_path):
     def fit(n_epochs: int, checkpoint: Path | None, model=None):
         model = model or new_model(scenario, "ppo", env, seed=0)
         config = FitConfig(n_epochs=n_epochs, batch_size=64, patience=10)
-        fit_policy(model, "ppo", demos.observations, demos.actions, demos.episode_index, config,
-                   sb3_logger=Logger(None, []), checkpoint=checkpoint, progress=False)
+        fit_policy(
+            model,
+            "ppo",
+            demos.observations,
+            demos.actions,
+            demos.episode_index,
+            config,
+            sb3_logger=Logger(None, []),
+            checkpoint=checkpoint,
+            progress=False,
+        )
         return model
 
     straight = fit(4, None)
@@ -93,7 +113,11 @@ def test_a_resumed_fit_equals_an_uninterrupted_one(datasets, tmp_path):
 
 
 def test_bc_for_sac_trains_the_actor_that_sac_load_opens(datasets, tmp_path):
-    result = train_bc(BCConfig(dataset=datasets["continuous"], out=tmp_path / "sac", algorithm="sac", fit=QUICK, progress=False))
+    result = train_bc(
+        BCConfig(
+            dataset=datasets["continuous"], out=tmp_path / "sac", algorithm="sac", fit=QUICK, progress=False
+        )
+    )
     model, _ = _weights(result.out, "sac")
     env = make_env(ScenarioConfig(name="highway-fast", duration_s=8, action="continuous"))
     obs, _ = env.reset(seed=0)
@@ -102,13 +126,33 @@ def test_bc_for_sac_trains_the_actor_that_sac_load_opens(datasets, tmp_path):
     assert result.fit.val_action_mse is not None
 
 
-def test_bc_continuous_ppo(datasets, tmp_path):
-    result = train_bc(BCConfig(dataset=datasets["continuous"], out=tmp_path / "ppo-cont", fit=QUICK, progress=False))
-    _weights(result.out)
+def test_bc_continuous_ppo_fits_the_experts_actions(datasets, tmp_path):
+    fit = FitConfig(n_epochs=40, batch_size=32, patience=40)
+    result = train_bc(
+        BCConfig(dataset=datasets["continuous"], out=tmp_path / "ppo-cont", fit=fit, progress=False)
+    )
+    model, _ = _weights(result.out)
+    demos = load_demonstrations(datasets["continuous"])
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    untrained = new_model(scenario, "ppo", make_env(scenario), seed=0)
+
+    def action_mse(policy) -> float:
+        predicted, _ = policy.predict(demos.observations, deterministic=True)
+        return float(((predicted - demos.actions) ** 2).mean())
+
+    assert model.action_space.shape == (2,)
+    assert action_mse(model) < 0.5 * action_mse(untrained), (action_mse(model), action_mse(untrained))
 
 
 def test_image_bc_uses_pilotnet_and_loads(datasets, tmp_path):
-    result = train_bc(BCConfig(dataset=datasets["image"], out=tmp_path / "img", fit=FitConfig(n_epochs=1, batch_size=8), progress=False))
+    result = train_bc(
+        BCConfig(
+            dataset=datasets["image"],
+            out=tmp_path / "img",
+            fit=FitConfig(n_epochs=1, batch_size=8),
+            progress=False,
+        )
+    )
     model, _ = _weights(result.out)
     assert type(model.policy.features_extractor).__name__ == "PilotNet"
     convs = [m for m in model.policy.features_extractor.modules() if isinstance(m, torch.nn.Conv2d)]
@@ -141,8 +185,16 @@ def test_image_policy_learns_what_the_images_show(tmp_path):
     scenario = ScenarioConfig(name="highway-fast", observation="image", duration_s=4)
     model = new_model(scenario, "ppo", make_env(scenario), seed=0)
     config = FitConfig(n_epochs=12, batch_size=32, patience=12, augment=False, val_fraction=0.25)
-    fit = fit_policy(model, "ppo", images, labels, np.repeat(np.arange(16), 20), config,
-                     sb3_logger=Logger(None, []), progress=False)
+    fit = fit_policy(
+        model,
+        "ppo",
+        images,
+        labels,
+        np.repeat(np.arange(16), 20),
+        config,
+        sb3_logger=Logger(None, []),
+        progress=False,
+    )
     majority = max(np.mean(labels == 4), np.mean(labels == 1))
     assert fit.history[-1]["train_accuracy"] > 0.9 > majority + 0.2
 
@@ -166,8 +218,16 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
     recalls = []
     for balance in (0.0, 1.0):
         model = new_model(scenario, "ppo", env, seed=0, network="mlp")
-        fit_policy(model, "ppo", obs, labels, np.repeat(np.arange(40), n // 40),
-                   FitConfig(n_epochs=8, patience=8, class_balance=balance), sb3_logger=Logger(None, []), progress=False)
+        fit_policy(
+            model,
+            "ppo",
+            obs,
+            labels,
+            np.repeat(np.arange(40), n // 40),
+            FitConfig(n_epochs=8, patience=8, class_balance=balance),
+            sb3_logger=Logger(None, []),
+            progress=False,
+        )
         predicted = model.predict(obs[labels == 0], deterministic=True)[0]
         recalls.append(float(np.mean(predicted == 0)))
     assert recalls[1] > recalls[0] + 0.2
@@ -177,15 +237,47 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
 
 def test_bad_input_is_named(datasets, tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(datasets["discrete"]), "--for", "sac",
-         "--out", str(tmp_path / "x")], capture_output=True, text=True, env=ENV,
+        [
+            sys.executable,
+            "-m",
+            "drive",
+            "train",
+            "bc",
+            "--dataset",
+            str(datasets["discrete"]),
+            "--for",
+            "sac",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
     )
-    assert result.returncode == 2 and "SAC needs continuous" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert (
+        result.returncode == 2
+        and "SAC needs continuous" in result.stderr
+        and len(result.stderr.strip().splitlines()) == 1
+    )
     result = subprocess.run(
-        [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(tmp_path / "missing"), "--out", str(tmp_path / "y")],
-        capture_output=True, text=True, env=ENV,
+        [
+            sys.executable,
+            "-m",
+            "drive",
+            "train",
+            "bc",
+            "--dataset",
+            str(tmp_path / "missing"),
+            "--out",
+            str(tmp_path / "y"),
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
     )
-    assert result.returncode == 2 and "missing" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert (
+        result.returncode == 2 and "missing" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    )
 
 
 def test_check_demonstrations_names_the_mismatch(datasets):
@@ -196,14 +288,28 @@ def test_check_demonstrations_names_the_mismatch(datasets):
     with pytest.raises(PolicyError, match="SAC needs continuous"):
         check_demonstrations(demos, scenario, env, "sac", "data")
     with pytest.raises(DatasetError, match="continuous"):
-        check_demonstrations(demos, scenario.replace(action="continuous"), make_env(scenario.replace(action="continuous")), "ppo", "data")
+        check_demonstrations(
+            demos,
+            scenario.replace(action="continuous"),
+            make_env(scenario.replace(action="continuous")),
+            "ppo",
+            "data",
+        )
     with pytest.raises(DatasetError, match="shape"):
-        check_demonstrations(demos, scenario.replace(observed_vehicles=10), make_env(scenario.replace(observed_vehicles=10)), "ppo", "data")
+        check_demonstrations(
+            demos,
+            scenario.replace(observed_vehicles=10),
+            make_env(scenario.replace(observed_vehicles=10)),
+            "ppo",
+            "data",
+        )
     poisoned = type(demos)(**{**demos.__dict__, "observations": demos.observations.copy()})
     poisoned.observations[3, 0, 0] = np.nan
     with pytest.raises(DatasetError, match="NaN"):
         check_demonstrations(poisoned, scenario, env, "ppo", "data")
-    empty = type(demos)(**{**demos.__dict__, "observations": demos.observations[:0], "actions": demos.actions[:0]})
+    empty = type(demos)(
+        **{**demos.__dict__, "observations": demos.observations[:0], "actions": demos.actions[:0]}
+    )
     with pytest.raises(DatasetError, match="no frames"):
         check_demonstrations(empty, scenario, env, "ppo", "data")
 
@@ -233,7 +339,9 @@ def test_sac_actor_fits_demonstrations_about_as_closely_as_ppo(tmp_path):
     fit = FitConfig(n_epochs=25, batch_size=32, patience=25, val_fraction=0.25)
     mse = {}
     for algorithm in ("ppo", "sac"):
-        config = BCConfig(dataset=demos, out=tmp_path / algorithm, algorithm=algorithm, fit=fit, progress=False)
+        config = BCConfig(
+            dataset=demos, out=tmp_path / algorithm, algorithm=algorithm, fit=fit, progress=False
+        )
         mse[algorithm] = train_bc(config).fit.val_action_mse
     # Measured here: 1.3x PPO's error (plain likelihood also 1.3x on this pursuit's demonstrations; on the
     # earlier pursuit's, with its gentler IDM, plain likelihood was 3.0x).

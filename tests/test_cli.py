@@ -20,7 +20,15 @@ def run(*args, check=True):
 
 def test_help_explains_every_option():
     out = run("collect", "--help").stdout
-    for option in ("--expert", "--episodes", "--workers", "--resume", "--overwrite", "--target-speeds", "--lanes"):
+    for option in (
+        "--expert",
+        "--episodes",
+        "--workers",
+        "--resume",
+        "--overwrite",
+        "--target-speeds",
+        "--lanes",
+    ):
         assert option in out
     assert "m/s" in out and "default" in out
 
@@ -46,7 +54,9 @@ def test_every_subcommand_help_renders():
 def test_sac_names_its_bc_pull_bc_weight():
     from drive.cli import build_parser
 
-    args = build_parser().parse_args(["finetune", "sac", "--init", "none", "--out", "x", "--bc-weight", "0.3"])
+    args = build_parser().parse_args(
+        ["finetune", "sac", "--init", "none", "--out", "x", "--bc-weight", "0.3"]
+    )
     assert args.kl_weight == 0.3
 
 
@@ -55,7 +65,9 @@ def test_dagger_balances_its_labels_by_default_and_bc_does_not():
     from drive.dagger import CLASS_BALANCE
 
     parser = build_parser()
-    assert parser.parse_args(["train", "dagger", "--init", "p", "--out", "x"]).class_balance == CLASS_BALANCE > 0
+    assert (
+        parser.parse_args(["train", "dagger", "--init", "p", "--out", "x"]).class_balance == CLASS_BALANCE > 0
+    )
     assert parser.parse_args(["train", "bc", "--dataset", "d", "--out", "x"]).class_balance == 0
 
 
@@ -107,7 +119,7 @@ def test_bad_arguments_give_one_line_errors(args, message, tmp_path):
     result = run(*argv, check=False)
     assert result.returncode != 0
     assert message in result.stderr and "Traceback" not in result.stderr
-    assert len([l for l in result.stderr.strip().splitlines() if l.strip()]) <= 3
+    assert len([line for line in result.stderr.strip().splitlines() if line.strip()]) <= 3
 
 
 def test_killed_collection_loads_and_resumes(tmp_path):
@@ -116,7 +128,8 @@ def test_killed_collection_loads_and_resumes(tmp_path):
     out = tmp_path / "ds"
     proc = subprocess.Popen(
         [*DRIVE, "collect", "--episodes", "40", "--commit-every", "1", "--out", str(out), *TINY],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     deadline = time.time() + 300
     while time.time() < deadline and not (out / "meta" / "drive.json").exists():
@@ -130,5 +143,13 @@ def test_killed_collection_loads_and_resumes(tmp_path):
     assert 1 <= committed < 40
     demos = load_demonstrations(out)
     assert demos.dones.sum() == demos.n_episodes == committed
-    run("collect", "--episodes", "5" if committed < 5 else str(committed + 1), "--out", str(out), "--resume", *TINY)
+    run(
+        "collect",
+        "--episodes",
+        "5" if committed < 5 else str(committed + 1),
+        "--out",
+        str(out),
+        "--resume",
+        *TINY,
+    )
     assert load_demonstrations(out).n_episodes == max(5, committed + 1)

@@ -40,7 +40,9 @@ class _Constant:
 
 
 def test_mixture_acts_by_beta_and_always_records_the_expert_label():
-    mixture = MixturePolicy(_Constant(0), _Constant(4), beta=0.3, round_number=2, rng=np.random.default_rng(0))
+    mixture = MixturePolicy(
+        _Constant(0), _Constant(4), beta=0.3, round_number=2, rng=np.random.default_rng(0)
+    )
     executed = [int(mixture.predict(None)[0]) for _ in range(2000)]
     extras = mixture.episode_extras()
     assert (extras["labels"] == 4).all() and extras["round"] == 2
@@ -52,12 +54,45 @@ def test_mixture_acts_by_beta_and_always_records_the_expert_label():
 @pytest.fixture(scope="module")
 def bc_policy(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("dagger")
-    run("collect", "--expert", "rule", "--episodes", "6", "--duration", "8", "--out", str(root / "demos"), "--no-progress")
-    run("train", "bc", "--dataset", str(root / "demos"), "--out", str(root / "bc"), "--epochs", "3", "--no-progress")
+    run(
+        "collect",
+        "--expert",
+        "rule",
+        "--episodes",
+        "6",
+        "--duration",
+        "8",
+        "--out",
+        str(root / "demos"),
+        "--no-progress",
+    )
+    run(
+        "train",
+        "bc",
+        "--dataset",
+        str(root / "demos"),
+        "--out",
+        str(root / "bc"),
+        "--epochs",
+        "3",
+        "--no-progress",
+    )
     return root / "bc"
 
 
-DAGGER = ["--duration", "8", "--rounds", "2", "--episodes-per-round", "3", "--eval-episodes", "3", "--epochs", "2", "--no-progress"]
+DAGGER = [
+    "--duration",
+    "8",
+    "--rounds",
+    "2",
+    "--episodes-per-round",
+    "3",
+    "--eval-episodes",
+    "3",
+    "--epochs",
+    "2",
+    "--no-progress",
+]
 
 
 def test_dagger_aggregates_labelled_rounds_and_tables_them(bc_policy, tmp_path):
@@ -78,8 +113,13 @@ def test_dagger_aggregates_labelled_rounds_and_tables_them(bc_policy, tmp_path):
 
 def test_an_interrupted_dagger_run_resumes_from_its_last_round(bc_policy, tmp_path):
     out = tmp_path / "killed"
-    process = subprocess.Popen([*DRIVE, "train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(out)],
-                               env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    process = subprocess.Popen(
+        [*DRIVE, "train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(out)],
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + 300
     while not (out / "rounds.csv").exists() and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -94,7 +134,14 @@ def test_an_interrupted_dagger_run_resumes_from_its_last_round(bc_policy, tmp_pa
     clean = tmp_path / "clean"
     run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(clean))
     clean_rows = list(csv.DictReader((clean / "rounds.csv").open()))
-    for key in ("collision_rate", "return_mean", "dataset_frames", "val_loss", "episodes_added", "learner_share"):
+    for key in (
+        "collision_rate",
+        "return_mean",
+        "dataset_frames",
+        "val_loss",
+        "episodes_added",
+        "learner_share",
+    ):
         assert [r[key] for r in rows] == [r[key] for r in clean_rows], key
 
 
@@ -126,5 +173,7 @@ def test_a_round_killed_after_writing_its_episodes_reports_them(bc_policy, tmp_p
 
 
 def test_dagger_rejects_a_reference_policy_as_expert(bc_policy, tmp_path):
-    result = run("train", "dagger", "--init", str(bc_policy), "--expert", "idle", "--out", str(tmp_path / "x"), rc=2)
+    result = run(
+        "train", "dagger", "--init", str(bc_policy), "--expert", "idle", "--out", str(tmp_path / "x"), rc=2
+    )
     assert "not an expert" in result.stderr

@@ -20,8 +20,17 @@ from drive.experts.rule import RuleConfig
 @pytest.fixture(scope="module")
 def rule_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ds") / "rule"
-    collect(CollectConfig(scenario=ScenarioConfig(name="highway-fast", duration_s=8), expert="rule", n_episodes=3,
-                          seed=10, out=out, commit_every=2, progress=False))
+    collect(
+        CollectConfig(
+            scenario=ScenarioConfig(name="highway-fast", duration_s=8),
+            expert="rule",
+            n_episodes=3,
+            seed=10,
+            out=out,
+            commit_every=2,
+            progress=False,
+        )
+    )
     return out
 
 
@@ -41,8 +50,13 @@ def test_lerobot_loads_what_drive_writes(rule_dataset):
 def test_resume_refuses_a_dataset_that_another_rule_recorded(tmp_path):
     import json
 
-    config = CollectConfig(scenario=ScenarioConfig(name="highway-fast", duration_s=4), expert="rule", n_episodes=1,
-                           out=tmp_path / "ds", progress=False)
+    config = CollectConfig(
+        scenario=ScenarioConfig(name="highway-fast", duration_s=4),
+        expert="rule",
+        n_episodes=1,
+        out=tmp_path / "ds",
+        progress=False,
+    )
     collect(config)
     meta_file = tmp_path / "ds" / "meta" / "drive.json"
     meta = json.loads(meta_file.read_text())
@@ -103,8 +117,14 @@ def _disturbed(tmp_path: Path, action: str, noise: float, name: str) -> CollectC
     expert = "pursuit" if action == "continuous" else "rule"
     # 20 decisions per episode either way: 5 Hz for 4 s, 1 Hz for 20 s.
     duration_s = 4 if action == "continuous" else 20
-    return CollectConfig(scenario=ScenarioConfig(name="highway-fast", action=action, duration_s=duration_s), expert=expert,
-                         n_episodes=2, action_noise=noise, out=tmp_path / name, progress=False)
+    return CollectConfig(
+        scenario=ScenarioConfig(name="highway-fast", action=action, duration_s=duration_s),
+        expert=expert,
+        n_episodes=2,
+        action_noise=noise,
+        out=tmp_path / name,
+        progress=False,
+    )
 
 
 def test_disturbed_collection_records_the_expert_labels_beside_what_was_executed(tmp_path):
@@ -113,12 +133,16 @@ def test_disturbed_collection_records_the_expert_labels_beside_what_was_executed
     config = _disturbed(tmp_path, "continuous", 0.05, "noisy")
     collect(config)
     demos = load_demonstrations(config.out)
-    assert demos.metadata["action_noise"] == 0.05 and not demos.learner_acted.any() and (demos.rounds == 0).all()
+    assert (
+        demos.metadata["action_noise"] == 0.05 and not demos.learner_acted.any() and (demos.rounds == 0).all()
+    )
     gap = np.abs(demos.executed_actions - demos.actions)
     assert 0.01 < gap.mean() < 0.1  # noise of std 0.05, clipped to [-1, 1]
     clean = _disturbed(tmp_path, "continuous", 0.0, "clean")
     collect(clean)
-    assert np.array_equal(load_demonstrations(clean.out).executed_actions, load_demonstrations(clean.out).actions)
+    assert np.array_equal(
+        load_demonstrations(clean.out).executed_actions, load_demonstrations(clean.out).actions
+    )
     # SAC replays what was executed: the reward and next observation followed it, not the label.
     replay = _demo_transitions(config.out, config.scenario)
     assert np.isin(replay["actions"][:, 0], demos.executed_actions[:, 0]).all()

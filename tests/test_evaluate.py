@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -30,7 +31,20 @@ def run(*args: str, check_rc: int | None = 0) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def report(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("eval") / "report"
-    run("eval", "--policy", "rule", "--policy", "idle", "--policy", "random", *SMALL, "--workers", "2", "--out", str(out))
+    run(
+        "eval",
+        "--policy",
+        "rule",
+        "--policy",
+        "idle",
+        "--policy",
+        "random",
+        *SMALL,
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+    )
     return out
 
 
@@ -41,8 +55,20 @@ def test_eval_writes_every_output(report):
     assert summary["scenario"] == "highway-fast"
     assert summary["seeds"] == [9_000_000, 9_000_007]
     rule = summary["policies"]["rule"]
-    for key in ("episodes", "collision_rate", "collision_rate_ci", "at_fault_collision_rate", "return_mean", "return_ci",
-                "mean_speed_mps", "score", "score_ci", "autonomy_pct", "autonomy_takeover_pct", "comfort_pct"):
+    for key in (
+        "episodes",
+        "collision_rate",
+        "collision_rate_ci",
+        "at_fault_collision_rate",
+        "return_mean",
+        "return_mean_ci",
+        "mean_speed_mps",
+        "score",
+        "score_ci",
+        "autonomy_pct",
+        "autonomy_takeover_pct",
+        "comfort_pct",
+    ):
         assert key in rule, key
     assert rule["episodes"] == 8
     table = pd.read_parquet(report / "episodes.parquet")
@@ -73,6 +99,45 @@ def test_takeover_mode_hands_control_to_the_fallback(report):
     assert idle["fallback_share"].max() > 0.0
     counting = table[(table["policy"] == "idle") & (table["mode"] == "counting")]
     assert counting["fallback_share"].max() == 0.0
+
+
+def test_a_takeover_video_shows_the_evaluated_episode(report, tmp_path):
+    import cv2
+
+    from drive.envs import ScenarioConfig
+    from drive.evaluate import EvalConfig, TakeoverSource, video_episode, write_video
+    from drive.policies import PolicySource
+    from drive.rollout import run_episodes
+
+    table = pd.read_parquet(report / "episodes.parquet")
+    taken_over = table[
+        (table["policy"] == "idle") & (table["mode"] == "takeover") & (table["fallback_share"] > 0)
+    ].iloc[0]
+    config = EvalConfig(scenario=ScenarioConfig(name="highway-fast"), policies=("idle",))
+    seed = int(taken_over["seed"])
+    shown = video_episode(config, "idle", seed, "takeover")
+    evaluated = next(
+        run_episodes(
+            config.scenario,
+            PolicySource("idle"),
+            [seed],
+            supervisor=TakeoverSource(config.fallback, config.metrics),
+        )
+    )
+    alone = next(run_episodes(config.scenario, PolicySource("idle"), [seed]))
+    assert shown.fallback_acted.any() and np.array_equal(shown.fallback_acted, evaluated.fallback_acted)
+    assert np.array_equal(shown.actions, evaluated.actions) and np.array_equal(
+        shown.rewards, evaluated.rewards
+    )
+    assert len(shown) == taken_over["steps"] and shown.episode_return == pytest.approx(
+        taken_over["return"], abs=1e-9
+    )
+    assert not np.array_equal(shown.actions, alone.actions[: len(shown.actions)]) or len(shown) != len(alone)
+    # One image per simulation frame of the evaluated episode, and the video holds them all.
+    assert len(shown.images) == len(evaluated.frames["t_s"]) or evaluated.crashed
+    written = write_video(shown.images, config.scenario.effective_simulation_frequency_hz, tmp_path / "idle")
+    capture = cv2.VideoCapture(str(written[0]))
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == len(shown.images)
 
 
 def _rows(folder: Path, policy: str) -> pd.DataFrame:
@@ -120,13 +185,33 @@ def test_a_policy_whose_spaces_do_not_fit_is_named(tmp_path):
 
     env = make_env(ScenarioConfig(name="highway-fast", action="continuous"))
     PPO("MlpPolicy", env, n_steps=8, batch_size=8).save(tmp_path / "continuous.zip")
-    result = run("eval", "--policy", str(tmp_path / "continuous.zip"), "--action", "discrete", "--out", str(tmp_path / "r"), check_rc=2)
+    result = run(
+        "eval",
+        "--policy",
+        str(tmp_path / "continuous.zip"),
+        "--action",
+        "discrete",
+        "--out",
+        str(tmp_path / "r"),
+        check_rc=2,
+    )
     assert "action space" in result.stderr and "Box" in result.stderr and "Discrete" in result.stderr
 
 
 def test_compare_merges_reports_on_the_same_seeds(report, tmp_path):
     other = tmp_path / "other"
-    run("eval", "--policy", "rule", *SMALL, "--autonomy-mode", "counting", "--videos", "0", "--out", str(other))
+    run(
+        "eval",
+        "--policy",
+        "rule",
+        *SMALL,
+        "--autonomy-mode",
+        "counting",
+        "--videos",
+        "0",
+        "--out",
+        str(other),
+    )
     merged = tmp_path / "merged"
     run("report", "compare", str(report), str(other), "--out", str(merged))
     summary = json.loads((merged / "summary.json").read_text())
@@ -134,16 +219,44 @@ def test_compare_merges_reports_on_the_same_seeds(report, tmp_path):
     assert summary["policies"]["rule'"]["score"] == summary["policies"]["rule"]["score"]
     assert (merged / "report.html").is_file()
     shifted = tmp_path / "shifted"
-    run("eval", "--policy", "rule", *SMALL, "--episodes", "2", "--autonomy-mode", "counting", "--videos", "0",
-        "--first-seed", "100", "--out", str(shifted))
+    run(
+        "eval",
+        "--policy",
+        "rule",
+        *SMALL,
+        "--episodes",
+        "2",
+        "--autonomy-mode",
+        "counting",
+        "--videos",
+        "0",
+        "--first-seed",
+        "100",
+        "--out",
+        str(shifted),
+    )
     result = run("report", "compare", str(report), str(shifted), "--out", str(tmp_path / "bad"), check_rc=2)
     assert "differ in seeds" in result.stderr
 
 
 def test_a_killed_evaluation_resumes(report, tmp_path):
     out = tmp_path / "killed"
-    args = [*DRIVE, "eval", "--policy", "rule", "--policy", "idle", *SMALL, "--videos", "0", "--out", str(out)]
-    process = subprocess.Popen(args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    args = [
+        *DRIVE,
+        "eval",
+        "--policy",
+        "rule",
+        "--policy",
+        "idle",
+        *SMALL,
+        "--videos",
+        "0",
+        "--out",
+        str(out),
+    ]
+    process = subprocess.Popen(
+        args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     work = tmp_path / ".killed.partial"
     deadline = time.monotonic() + 300
     while not list(work.glob("rows-rule-*.json")) and time.monotonic() < deadline:
@@ -159,17 +272,30 @@ def test_a_killed_evaluation_resumes(report, tmp_path):
 
 
 def _browser() -> str | None:
-    return next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+    return next(
+        (shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None
+    )
 
 
 def test_html_report_renders_in_a_real_browser(report):
     browser = _browser()
     if browser is None:
-        pytest.skip("no Chromium: install it with `apt-get install chromium` (.ci/run does) to check the HTML report")
+        pytest.skip(
+            "no Chromium: install it with `apt-get install chromium` (.ci/run does) to check the HTML report"
+        )
     dom = subprocess.run(
-        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=10000", "--dump-dom",
-         (report / "report.html").as_uri()],
-        capture_output=True, text=True, timeout=120,
+        [
+            browser,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--virtual-time-budget=10000",
+            "--dump-dom",
+            (report / "report.html").as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     ).stdout
     body = re.search(r"<body([^>]*)>", dom)
     assert body, dom[:500]
@@ -179,9 +305,23 @@ def test_html_report_renders_in_a_real_browser(report):
     assert int(attributes["table-rows"]) == len(TABLE) + 1
 
 
-@pytest.mark.parametrize("policy", ["policies/highway-fast-bc", "policies/highway-fast-dagger", "policies/highway-fast-ppo-ft"])
+@pytest.mark.parametrize(
+    "policy", ["policies/highway-fast-bc", "policies/highway-fast-dagger", "policies/highway-fast-ppo-ft"]
+)
 def test_reference_policies_evaluate_after_install(policy, tmp_path):
     root = Path(__file__).resolve().parents[1]
-    result = run("eval", "--policy", str(root / policy), "--episodes", "2", "--autonomy-mode", "counting", "--videos", "0",
-                 "--no-progress", "--out", str(tmp_path / "r"))
+    result = run(
+        "eval",
+        "--policy",
+        str(root / policy),
+        "--episodes",
+        "2",
+        "--autonomy-mode",
+        "counting",
+        "--videos",
+        "0",
+        "--no-progress",
+        "--out",
+        str(tmp_path / "r"),
+    )
     assert "collisions" in result.stdout

@@ -80,7 +80,9 @@ def test_floored_rule_waits_while_a_car_beyond_the_target_lane_is_just_ahead():
     assert lane_change_is_safe(scene, 1, LaneChoiceConfig.brisk())
     assert not lane_change_is_safe(scene, 1, RuleConfig.brisk_floored().lane_choice)
     obs[1, 1] = 25 / 200  # 20 m ahead: far enough
-    assert lane_change_is_safe(Scene.from_observation(obs, lanes_count=3), 1, RuleConfig.brisk_floored().lane_choice)
+    assert lane_change_is_safe(
+        Scene.from_observation(obs, lanes_count=3), 1, RuleConfig.brisk_floored().lane_choice
+    )
 
 
 def test_stuck_at_the_floor_the_rule_merges_behind_a_car_that_pulls_away():
@@ -102,7 +104,9 @@ def test_kinematic_follower_check_accepts_a_follower_that_can_brake_in_time():
     assert not lane_change_is_safe(scene, 1, LaneChoiceConfig())  # IDM would brake harder than 2 m/s^2
     assert lane_change_is_safe(scene, 1, LaneChoiceConfig(follower_check="kinematic"))
     obs[1, 3] = 12 / 80  # 12 m/s faster: 17 m is too short to stop closing in
-    assert not lane_change_is_safe(Scene.from_observation(obs, lanes_count=3), 1, LaneChoiceConfig(follower_check="kinematic"))
+    assert not lane_change_is_safe(
+        Scene.from_observation(obs, lanes_count=3), 1, LaneChoiceConfig(follower_check="kinematic")
+    )
 
 
 def test_scene_decodes_gaps_and_lanes():
@@ -133,8 +137,9 @@ def test_rule_drives_a_handful_of_seeds_safely():
 
 def test_idle_crashes_far_more_often_than_rule():
     scenario = ScenarioConfig(name="highway-fast")
-    idle = list(run_episodes(scenario, ExpertSource("idle"), range(500, 506)))
-    assert sum(e.crashed for e in idle) >= 3
+    idle = sum(e.crashed for e in run_episodes(scenario, ExpertSource("idle"), range(500, 506)))
+    rule = sum(e.crashed for e in run_episodes(scenario, ExpertSource("rule"), range(500, 506)))
+    assert idle >= 3 and rule <= 1 and idle >= rule + 3, (idle, rule)
 
 
 def test_pursuit_is_smooth_and_stays_on_the_road():
@@ -202,7 +207,9 @@ def test_an_observation_expert_drives_images_as_it_drives_kinematics(name, actio
                 break
         decisions[observation], seen[observation] = taken, np.stack(views)
         env.close()
-    assert seen["image"].shape == seen["kinematics"].shape and np.array_equal(seen["image"], seen["kinematics"])
+    assert seen["image"].shape == seen["kinematics"].shape and np.array_equal(
+        seen["image"], seen["kinematics"]
+    )
     assert decisions["image"] == decisions["kinematics"]
 
 
@@ -249,7 +256,9 @@ def test_pursuit_quality_on_100_held_out_seeds():
     from drive.seeding import scenario_seeds
 
     scenario = ScenarioConfig(name="highway-fast", action="continuous")
-    episodes = list(run_episodes(scenario, ExpertSource("pursuit"), scenario_seeds("eval", 0, 100), n_workers=2))
+    episodes = list(
+        run_episodes(scenario, ExpertSource("pursuit"), scenario_seeds("eval", 0, 100), n_workers=2)
+    )
     assert sum(e.crashed for e in episodes) <= 2
     assert all(e.ego["on_road"].all() for e in episodes)
     assert np.mean(np.concatenate([e.ego["speed_mps"] for e in episodes])) > 23.5

@@ -30,16 +30,36 @@ TINY = ScenarioConfig(name="highway-fast", duration_s=6)
 def policies(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("ft")
     collect(CollectConfig(scenario=TINY, expert="rule", n_episodes=4, out=root / "rule", progress=False))
-    collect(CollectConfig(scenario=TINY.replace(action="continuous"), expert="pursuit", n_episodes=3, out=root / "pursuit", progress=False))
+    collect(
+        CollectConfig(
+            scenario=TINY.replace(action="continuous"),
+            expert="pursuit",
+            n_episodes=3,
+            out=root / "pursuit",
+            progress=False,
+        )
+    )
     quick = FitConfig(n_epochs=2, batch_size=32)
     train_bc(BCConfig(dataset=root / "rule", out=root / "bc", fit=quick, progress=False))
-    train_bc(BCConfig(dataset=root / "pursuit", out=root / "sac-bc", algorithm="sac", fit=quick, progress=False))
+    train_bc(
+        BCConfig(dataset=root / "pursuit", out=root / "sac-bc", algorithm="sac", fit=quick, progress=False)
+    )
     return {"bc": root / "bc", "sac-bc": root / "sac-bc", "pursuit": root / "pursuit"}
 
 
 def _small(**changes) -> FinetuneConfig:
-    base = {"scenario": TINY, "total_timesteps": 96, "n_envs": 1, "n_steps": 32, "batch_size": 16,
-            "critic_warmup_steps": 32, "eval_every": 64, "n_eval_episodes": 2, "n_eval_workers": 1, "progress": False}
+    base = {
+        "scenario": TINY,
+        "total_timesteps": 96,
+        "n_envs": 1,
+        "n_steps": 32,
+        "batch_size": 16,
+        "critic_warmup_steps": 32,
+        "eval_every": 64,
+        "n_eval_episodes": 2,
+        "n_eval_workers": 1,
+        "progress": False,
+    }
     return FinetuneConfig(**{**base, **changes})
 
 
@@ -47,8 +67,17 @@ def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_
     from stable_baselines3 import PPO
 
     # Two rollouts of warm-up, so the KL regulariser must also sit out rollouts while the actor is frozen.
-    result = finetune(_small(algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo", kl_weight=0.5, kl_decay_steps=1000,
-                             critic_warmup_steps=64, total_timesteps=128))
+    result = finetune(
+        _small(
+            algorithm="ppo",
+            init=policies["bc"],
+            out=tmp_path / "ppo",
+            kl_weight=0.5,
+            kl_decay_steps=1000,
+            critic_warmup_steps=64,
+            total_timesteps=128,
+        )
+    )
     start = PPO.load(tmp_path / "ppo" / "checkpoints" / "step-0" / "model.zip").policy.state_dict()
     bc = PPO.load(policies["bc"] / "model.zip").policy.state_dict()
     assert all(torch.equal(start[k], bc[k]) for k in bc)
@@ -60,7 +89,9 @@ def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_
     logged = (tmp_path / "ppo" / "logs" / "progress.csv").read_text().splitlines()[0]
     assert "eval/return_mean" in logged and "finetune/kl_weight" in logged
     # Checkpoints are chosen on validation seeds, so a report on the held-out seeds carries no selection bias.
-    chosen_on = json.loads((tmp_path / "ppo" / "checkpoints" / "step-0" / "eval" / "summary.json").read_text())["seeds"]
+    chosen_on = json.loads(
+        (tmp_path / "ppo" / "checkpoints" / "step-0" / "eval" / "summary.json").read_text()
+    )["seeds"]
     assert all(seed in SEED_RANGES["validation"] for seed in chosen_on)
     assert not any(seed in SEED_RANGES["eval"] for seed in chosen_on)
 
@@ -76,7 +107,9 @@ def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, t
         _small(best_by="speed")
 
     out = tmp_path / "ppo"
-    result = finetune(_small(algorithm="ppo", init=policies["bc"], out=out, best_by="score", learning_rate=1e-2))
+    result = finetune(
+        _small(algorithm="ppo", init=policies["bc"], out=out, best_by="score", learning_rate=1e-2)
+    )
     card = json.loads((out / "model_card.json").read_text())
     chosen = max(result.curve, key=lambda row: _rank(row, "score"))
     assert card["best"] == chosen
@@ -119,7 +152,7 @@ def test_rl_episodes_come_from_the_rl_seeds_and_a_resumed_run_takes_new_ones(pol
     before = list(seeds)
     monkeypatch.setattr(module, "_evaluate_now", real_evaluate_now)
     result = finetune(config)
-    after = seeds[len(before):]
+    after = seeds[len(before) :]
     assert before and after and all(seed in SEED_RANGES["rl"] for seed in before + after), (before, after)
     assert after[0] not in before  # the resumed run drives new episodes, not the run's first ones again
     steps = [row["step"] for row in result.curve]
@@ -141,8 +174,18 @@ def test_sac_starts_from_the_bc_actor_with_demonstrations(policies, tmp_path):
     from stable_baselines3 import SAC
 
     out = tmp_path / "sac"
-    finetune(_small(algorithm="sac", scenario=TINY.replace(action="continuous"), init=policies["sac-bc"], out=out,
-                    demo_dataset=policies["pursuit"], total_timesteps=64, critic_warmup_steps=16, eval_every=64))
+    finetune(
+        _small(
+            algorithm="sac",
+            scenario=TINY.replace(action="continuous"),
+            init=policies["sac-bc"],
+            out=out,
+            demo_dataset=policies["pursuit"],
+            total_timesteps=64,
+            critic_warmup_steps=16,
+            eval_every=64,
+        )
+    )
     start = SAC.load(out / "checkpoints" / "step-0" / "model.zip").actor.state_dict()
     bc = SAC.load(policies["sac-bc"] / "model.zip").actor.state_dict()
     assert all(torch.equal(start[k], bc[k]) for k in bc)
@@ -155,8 +198,13 @@ def test_sac_starts_from_the_bc_actor_with_demonstrations(policies, tmp_path):
 def test_demo_buffer_mixes_at_the_fixed_ratio():
     space = gym.spaces.Box(-1, 1, (3,))
     buffer = DemoMixReplayBuffer(100, space, gym.spaces.Box(-1, 1, (2,)), device="cpu")
-    buffer.demos = {"observations": np.ones((10, 3), np.float32), "next_observations": np.ones((10, 3), np.float32),
-                    "actions": np.zeros((10, 2), np.float32), "rewards": np.ones(10, np.float32), "dones": np.zeros(10, np.float32)}
+    buffer.demos = {
+        "observations": np.ones((10, 3), np.float32),
+        "next_observations": np.ones((10, 3), np.float32),
+        "actions": np.zeros((10, 2), np.float32),
+        "rewards": np.ones(10, np.float32),
+        "dones": np.zeros(10, np.float32),
+    }
     buffer.demo_ratio = 0.25
     assert float(buffer.sample(8).observations.mean()) == 1.0  # no online data yet: all demonstrations
     for _ in range(5):
@@ -168,8 +216,25 @@ def test_demo_buffer_mixes_at_the_fixed_ratio():
 
 def test_a_discrete_policy_into_sac_names_both(policies, tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "drive", "finetune", "sac", "--init", str(policies["bc"]), "--action", "continuous",
-         "--duration", "6", "--out", str(tmp_path / "x")], capture_output=True, text=True, env=ENV, check=False,
+        [
+            sys.executable,
+            "-m",
+            "drive",
+            "finetune",
+            "sac",
+            "--init",
+            str(policies["bc"]),
+            "--action",
+            "continuous",
+            "--duration",
+            "6",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        check=False,
     )
     assert result.returncode == 2, result.stderr
     assert "PPO policy" in result.stderr and "Discrete" in result.stderr and "Box" in result.stderr
@@ -184,8 +249,25 @@ def test_a_missing_demo_dataset_names_where_it_was_looked_for(policies, tmp_path
     card["dataset"]["path"] = "datasets/not-here"
     (moved / "model_card.json").write_text(json.dumps(card))
     result = subprocess.run(
-        [sys.executable, "-m", "drive", "finetune", "sac", "--init", str(moved), "--action", "continuous",
-         "--duration", "6", "--out", str(tmp_path / "x")], capture_output=True, text=True, env=ENV, check=False,
+        [
+            sys.executable,
+            "-m",
+            "drive",
+            "finetune",
+            "sac",
+            "--init",
+            str(moved),
+            "--action",
+            "continuous",
+            "--duration",
+            "6",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        check=False,
     )
     assert result.returncode == 2, result.stderr
     assert "datasets/not-here" in result.stderr and "--demo-dataset" in result.stderr

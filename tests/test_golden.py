@@ -26,16 +26,30 @@ CHANGED_BY_DESIGN: dict[str, str] = {}
 
 def _digest(array: Any) -> str:
     array = np.ascontiguousarray(np.asarray(array))
-    return hashlib.sha256(str(array.dtype).encode() + str(array.shape).encode() + array.tobytes()).hexdigest()[:16]
+    return hashlib.sha256(
+        str(array.dtype).encode() + str(array.shape).encode() + array.tobytes()
+    ).hexdigest()[:16]
 
 
 def _dataset_digests(path: Path) -> dict[str, str]:
     from drive.dataset import load_demonstrations
 
     demos = load_demonstrations(path)
-    columns = {name: getattr(demos, name) for name in (
-        "observations", "actions", "executed_actions", "rewards", "dones", "crashed", "seeds", "episode_index",
-        "rounds", "learner_acted")}
+    columns = {
+        name: getattr(demos, name)
+        for name in (
+            "observations",
+            "actions",
+            "executed_actions",
+            "rewards",
+            "dones",
+            "crashed",
+            "seeds",
+            "episode_index",
+            "rounds",
+            "learner_acted",
+        )
+    }
     columns.update({f"ego.{name}": values for name, values in demos.ego.items()})
     return {name: _digest(values) for name, values in sorted(columns.items())}
 
@@ -56,7 +70,11 @@ def _weights_digest(path: Path) -> str:
 def _figures(value: Any) -> Any:
     """Numbers of a summary, row or curve, recursively, without those that depend on the clock."""
     if isinstance(value, dict):
-        return {k: _figures(v) for k, v in sorted(value.items()) if k not in NOT_RESULTS and not isinstance(v, str)}
+        return {
+            k: _figures(v)
+            for k, v in sorted(value.items())
+            if k not in NOT_RESULTS and not isinstance(v, str)
+        }
     if isinstance(value, list):
         return [_figures(v) for v in value if not isinstance(v, str)]
     return value
@@ -75,18 +93,60 @@ def run_chain(root: Path) -> dict[str, Any]:
     continuous = scenario.replace(action="continuous")
     quick = FitConfig(n_epochs=3, batch_size=32)
     collect(CollectConfig(scenario=scenario, expert="rule", n_episodes=4, out=root / "rule", progress=False))
-    collect(CollectConfig(scenario=continuous, expert="pursuit", n_episodes=3, action_noise=0.05, out=root / "pursuit",
-                          progress=False))
+    collect(
+        CollectConfig(
+            scenario=continuous,
+            expert="pursuit",
+            n_episodes=3,
+            action_noise=0.05,
+            out=root / "pursuit",
+            progress=False,
+        )
+    )
     train_bc(BCConfig(dataset=root / "rule", out=root / "bc", fit=quick, progress=False))
-    train_bc(BCConfig(dataset=root / "pursuit", out=root / "sac-bc", algorithm="sac", fit=quick, progress=False))
-    dagger = run_dagger(DAggerConfig(scenario=scenario, init=root / "bc", out=root / "dagger", n_rounds=1,
-                                     n_episodes_per_round=2, n_eval_episodes=2, fit=quick, progress=False))
-    tuned = finetune(FinetuneConfig(
-        algorithm="ppo", scenario=scenario, init=root / "bc", out=root / "ppo", total_timesteps=96, n_envs=1, n_steps=32,
-        batch_size=16, critic_warmup_steps=32, eval_every=64, n_eval_episodes=2, n_eval_workers=1, progress=False))
-    report = evaluate(EvalConfig(
-        scenario=scenario, policies=("rule", f"bc={root / 'bc'}", f"dagger={root / 'dagger'}", f"ppo={root / 'ppo'}"),
-        n_episodes=3, out=root / "report", autonomy_mode="both", n_videos=0, progress=False))
+    train_bc(
+        BCConfig(dataset=root / "pursuit", out=root / "sac-bc", algorithm="sac", fit=quick, progress=False)
+    )
+    dagger = run_dagger(
+        DAggerConfig(
+            scenario=scenario,
+            init=root / "bc",
+            out=root / "dagger",
+            n_rounds=1,
+            n_episodes_per_round=2,
+            n_eval_episodes=2,
+            fit=quick,
+            progress=False,
+        )
+    )
+    tuned = finetune(
+        FinetuneConfig(
+            algorithm="ppo",
+            scenario=scenario,
+            init=root / "bc",
+            out=root / "ppo",
+            total_timesteps=96,
+            n_envs=1,
+            n_steps=32,
+            batch_size=16,
+            critic_warmup_steps=32,
+            eval_every=64,
+            n_eval_episodes=2,
+            n_eval_workers=1,
+            progress=False,
+        )
+    )
+    report = evaluate(
+        EvalConfig(
+            scenario=scenario,
+            policies=("rule", f"bc={root / 'bc'}", f"dagger={root / 'dagger'}", f"ppo={root / 'ppo'}"),
+            n_episodes=3,
+            out=root / "report",
+            autonomy_mode="both",
+            n_videos=0,
+            progress=False,
+        )
+    )
     policies = report.summary["policies"]
     return {
         "dataset/rule": _dataset_digests(root / "rule"),
@@ -115,8 +175,17 @@ def test_the_chain_gives_the_recorded_results(tmp_path):
     now = _flatten(run_chain(tmp_path))
     missing = sorted(set(recorded) - set(now))
     added = sorted(set(now) - set(recorded))
-    changed = sorted(k for k in set(recorded) & set(now) if recorded[k] != now[k] and not (
-        isinstance(recorded[k], float) and isinstance(now[k], float) and np.isnan(recorded[k]) and np.isnan(now[k])))
+    changed = sorted(
+        k
+        for k in set(recorded) & set(now)
+        if recorded[k] != now[k]
+        and not (
+            isinstance(recorded[k], float)
+            and isinstance(now[k], float)
+            and np.isnan(recorded[k])
+            and np.isnan(now[k])
+        )
+    )
     assert not missing and not added, f"figures missing: {missing[:10]}; figures added: {added[:10]}"
     assert not changed, "changed: " + "; ".join(f"{k}: {recorded[k]} -> {now[k]}" for k in changed[:10])
 

@@ -8,7 +8,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "drive"
 LAYERS = [
     {"runs", "seeding", "stats", "sim"},
     {"envs"},
-    {"experts", "frames"},
+    {"experts"},
     {"rollout"},
     {"policies"},
     {"dataset", "metrics"},
@@ -52,3 +52,65 @@ def test_imports_point_upstream_only():
             if LAYER[imported] >= LAYER[module]:
                 wrong.append(f"{path.relative_to(PACKAGE)} imports drive.{imported}")
     assert not wrong, wrong
+
+
+# Where highway-env may be imported and its simulator read: the scenarios, the simulation layer (the cores
+# and the frame source), and the experts that read the simulator by design (privileged, or building the
+# kinematics observation from it for image scenarios).
+SIMULATOR_DOOR = {"envs.py", "sim", "experts/vi.py", "experts/view.py", "experts/planner.py"}
+
+
+def _inside_door(path: Path) -> bool:
+    relative = path.relative_to(PACKAGE).as_posix()
+    return any(relative == door or relative.startswith(door + "/") for door in SIMULATOR_DOOR)
+
+
+def _imports_highway_env(tree: ast.AST) -> bool:
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "highway_env":
+            return True
+        if isinstance(node, ast.Import) and any(a.name.split(".")[0] == "highway_env" for a in node.names):
+            return True
+    return False
+
+
+def _reads_the_simulator(tree: ast.AST) -> bool:
+    """`env.unwrapped` (the highway-env object) or a road or vehicle attribute of it."""
+    return any(
+        isinstance(node, ast.Attribute) and node.attr in ("unwrapped", "road", "vehicle")
+        for node in ast.walk(tree)
+    )
+
+
+def test_highway_env_is_read_only_behind_its_door():
+    wrong = []
+    for path in PACKAGE.rglob("*.py"):
+        if _inside_door(path):
+            continue
+        tree = ast.parse(path.read_text())
+        if _imports_highway_env(tree) or _reads_the_simulator(tree):
+            wrong.append(str(path.relative_to(PACKAGE)))
+    assert not wrong, wrong
+
+
+def test_the_door_check_sees_a_simulator_read():
+    assert _reads_the_simulator(ast.parse("speed = env.unwrapped.vehicle.speed"))
+    assert _imports_highway_env(ast.parse("from highway_env.road.road import Road"))
+    assert not _reads_the_simulator(ast.parse("speed = episode.ego['speed_mps']"))
+
+
+def test_one_table_says_what_each_algorithm_is():
+    from typing import get_args
+
+    from drive.policies import ALGORITHMS, Algorithm
+
+    assert set(get_args(Algorithm)) == set(ALGORITHMS)
+    strings = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            # An algorithm's name compared with == or `in` outside the table is a choice spelled out again.
+            if isinstance(node, ast.Compare) and any(
+                isinstance(c, ast.Constant) and c.value in ALGORITHMS for c in [node.left, *node.comparators]
+            ):
+                strings.append(f"{path.relative_to(PACKAGE)}:{node.lineno}")
+    assert not strings, strings

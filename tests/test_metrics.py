@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-from drive.frames import EGO_FRAME_SIGNALS, N_NEIGHBOURS, NEIGHBOUR_FRAME_SIGNALS
 from drive.metrics import (
     MetricsConfig,
     autonomy_triggers,
@@ -19,6 +18,7 @@ from drive.metrics import (
     time_headway,
     time_to_collision,
 )
+from drive.sim.frames import EGO_FRAME_SIGNALS, N_NEIGHBOURS, NEIGHBOUR_FRAME_SIGNALS
 
 CONFIG = MetricsConfig()
 DT = 0.1
@@ -29,11 +29,23 @@ def straight_frames(n: int = 100, speed: float = 20.0, dt: float = DT) -> dict[s
     t = np.arange(n) * dt
     frames = {name: np.zeros(n) for name in EGO_FRAME_SIGNALS}
     frames.update(
-        t_s=t, x_m=speed * t, speed_mps=np.full(n, speed), length_m=np.full(n, 5.0), width_m=np.full(n, 2.0),
-        lane=np.ones(n, dtype=np.int64), segment=np.zeros(n, dtype=np.int64), ds_m=np.r_[0.0, np.full(n - 1, speed * dt)],
-        speed_limit_mps=np.full(n, 30.0), target_speed_mps=np.full(n, speed), on_road=np.ones(n, bool),
-        spans_lanes=np.zeros(n, bool), changing_lane=np.zeros(n, bool), leader_gap_m=np.full(n, np.inf),
-        leader_speed_mps=np.full(n, np.nan), traffic_speed_mps=np.full(n, speed), crashed=np.zeros(n, bool),
+        t_s=t,
+        x_m=speed * t,
+        speed_mps=np.full(n, speed),
+        length_m=np.full(n, 5.0),
+        width_m=np.full(n, 2.0),
+        lane=np.ones(n, dtype=np.int64),
+        segment=np.zeros(n, dtype=np.int64),
+        ds_m=np.r_[0.0, np.full(n - 1, speed * dt)],
+        speed_limit_mps=np.full(n, 30.0),
+        target_speed_mps=np.full(n, speed),
+        on_road=np.ones(n, bool),
+        spans_lanes=np.zeros(n, bool),
+        changing_lane=np.zeros(n, bool),
+        leader_gap_m=np.full(n, np.inf),
+        leader_speed_mps=np.full(n, np.nan),
+        traffic_speed_mps=np.full(n, speed),
+        crashed=np.zeros(n, bool),
     )
     for name in NEIGHBOUR_FRAME_SIGNALS:
         frames[name] = np.full((n, N_NEIGHBOURS), np.nan)
@@ -70,7 +82,9 @@ def test_no_leader_gives_infinite_ttc_and_headway():
     frames = straight_frames()
     assert np.isinf(time_to_collision(frames, CONFIG)).all()
     assert np.isinf(time_headway(frames)).all()
-    metrics = episode_metrics(frames, DT, episode_duration_s=10.0, episode_return=1.0, reference_distance_m=None, config=CONFIG)
+    metrics = episode_metrics(
+        frames, DT, episode_duration_s=10.0, episode_return=1.0, reference_distance_m=None, config=CONFIG
+    )
     assert metrics["min_ttc_s"] == CONFIG.ttc_horizon_s and metrics["ttc_pass"]
     assert metrics["tailgating_share"] == 0.0
 
@@ -91,7 +105,9 @@ def test_lane_change_of_known_duration_has_known_lateral_acceleration():
     frames["y_m"] = y
     frames["heading_rad"] = np.arctan2(vy, speed)
     frames["x_m"] = np.concatenate([[0.0], np.cumsum(speed * np.cos(frames["heading_rad"][:-1]) * DT)])
-    metrics = episode_metrics(frames, DT, episode_duration_s=8.0, episode_return=0.0, reference_distance_m=None, config=CONFIG)
+    metrics = episode_metrics(
+        frames, DT, episode_duration_s=8.0, episode_return=0.0, reference_distance_m=None, config=CONFIG
+    )
     peak = width / 2 * (np.pi / duration) ** 2  # max of y''
     assert metrics["max_abs_lat_accel_mps2"] == pytest.approx(peak, rel=0.15)
     assert metrics["comfort"]  # 1.2 m/s^2 is well inside nuPlan's bounds
@@ -99,12 +115,16 @@ def test_lane_change_of_known_duration_has_known_lateral_acceleration():
 
 def test_constant_speed_is_comfortable_and_a_hard_brake_is_not():
     frames = straight_frames()
-    metrics = episode_metrics(frames, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=None, config=CONFIG)
+    metrics = episode_metrics(
+        frames, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=None, config=CONFIG
+    )
     assert metrics["comfort"] and metrics["comfort_pct"] == 100.0
     assert metrics["max_abs_lon_accel_mps2"] == pytest.approx(0.0, abs=1e-9)
     braking = straight_frames()
     braking["speed_mps"] = np.maximum(20.0 - 8.0 * np.clip(braking["t_s"] - 5.0, 0, None), 0.0)
-    metrics = episode_metrics(braking, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=None, config=CONFIG)
+    metrics = episode_metrics(
+        braking, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=None, config=CONFIG
+    )
     assert not metrics["comfort"] and metrics["comfort_pct"] < 100.0
     assert metrics["max_abs_lon_accel_mps2"] == pytest.approx(8.0, rel=0.1)
 
@@ -124,18 +144,24 @@ def test_graded_comfort_taints_three_seconds_per_violation():
 
 def test_speed_compliance_is_zero_at_the_normalising_excess():
     frames = straight_frames(speed=30.0 + 2.23)
-    metrics = episode_metrics(frames, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=None, config=CONFIG)
+    metrics = episode_metrics(
+        frames, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=None, config=CONFIG
+    )
     assert metrics["speed_compliance"] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_progress_ratio_against_the_reference():
     frames = straight_frames(speed=20.0)  # 99 frames of 2 m
-    metrics = episode_metrics(frames, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=396.0, config=CONFIG)
+    metrics = episode_metrics(
+        frames, DT, episode_duration_s=10.0, episode_return=0.0, reference_distance_m=396.0, config=CONFIG
+    )
     assert metrics["progress_ratio"] == pytest.approx(0.5)
     assert metrics["making_progress"]
 
 
-def _crash(frames, at: int, partner_x: np.ndarray, partner_speed: float, changing_lane: bool = False, y: float = 0.0):
+def _crash(
+    frames, at: int, partner_x: np.ndarray, partner_speed: float, changing_lane: bool = False, y: float = 0.0
+):
     add_vehicle(frames, 0, partner_x, y, partner_speed, vehicle_id=7)
     frames["crashed"][at:] = True
     frames["nb_crashed"][at:, 0] = 1.0

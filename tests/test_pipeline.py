@@ -71,8 +71,21 @@ n_videos = 0
 
 def run(config: Path, run_dir: Path, rc: int = 0) -> subprocess.CompletedProcess:
     result = subprocess.run(
-        [sys.executable, "-m", "drive", "pipeline", "--config", str(config), "--run-dir", str(run_dir), "--no-progress"],
-        capture_output=True, text=True, env=ENV, timeout=900,
+        [
+            sys.executable,
+            "-m",
+            "drive",
+            "pipeline",
+            "--config",
+            str(config),
+            "--run-dir",
+            str(run_dir),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=900,
     )
     assert result.returncode == rc, result.stdout[-3000:] + result.stderr[-3000:]
     return result
@@ -90,8 +103,17 @@ def pipeline(tmp_path_factory):
 def test_the_pipeline_produces_one_report_of_every_policy(pipeline):
     _, run_dir = pipeline
     summary = json.loads((run_dir / "report" / "summary.json").read_text())
-    assert list(summary["policies"]) == ["rule", "bc", "dagger", "ppo-finetuned", "ppo-scratch",
-                                         "pursuit", "bc-continuous", "sac-finetuned", "sac-scratch"]
+    assert list(summary["policies"]) == [
+        "rule",
+        "bc",
+        "dagger",
+        "ppo-finetuned",
+        "ppo-scratch",
+        "pursuit",
+        "bc-continuous",
+        "sac-finetuned",
+        "sac-scratch",
+    ]
     assert (run_dir / "report" / "report.html").is_file() and (run_dir / "report" / "summary.md").is_file()
     recorded = json.loads((run_dir / "config.json").read_text())
     assert recorded["config"]["name"] == "tiny" and "versions" in recorded and "git_commit" in recorded
@@ -101,8 +123,17 @@ def test_the_headline_table_names_each_policy_with_what_it_cost(pipeline):
     _, run_dir = pipeline
     rows = [line for line in (run_dir / "headline.md").read_text().splitlines() if line.startswith("| ")][1:]
     steps = {row.split(" | ")[0].lstrip("| "): row.split(" | ")[1] for row in rows}
-    assert list(steps) == ["rule", "bc", "dagger", "ppo-finetuned", "ppo-scratch",
-                           "pursuit", "bc-continuous", "sac-finetuned", "sac-scratch"]
+    assert list(steps) == [
+        "rule",
+        "bc",
+        "dagger",
+        "ppo-finetuned",
+        "ppo-scratch",
+        "pursuit",
+        "bc-continuous",
+        "sac-finetuned",
+        "sac-scratch",
+    ]
     assert steps["rule"] == "- (expert)" and steps["bc"].endswith("expert-labelled")
     assert "RL" in steps["ppo-finetuned"] and "expert-labelled" in steps["ppo-finetuned"]
     assert "RL" in steps["sac-scratch"] and "expert-labelled" not in steps["sac-scratch"]
@@ -119,8 +150,14 @@ def test_a_rerun_skips_every_stage(pipeline):
 def test_the_experts_thresholds_key_the_stages_they_teach(pipeline):
     # A retuned expert changes these keys, so its demonstrations and labels are made again, not reused.
     _, run_dir = pipeline
-    for stage, dataset in (("collect", "collect"), ("dagger", "collect"), ("collect-continuous", "collect-continuous")):
-        keyed = json.loads((run_dir / "stages" / stage / "stage.json").read_text())["settings"]["expert_settings"]
+    for stage, dataset in (
+        ("collect", "collect"),
+        ("dagger", "collect"),
+        ("collect-continuous", "collect-continuous"),
+    ):
+        keyed = json.loads((run_dir / "stages" / stage / "stage.json").read_text())["settings"][
+            "expert_settings"
+        ]
         recorded = read_metadata(run_dir / "stages" / dataset / "dataset")["expert_settings"]
         assert keyed is not None and keyed == recorded, stage
 
@@ -132,7 +169,9 @@ def test_a_stage_is_keyed_by_its_whole_config_defaults_included(pipeline):
     ppo = settings("ppo-finetune")
     assert ppo["gamma"] == FinetuneConfig.gamma and ppo["best_by"] == FinetuneConfig.best_by
     assert ppo["kl_weight"] == FinetuneConfig.kl_weight and settings("ppo-scratch")["kl_weight"] == 0.0
-    assert settings("sac-scratch")["demo_ratio"] == 0.0 and settings("sac-scratch")["critic_warmup_steps"] == 0
+    assert (
+        settings("sac-scratch")["demo_ratio"] == 0.0 and settings("sac-scratch")["critic_warmup_steps"] == 0
+    )
     assert settings("bc")["fit"]["learning_rate"] == FitConfig.learning_rate
     assert settings("dagger")["beta"] is not None and "metrics" in settings("eval-discrete")
     # Where a stage reads and writes, and how many workers it has, do not change its result.
@@ -159,7 +198,10 @@ def test_a_bad_config_is_one_line(tmp_path):
     # A misspelt stage setting is caught before any stage runs, not after the stages before it.
     bad.write_text(TINY.replace("total_timesteps = 60", "total_timestep = 60"))
     result = run(bad, tmp_path / "run", rc=2)
-    assert "unknown key total_timestep in [sac]" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert (
+        "unknown key total_timestep in [sac]" in result.stderr
+        and len(result.stderr.strip().splitlines()) == 1
+    )
     bad.write_text(TINY.replace('init = "dagger"', 'init = "dagge"'))
     result = run(bad, tmp_path / "run", rc=2)
     assert "[ppo] init = 'dagge'" in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -23,10 +23,16 @@ def test_two_workers_give_the_same_episodes_in_seed_order(tiny_scenario):
 
 def test_episode_record_is_validated():
     good = {
-        "seed": 0, "observations": np.zeros((3, 2)), "actions": np.zeros(3, dtype=np.int64), "rewards": np.zeros(3),
-        "terminated": np.array([False, False, True]), "truncated": np.zeros(3, dtype=bool),
+        "seed": 0,
+        "observations": np.zeros((3, 2)),
+        "actions": np.zeros(3, dtype=np.int64),
+        "rewards": np.zeros(3),
+        "terminated": np.array([False, False, True]),
+        "truncated": np.zeros(3, dtype=bool),
         "ego": {"speed_mps": np.zeros(3), "crashed": np.array([False, False, True])},
-        "fallback_acted": np.zeros(3, dtype=bool), "frames": {"t_s": np.zeros(4), "x_m": np.zeros(4)}, "frame_dt_s": 0.2,
+        "fallback_acted": np.zeros(3, dtype=bool),
+        "frames": {"t_s": np.zeros(4), "x_m": np.zeros(4)},
+        "frame_dt_s": 0.2,
     }
     episode = Episode(**good)
     assert len(episode) == 3 and episode.crashed
@@ -46,8 +52,12 @@ def test_recording_frames_does_not_change_a_look_ahead_expert():
 
     scenario = ScenarioConfig(name="highway-fast", duration_s=4)
     env = make_env(scenario)
-    bare = run_episode(env, make_expert("planner", scenario, env, rng=np.random.default_rng(0)), 5, record_frames=False)
-    recorded = run_episode(env, make_expert("planner", scenario, env, rng=np.random.default_rng(0)), 5, record_frames=True)
+    bare = run_episode(
+        env, make_expert("planner", scenario, env, rng=np.random.default_rng(0)), 5, record_frames=False
+    )
+    recorded = run_episode(
+        env, make_expert("planner", scenario, env, rng=np.random.default_rng(0)), 5, record_frames=True
+    )
     assert np.array_equal(bare.actions, recorded.actions)
     assert np.array_equal(bare.ego["x_m"], recorded.ego["x_m"])
     frames_per_step = 5  # highway-fast: 5 Hz simulation, 1 Hz decisions
@@ -80,5 +90,7 @@ def test_a_process_that_rendered_images_still_dies_on_sigterm():
         "print('still alive')\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env
+    )
     assert result.returncode == -signal.SIGTERM and "still alive" not in result.stdout

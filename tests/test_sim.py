@@ -25,16 +25,26 @@ def _episode(scenario: ScenarioConfig, seed: int, driver: str) -> list:
             action = rng.uniform(-1, 1, size=2).astype(np.float32)
         obs, reward, terminated, truncated, info = env.step(action)
         vehicles = [
-            (v.position.tobytes(), np.float64(v.speed).tobytes(), np.float64(v.heading).tobytes(), v.lane_index, v.crashed)
+            (
+                v.position.tobytes(),
+                np.float64(v.speed).tobytes(),
+                np.float64(v.heading).tobytes(),
+                v.lane_index,
+                v.crashed,
+            )
             for v in env.unwrapped.road.vehicles
         ]
-        steps.append((obs.tobytes(), np.float64(reward).tobytes(), terminated, truncated, repr(info), vehicles))
+        steps.append(
+            (obs.tobytes(), np.float64(reward).tobytes(), terminated, truncated, repr(info), vehicles)
+        )
         done = terminated or truncated
     env.close()
     return steps
 
 
-CASES = [(name, "random") for name in SCENARIOS] + [(name, "rule") for name in ("highway-fast", "merge", "roundabout")]
+CASES = [(name, "random") for name in SCENARIOS] + [
+    (name, "rule") for name in ("highway-fast", "merge", "roundabout")
+]
 
 
 @pytest.mark.parametrize("name, driver", CASES)
@@ -50,7 +60,9 @@ def test_fast_and_stock_episodes_are_bitwise_identical(name, driver):
 
 def test_continuous_control_is_identical_too():
     scenario = ScenarioConfig(name="highway-fast", action="continuous", duration_s=10)
-    assert _episode(scenario.replace(sim="stock"), 3, "pursuit") == _episode(scenario.replace(sim="fast"), 3, "pursuit")
+    assert _episode(scenario.replace(sim="stock"), 3, "pursuit") == _episode(
+        scenario.replace(sim="fast"), 3, "pursuit"
+    )
 
 
 def test_sim_is_not_part_of_scenario_identity():
@@ -65,7 +77,15 @@ def test_collect_gives_identical_frames_with_either_core(tmp_path):
     from drive.collect import CollectConfig, collect
 
     for sim in ("stock", "fast"):
-        collect(CollectConfig(scenario=TINY.replace(sim=sim), expert="rule", n_episodes=3, out=tmp_path / sim, progress=False))
+        collect(
+            CollectConfig(
+                scenario=TINY.replace(sim=sim),
+                expert="rule",
+                n_episodes=3,
+                out=tmp_path / sim,
+                progress=False,
+            )
+        )
     assert frames_digest(tmp_path / "stock") == frames_digest(tmp_path / "fast")
 
 
@@ -93,7 +113,9 @@ def test_neighbour_search_breaks_ties_as_stock_does():
     road._forget()
     for vehicle in road.vehicles:
         for lane_index in (("0", "1", 0), ("0", "1", 1), ("0", "1", 2)):
-            assert road.neighbour_vehicles(vehicle, lane_index) == Road.neighbour_vehicles(road, vehicle, lane_index)
+            assert road.neighbour_vehicles(vehicle, lane_index) == Road.neighbour_vehicles(
+                road, vehicle, lane_index
+            )
 
 
 def test_collision_pruning_discards_only_pairs_stock_leaves_alone():
@@ -108,8 +130,10 @@ def test_collision_pruning_discards_only_pairs_stock_leaves_alone():
     pruned, stock = [], []
     for _ in range(20000):
         centre = rng.uniform(0.0, 2000.0, size=2)
-        a, b = (Vehicle(road, centre + offset, heading=rng.uniform(-0.6, 0.6), speed=rng.uniform(-5.0, 40.0))
-                for offset in (np.zeros(2), rng.normal(0.0, 3.0, size=2)))
+        a, b = (
+            Vehicle(road, centre + offset, heading=rng.uniform(-0.6, 0.6), speed=rng.uniform(-5.0, 40.0))
+            for offset in (np.zeros(2), rng.normal(0.0, 3.0, size=2))
+        )
         pruned.append(surely_apart(a, b, dt))
         stock.append(a._is_colliding(b, dt)[:2])
     pruned, stock = np.array(pruned), np.array(stock)

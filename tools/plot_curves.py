@@ -22,20 +22,31 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--run", action="append", required=True, help="LABEL=FOLDER holding curve.csv")
-    parser.add_argument("--line", action="append", default=[], help="LABEL=RETURN[/COLLISION%%], a horizontal reference")
+    parser.add_argument(
+        "--line", action="append", default=[], help="LABEL=RETURN[/COLLISION%%], a horizontal reference"
+    )
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     figure, (returns, collisions) = plt.subplots(1, 2, figsize=(11, 3.6))
     for item in args.run:
         label, _, folder = item.partition("=")
         if not (Path(folder) / "curve.csv").is_file():
-            parser.error(f"--run {item!r}: no curve.csv in {folder}; give LABEL=FOLDER of a drive finetune run")
+            parser.error(
+                f"--run {item!r}: no curve.csv in {folder}; give LABEL=FOLDER of a drive finetune run"
+            )
         rows = list(csv.DictReader((Path(folder) / "curve.csv").open()))
         steps = [int(r["step"]) for r in rows]
         returns.plot(steps, [float(r["return_mean"]) for r in rows], marker="o", label=label)
-        returns.fill_between(steps, [float(r["return_ci_low"]) for r in rows], [float(r["return_ci_high"]) for r in rows], alpha=0.15)
+        returns.fill_between(
+            steps,
+            [float(r["return_mean_ci_low"]) for r in rows],
+            [float(r["return_mean_ci_high"]) for r in rows],
+            alpha=0.15,
+        )
         collisions.plot(steps, [100 * float(r["collision_rate"]) for r in rows], marker="o", label=label)
     for item in args.line:
         label, _, values = item.partition("=")
@@ -43,7 +54,7 @@ def main() -> None:
         try:
             float(value), float(collision or 0)
         except ValueError:
-            parser.error(f"--line {item!r}: write LABEL=RETURN or LABEL=RETURN/COLLISION%, e.g. \"BC=22.53/5\"")
+            parser.error(f'--line {item!r}: write LABEL=RETURN or LABEL=RETURN/COLLISION%, e.g. "BC=22.53/5"')
         returns.axhline(float(value), linestyle="--", linewidth=1, color="gray")
         returns.annotate(label, (0, float(value)), fontsize=7, color="gray", va="bottom")
         if collision:

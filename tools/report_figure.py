@@ -15,7 +15,9 @@ from pathlib import Path
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("report", type=Path, help="report.html")
     parser.add_argument("--figure", default="bar charts", help="the figure's alt text (default: %(default)s)")
     parser.add_argument("--out", type=Path, required=True)
@@ -23,9 +25,17 @@ def main() -> int:
     if not args.report.is_file():
         print(f"error: {args.report} is not a file: pass a report.html", file=sys.stderr)
         return 2
-    images = dict(re.findall(r"<img alt=[\"']([^\"']+)[\"'] src=[\"']data:image/png;base64,([^\"']+)[\"']", args.report.read_text()))
+    images = dict(
+        re.findall(
+            r"<img alt=[\"']([^\"']+)[\"'] src=[\"']data:image/png;base64,([^\"']+)[\"']",
+            args.report.read_text(),
+        )
+    )
     if args.figure not in images:
-        print(f"error: {args.report} has no figure {args.figure!r}: it has {', '.join(map(repr, images))}", file=sys.stderr)
+        print(
+            f"error: {args.report} has no figure {args.figure!r}: it has {', '.join(map(repr, images))}",
+            file=sys.stderr,
+        )
         return 2
     args.out.write_bytes(base64.b64decode(images[args.figure]))
     return 0

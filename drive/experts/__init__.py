@@ -22,24 +22,28 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drive.envs import ScenarioConfig
+from drive.envs import ActionKind, ObservationKind, ScenarioConfig
 
 
 @dataclass(frozen=True)
 class ExpertSpec:
-    actions: tuple[str, ...]
-    observations: tuple[str, ...]
+    actions: tuple[ActionKind, ...]
+    observations: tuple[ObservationKind, ...]
     privileged: bool
     summary: str
 
 
 EXPERTS: dict[str, ExpertSpec] = {
-    "rule": ExpertSpec(("discrete",), ("kinematics", "image"), False, "IDM + MOBIL + gap/TTC check (meta-actions)"),
+    "rule": ExpertSpec(
+        ("discrete",), ("kinematics", "image"), False, "IDM + MOBIL + gap/TTC check (meta-actions)"
+    ),
     "pursuit": ExpertSpec(("continuous",), ("kinematics", "image"), False, "IDM + MOBIL + Stanley steering"),
     "planner": ExpertSpec(("discrete",), ("kinematics",), True, "look-ahead on simulator copies"),
     "vi": ExpertSpec(("discrete",), ("kinematics", "image"), True, "value iteration on the TTC MDP"),
     "idle": ExpertSpec(("discrete", "continuous"), ("kinematics", "image"), False, "keeps lane and speed"),
-    "random": ExpertSpec(("discrete", "continuous"), ("kinematics", "image"), False, "uniform random actions"),
+    "random": ExpertSpec(
+        ("discrete", "continuous"), ("kinematics", "image"), False, "uniform random actions"
+    ),
 }
 
 
@@ -55,7 +59,11 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
             f"actions: pick --action {spec.actions[0]} or one of the experts {', '.join(fitting)}"
         )
     if scenario.observation not in spec.observations:
-        fitting = [n for n, s in EXPERTS.items() if scenario.observation in s.observations and scenario.action in s.actions]
+        fitting = [
+            n
+            for n, s in EXPERTS.items()
+            if scenario.observation in s.observations and scenario.action in s.actions
+        ]
         raise ValueError(
             f"expert {name!r} decides from the kinematics observation of simulator copies, not from images: "
             f"use one of the experts {', '.join(fitting)} for {scenario.observation} observations"
@@ -94,23 +102,28 @@ def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | Non
 def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.random.Generator) -> Any:
     """Build expert `name` for `scenario`; privileged experts keep a reference to `env`'s simulator."""
     check_expert_fits(name, scenario)
-    resolved = scenario.resolved()
-    lanes = int(resolved.get("lanes_count", 2))
+    lanes = scenario.effective_lanes_count
     if name in ("rule", "pursuit"):
         from drive.experts.pursuit import PursuitExpert
         from drive.experts.rule import RuleExpert
         from drive.experts.view import KinematicsView
 
         config = expert_config(name, scenario)
-        expert = (RuleExpert(lanes, scenario.target_speeds, config) if name == "rule"
-                  else PursuitExpert(lanes, scenario.policy_dt_s, config))
+        expert = (
+            RuleExpert(lanes, scenario.target_speeds, config)
+            if name == "rule"
+            else PursuitExpert(lanes, scenario.policy_dt_s, config)
+        )
         return KinematicsView(expert, env, scenario) if scenario.observation == "image" else expert
     if name == "planner":
         from drive.experts.planner import PlannerExpert
         from drive.experts.rule import RuleExpert
 
-        return PlannerExpert(env, RuleExpert(lanes, scenario.target_speeds, expert_config("rule", scenario)),
-                             expert_config(name, scenario))
+        return PlannerExpert(
+            env,
+            RuleExpert(lanes, scenario.target_speeds, expert_config("rule", scenario)),
+            expert_config(name, scenario),
+        )
     if name == "vi":
         from drive.experts.vi import ValueIterationExpert
 

@@ -50,8 +50,13 @@ class LaneChoiceConfig:
     def brisk(cls) -> LaneChoiceConfig:
         """Small gains, no politeness or keep-right bonus, and the new follower judged by whether it can brake in
         time rather than by IDM's comfort: the lane choice of drivers that keep up with or pass the traffic."""
-        return cls(follower_check="kinematic", gain_threshold_mps2=0.1, min_front_ttc_s=3.0, politeness=0.0,
-                   keep_right_bonus_mps2=0.0)
+        return cls(
+            follower_check="kinematic",
+            gain_threshold_mps2=0.1,
+            min_front_ttc_s=3.0,
+            politeness=0.0,
+            keep_right_bonus_mps2=0.0,
+        )
 
 
 def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bool:
@@ -74,10 +79,16 @@ def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bo
             return False
         if config.follower_check == "kinematic":
             closing = max(follower.speed_mps - v, 0.0)
-            needed = config.min_rear_gap_m + closing * config.follower_reaction_s + closing**2 / (2 * config.follower_brake_mps2)
+            needed = (
+                config.min_rear_gap_m
+                + closing * config.follower_reaction_s
+                + closing**2 / (2 * config.follower_brake_mps2)
+            )
             return follower.gap_m >= needed
         follower_accel = idm_acceleration(
-            follower.speed_mps, Neighbour(follower.gap_m, v), max(follower.speed_mps, config.desired_speed_mps)
+            follower.speed_mps,
+            Neighbour(follower.gap_m, v),
+            max(follower.speed_mps, config.desired_speed_mps),
         )
         if follower_accel < -config.safe_decel_mps2:
             return False
@@ -105,7 +116,9 @@ def choose_lane(scene: Scene, config: LaneChoiceConfig) -> int:
             # Before the change the follower's leader is the ego's would-be leader, further ahead.
             ahead = scene.leader(lane)
             ahead_of_follower = (
-                None if ahead is None else Neighbour(follower.gap_m + VEHICLE_LENGTH_M + ahead.gap_m, ahead.speed_mps)
+                None
+                if ahead is None
+                else Neighbour(follower.gap_m + VEHICLE_LENGTH_M + ahead.gap_m, ahead.speed_mps)
             )
             before = idm_acceleration(follower.speed_mps, ahead_of_follower, desired)
             after = idm_acceleration(follower.speed_mps, Neighbour(follower.gap_m, v), desired)

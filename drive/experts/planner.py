@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -63,8 +64,9 @@ class PlannerExpert:
     def _distinct_actions(self) -> list[int]:
         """Meta-actions that change something: no lane change off the road, no set-point beyond the ends
         (highway-env turns those into IDLE, so simulating them again would only repeat IDLE)."""
-        vehicle = self.env.unwrapped.vehicle
-        lanes = len(self.env.unwrapped.road.network.all_side_lanes(vehicle.lane_index))
+        sim: Any = self.env.unwrapped
+        vehicle = sim.vehicle
+        lanes = len(sim.road.network.all_side_lanes(vehicle.lane_index))
         lane, top = vehicle.target_lane_index[2], len(vehicle.target_speeds) - 1
         # MDPVehicle.act: FASTER/SLOWER move one set-point from the current speed's, clipped to the ends.
         current = vehicle.speed_to_index(vehicle.speed)

@@ -70,7 +70,11 @@ class PursuitExpert:
         cfg = self.config
         scene = Scene.from_observation(obs, self.lanes_count)
         target_lane = choose_lane(scene, cfg.lane_choice) if scene.centred else self._lane_in_progress(scene)
-        idm = {"headway_s": cfg.idm_headway_s, "min_gap_m": cfg.idm_min_gap_m, "max_accel_mps2": cfg.idm_max_accel_mps2}
+        idm = {
+            "headway_s": cfg.idm_headway_s,
+            "min_gap_m": cfg.idm_min_gap_m,
+            "max_accel_mps2": cfg.idm_max_accel_mps2,
+        }
         desired = self._passing_speed(scene)
         accel = idm_acceleration(scene.speed_mps, scene.leader(scene.lane), desired, **idm)
         if target_lane != scene.lane:

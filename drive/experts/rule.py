@@ -55,8 +55,13 @@ class RuleConfig:
         # A car moving into the target lane, or just ahead in the lane beyond it (it may move into the target
         # lane at the same moment), waits the lane change: 0 collisions in 600 validation episodes, against 3.
         lane_choice = replace(LaneChoiceConfig.brisk(), merge_horizon_s=1.0, far_lane_window_m=10.0)
-        return cls(lane_choice=lane_choice, brake_ttc_s=4.0, brake_headway_s=0.7, speed_up_headway_s=0.8,
-                   emergency_ttc_s=4.0)
+        return cls(
+            lane_choice=lane_choice,
+            brake_ttc_s=4.0,
+            brake_headway_s=0.7,
+            speed_up_headway_s=0.8,
+            emergency_ttc_s=4.0,
+        )
 
     @classmethod
     def brisk_floored(cls) -> RuleConfig:
@@ -70,10 +75,22 @@ class RuleConfig:
         away allowed 1 m ahead. Over 1,200 fresh validation episodes: 0.5% collisions at 24.0 m/s
         (docs/RESULTS.md)."""
         brisk = cls.brisk()
-        emergency = LaneChoiceConfig(min_front_gap_s=0.05, min_front_gap_m=1.0, min_front_ttc_s=2.0, min_rear_gap_m=1.0,
-                                     follower_check="kinematic", merge_horizon_s=1.0)
-        return replace(brisk, emergency_lane_choice=emergency, speed_up_headway_s=0.6,
-                       emergency_ttc_s=15.0, dead_end_ttc_s=15.0, dead_end_neighbour_m=30.0)
+        emergency = LaneChoiceConfig(
+            min_front_gap_s=0.05,
+            min_front_gap_m=1.0,
+            min_front_ttc_s=2.0,
+            min_rear_gap_m=1.0,
+            follower_check="kinematic",
+            merge_horizon_s=1.0,
+        )
+        return replace(
+            brisk,
+            emergency_lane_choice=emergency,
+            speed_up_headway_s=0.6,
+            emergency_ttc_s=15.0,
+            dead_end_ttc_s=15.0,
+            dead_end_neighbour_m=30.0,
+        )
 
     @classmethod
     def for_set_points(cls, target_speeds_mps: np.ndarray) -> RuleConfig:
@@ -108,16 +125,27 @@ class RuleExpert:
         if stuck and target_lane == scene.lane and scene.centred:
             margins = [cfg.lane_choice] + ([cfg.emergency_lane_choice] if ttc < cfg.emergency_ttc_s else [])
             for lane_config in margins:
-                lanes = [lane for lane in (scene.lane + 1, scene.lane - 1)
-                         if 0 <= lane < self.lanes_count and lane_change_is_safe(scene, lane, lane_config)]
+                lanes = [
+                    lane
+                    for lane in (scene.lane + 1, scene.lane - 1)
+                    if 0 <= lane < self.lanes_count and lane_change_is_safe(scene, lane, lane_config)
+                ]
                 if lanes:
                     target_lane = lanes[0]
                     break
         # Braking from a higher set-point towards a leader slower than the slowest one, the ego would draw level
         # with the slower car in the next lane and stay beside it, boxed in: slow early and stay behind it.
-        dead_end = leader is not None and leader.speed_mps < self.floor_mps and ttc < cfg.dead_end_ttc_s and any(
-            (side := scene.leader(lane)) is not None and side.gap_m < cfg.dead_end_neighbour_m and side.speed_mps < v
-            for lane in (scene.lane - 1, scene.lane + 1) if 0 <= lane < self.lanes_count
+        dead_end = (
+            leader is not None
+            and leader.speed_mps < self.floor_mps
+            and ttc < cfg.dead_end_ttc_s
+            and any(
+                (side := scene.leader(lane)) is not None
+                and side.gap_m < cfg.dead_end_neighbour_m
+                and side.speed_mps < v
+                for lane in (scene.lane - 1, scene.lane + 1)
+                if 0 <= lane < self.lanes_count
+            )
         )
         if dead_end and set_point > 0 and target_lane == scene.lane:
             return SLOWER

@@ -66,15 +66,19 @@ class Scene:
         heading = math.atan2(float(ego[_COL["sin_h"]]), float(ego[_COL["cos_h"]]))
         lane = int(min(max(round(y / LANE_WIDTH_M), 0), lanes_count - 1))
         rows = obs[1:][obs[1:, _COL["presence"]] > 0.5]
-        others = np.stack(
-            [
-                _decode(rows[:, _COL["x"]], "x"),
-                y + _decode(rows[:, _COL["y"]], "y"),
-                vx + _decode(rows[:, _COL["vx"]], "vx"),
-                vy + _decode(rows[:, _COL["vy"]], "vy"),
-            ],
-            axis=1,
-        ) if len(rows) else np.zeros((0, 4))
+        others = (
+            np.stack(
+                [
+                    _decode(rows[:, _COL["x"]], "x"),
+                    y + _decode(rows[:, _COL["y"]], "y"),
+                    vx + _decode(rows[:, _COL["vx"]], "vx"),
+                    vy + _decode(rows[:, _COL["vy"]], "vy"),
+                ],
+                axis=1,
+            )
+            if len(rows)
+            else np.zeros((0, 4))
+        )
         return cls(
             speed_mps=math.hypot(vx, vy),
             y_m=y,
@@ -96,7 +100,9 @@ class Scene:
         y_now = self.others[:, 1]
         y_then = y_now + self.others[:, 3] * horizon_s
         centre = lane * LANE_WIDTH_M
-        return (np.minimum(y_now, y_then) < centre + _OCCUPANCY_M) & (np.maximum(y_now, y_then) > centre - _OCCUPANCY_M)
+        return (np.minimum(y_now, y_then) < centre + _OCCUPANCY_M) & (
+            np.maximum(y_now, y_then) > centre - _OCCUPANCY_M
+        )
 
     def leader(self, lane: int, horizon_s: float = 0.0) -> Neighbour | None:
         """Nearest vehicle ahead of the ego's front bumper in `lane`, or None. With `horizon_s`, a vehicle
@@ -139,7 +145,8 @@ def idm_acceleration(
         return max_accel_mps2 * free
     closing = speed_mps - leader.speed_mps
     desired_gap = min_gap_m + max(
-        0.0, speed_mps * headway_s + speed_mps * closing / (2.0 * math.sqrt(max_accel_mps2 * comfort_decel_mps2))
+        0.0,
+        speed_mps * headway_s + speed_mps * closing / (2.0 * math.sqrt(max_accel_mps2 * comfort_decel_mps2)),
     )
     return max_accel_mps2 * (free - (desired_gap / max(leader.gap_m, 0.1)) ** 2)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 import types
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -40,18 +41,20 @@ def _install_finite_mdp_module() -> None:
         return
     package = types.ModuleType("finite_mdp")
     module = types.ModuleType("finite_mdp.mdp")
-    module.DeterministicMDP = DeterministicMDP
-    package.mdp = module
+    module.DeterministicMDP = DeterministicMDP  # type: ignore[attr-defined]
+    package.mdp = module  # type: ignore[attr-defined]
     sys.modules.setdefault("finite_mdp", package)
     sys.modules["finite_mdp.mdp"] = module
 
 
-def value_iteration(mdp: DeterministicMDP, discount: float, tolerance: float, max_iterations: int = 1000) -> np.ndarray:
+def value_iteration(
+    mdp: DeterministicMDP, discount: float, tolerance: float, max_iterations: int = 1000
+) -> np.ndarray:
     """Q-values (n_states, n_actions) by Bellman optimality backups until max |V' - V| < tolerance.
 
     A terminal state pays its reward once and ends: V(s) = max_a R(s, a) there.
     """
-    value = np.zeros(mdp.reward.shape[0])
+    value: np.ndarray = np.zeros(mdp.reward.shape[0])
     q = mdp.reward.copy()
     for _ in range(max_iterations):
         q = mdp.reward + discount * value[mdp.transition]
@@ -83,7 +86,7 @@ class ValueIterationExpert:
         """SB3's PolicyPredictor interface; plans from the simulator state, not from `observation`."""
         from highway_env.envs.common.finite_mdp import finite_mdp
 
-        sim = self.env.unwrapped
+        sim: Any = self.env.unwrapped
         dt = 1.0 / sim.config["policy_frequency"]
         mdp = finite_mdp(sim, time_quantization=dt, horizon=self.config.horizon_s)
         q = value_iteration(mdp, self.config.discount, self.config.tolerance)

@@ -28,6 +28,8 @@ class KinematicsView:
         self.expert = expert
         self.observation = observation_class(env.unwrapped, **config)
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ):
         """SB3's PolicyPredictor interface; `observation` (the image) is not what the expert reads."""
         return self.expert.predict(self.observation.observe(), state, episode_start, deterministic)

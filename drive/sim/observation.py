@@ -49,11 +49,14 @@ class FastKinematicObservation(KinematicObservation):
         return table.astype(self.space().dtype)
 
     def _normalize(self, table: np.ndarray) -> np.ndarray:
-        if not self.features_range:
+        if not self.features_range:  # type: ignore[has-type]  # set by highway-env
             side_lanes = self.env.road.network.all_side_lanes(self.observer_vehicle.lane_index)
             self.features_range = {
                 "x": [-5.0 * Vehicle.MAX_SPEED, 5.0 * Vehicle.MAX_SPEED],
-                "y": [-AbstractLane.DEFAULT_WIDTH * len(side_lanes), AbstractLane.DEFAULT_WIDTH * len(side_lanes)],
+                "y": [
+                    -AbstractLane.DEFAULT_WIDTH * len(side_lanes),
+                    AbstractLane.DEFAULT_WIDTH * len(side_lanes),
+                ],
                 "vx": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
                 "vy": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
             }

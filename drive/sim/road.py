@@ -36,8 +36,11 @@ _PRUNE_MARGIN_M = 1.0
 _APPROX_MARGIN = 1e-6
 
 
-def _stock_collisions(cls: type) -> bool:
-    return cls.handle_collisions is RoadObject.handle_collisions and cls._is_colliding is RoadObject._is_colliding
+def _stock_collisions(cls: Any) -> bool:
+    return (
+        cls.handle_collisions is RoadObject.handle_collisions
+        and cls._is_colliding is RoadObject._is_colliding
+    )
 
 
 def surely_apart(a: Any, b: Any, dt: float) -> bool:
@@ -88,7 +91,10 @@ class FastRoad(Road):
         """`self.vehicles + self.objects` and their positions (n x 2), once per frame."""
         if self._frame_objects is None:
             objects = self.vehicles + self.objects
-            self._frame_objects = (objects, np.array([o.position for o in objects], dtype=float).reshape(-1, 2))
+            self._frame_objects = (
+                objects,
+                np.array([o.position for o in objects], dtype=float).reshape(-1, 2),
+            )
         return self._frame_objects
 
     def _lane_table(self) -> tuple[list[Any], list[Any], list[int], np.ndarray, dict[int, int]]:
@@ -106,9 +112,18 @@ class FastRoad(Road):
                         lanes.append(lane)
             straight = [i for i, lane in enumerate(lanes) if type(lane) is StraightLane]
             geometry = np.array(
-                [[*lanes[i].start, *lanes[i].direction, *lanes[i].direction_lateral, lanes[i].length, lanes[i].heading,
-                  lanes[i].width, lanes[i].VEHICLE_LENGTH]
-                 for i in straight],
+                [
+                    [
+                        *lanes[i].start,
+                        *lanes[i].direction,
+                        *lanes[i].direction_lateral,
+                        lanes[i].length,
+                        lanes[i].heading,
+                        lanes[i].width,
+                        lanes[i].VEHICLE_LENGTH,
+                    ]
+                    for i in straight
+                ],
                 dtype=float,
             ).reshape(-1, 10)
             column = {id(lanes[i]): k for k, i in enumerate(straight)}  # lane -> its row in `geometry`
@@ -154,10 +169,14 @@ class FastRoad(Road):
             survives = ~finite | (approx <= bound)
             decided = (survives.sum(axis=1) == 1) & finite[np.arange(len(vehicles)), survives.argmax(axis=1)]
         first_survivor = survives.argmax(axis=1).tolist()
-        for k, (vehicle, best, decided_k) in enumerate(zip(vehicles, first_survivor, decided.tolist(), strict=True)):
+        for k, (vehicle, best, decided_k) in enumerate(
+            zip(vehicles, first_survivor, decided.tolist(), strict=True)
+        ):
             if not decided_k:  # stock's distances and first minimum, on the survivors in stock order
                 survivors = np.flatnonzero(survives[k])
-                distances = [lanes[i].distance_with_heading(vehicle.position, vehicle.heading) for i in survivors]
+                distances = [
+                    lanes[i].distance_with_heading(vehicle.position, vehicle.heading) for i in survivors
+                ]
                 best = int(survivors[int(np.argmin(distances))])
             vehicle.lane_index = indexes[best]
             vehicle.lane = lanes[best]  # stock: network.get_lane(lane_index), the same object
@@ -290,7 +309,8 @@ class FastRoad(Road):
         obstacles = [
             o
             for o in self.objects
-            if np.linalg.norm(o.position - vehicle.position) < distance and -2 * vehicle.LENGTH < lane_distance(o)
+            if np.linalg.norm(o.position - vehicle.position) < distance
+            and -2 * vehicle.LENGTH < lane_distance(o)
         ]
         objects_ = vehicles if vehicles_only else vehicles + obstacles
         if sort:

@@ -121,14 +121,17 @@ class _FastControlledVehicle(FastVehicle, ControlledVehicle):
     """ControlledVehicle's lane following with the frame's cached lane coordinates and written-out clips."""
 
     def follow_road(self) -> None:
-        lane = self.road.network.get_lane(self.target_lane_index)
+        lane = self.road.network.get_lane(self.target_lane_index)  # type: ignore[has-type]  # set by highway-env
         if type(lane).after_end is AbstractLane.after_end:
             after_end = lane.after_end(self.position, *_coordinates(self, lane))
         else:
             after_end = lane.after_end(self.position)
         if after_end:
             self.target_lane_index = self.road.network.next_lane(
-                self.target_lane_index, route=self.route, position=self.position, np_random=self.road.np_random
+                self.target_lane_index,  # type: ignore[has-type]  # set by highway-env
+                route=self.route,
+                position=self.position,
+                np_random=self.road.np_random,
             )
 
     def steering_control(self, target_lane_index: Any) -> float:
@@ -171,7 +174,9 @@ class FastIDMVehicle(_FastControlledVehicle, IDMVehicle):
         if self.enable_lane_change:
             self.change_lane_policy()
         action["steering"] = self.steering_control(self.target_lane_index)
-        action["steering"] = clip_like_numpy(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        action["steering"] = clip_like_numpy(
+            action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE
+        )
         front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
         action["acceleration"] = self.acceleration(
             ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle

@@ -45,30 +45,42 @@ def throughput(n_episodes: int, repeats: int) -> dict[int, float]:
 def memory(n_episodes: int) -> list[tuple[int, float]]:
     scenario = ScenarioConfig(name="highway-fast", duration_s=10)
     samples = [(0, _rss_mib())]
-    for i, _ in enumerate(run_episodes(scenario, ExpertSource("rule"), scenario_seeds("eval", 0, n_episodes)), 1):
+    for i, _ in enumerate(
+        run_episodes(scenario, ExpertSource("rule"), scenario_seeds("eval", 0, n_episodes)), 1
+    ):
         if i % 100 == 0:
             samples.append((i, _rss_mib()))
     return samples
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--memory-episodes", type=int, default=1000)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
-    lines = [heading("Rollout engine"), "",
-             f"`python tools/bench/engine.py --episodes {args.episodes} --repeats {args.repeats} "
-             f"--memory-episodes {args.memory_episodes}` (drive {drive.__version__}, rule expert, highway-fast)", ""]
+    lines = [
+        heading("Rollout engine"),
+        "",
+        f"`python tools/bench/engine.py --episodes {args.episodes} --repeats {args.repeats} "
+        f"--memory-episodes {args.memory_episodes}` (drive {drive.__version__}, rule expert, highway-fast)",
+        "",
+    ]
     rates = throughput(args.episodes, args.repeats)
-    lines.append(f"- 1 worker {rates[1]:.2f} episodes/s, 2 workers {rates[2]:.2f} episodes/s: "
-                 f"{rates[2] / rates[1]:.2f}x (aim >= 1.8x)")
+    lines.append(
+        f"- 1 worker {rates[1]:.2f} episodes/s, 2 workers {rates[2]:.2f} episodes/s: "
+        f"{rates[2] / rates[1]:.2f}x (aim >= 1.8x)"
+    )
     print(lines[-1], flush=True)
     samples = memory(args.memory_episodes)
-    lines.append("- resident memory of one worker (MiB) after N episodes: "
-                 + ", ".join(f"{n}: {rss:.0f}" for n, rss in samples)
-                 + f"; growth from episode 100 to {samples[-1][0]}: {samples[-1][1] - samples[1][1]:+.0f} MiB")
+    lines.append(
+        "- resident memory of one worker (MiB) after N episodes: "
+        + ", ".join(f"{n}: {rss:.0f}" for n, rss in samples)
+        + f"; growth from episode 100 to {samples[-1][0]}: {samples[-1][1] - samples[1][1]:+.0f} MiB"
+    )
     print(lines[-1], flush=True)
     if not args.no_write:
         append(lines)

@@ -77,12 +77,16 @@ def bench(expert: str, scenario: ScenarioConfig, n_episodes: int, n_workers: int
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--experts", nargs="+", default=["rule", "pursuit", "vi", "idle"])
     parser.add_argument("--episodes-fast", type=int, default=500)
     parser.add_argument("--episodes-highway", type=int, default=100)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--no-slow-speeds", action="store_true", help="skip the 10-30 m/s target-speed variant")
+    parser.add_argument(
+        "--no-slow-speeds", action="store_true", help="skip the 10-30 m/s target-speed variant"
+    )
     parser.add_argument("--only-slow-speeds", action="store_true", help="run only the 10-30 m/s variant")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
@@ -103,23 +107,35 @@ def main() -> int:
                 rows.append(row)
                 print(_format(row), flush=True)
 
-    header = ("| expert | scenario | target speeds | episodes | collisions | rate [95% CI] | mean speed m/s "
-              "| return | left road | expert decisions/s | env steps/s |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    header = (
+        "| expert | scenario | target speeds | episodes | collisions | rate [95% CI] | mean speed m/s "
+        "| return | left road | expert decisions/s | env steps/s |\n|---|---|---|---|---|---|---|---|---|---|---|"
+    )
     table = "\n".join([header, *(_format(r) for r in rows)])
     if not args.no_write:
         command = "python tools/bench/experts.py " + " ".join(sys.argv[1:])
-        append([heading("Expert quality"), "", f"Command: `{command}`  ",
+        append(
+            [
+                heading("Expert quality"),
+                "",
+                f"Command: `{command}`  ",
                 f"{platform.machine()}, Python {platform.python_version()}; drive {drive.__version__}; "
-                "held-out evaluation seeds from 9,000,000.", "", table])
+                "held-out evaluation seeds from 9,000,000.",
+                "",
+                table,
+            ]
+        )
     print(table)
     return 0
 
 
 def _format(r: dict) -> str:
     lo, hi = r["ci"]
-    return (f"| {r['expert']} | {r['scenario']} | {r['speeds']} | {r['episodes']} | {r['collisions']} | "
-            f"{100 * r['rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] | {r['speed']:.2f} | {r['return']:.2f} | "
-            f"{r['offroad']} | {r['decisions_per_s']:.0f} | {r['steps_per_s']:.1f} |")
+    return (
+        f"| {r['expert']} | {r['scenario']} | {r['speeds']} | {r['episodes']} | {r['collisions']} | "
+        f"{100 * r['rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] | {r['speed']:.2f} | {r['return']:.2f} | "
+        f"{r['offroad']} | {r['decisions_per_s']:.0f} | {r['steps_per_s']:.1f} |"
+    )
 
 
 if __name__ == "__main__":

@@ -38,7 +38,9 @@ def _timed_episode(scenario: ScenarioConfig, seed: int, driver: str) -> tuple[fl
     expert = make_expert(driver, scenario, env, rng=rng) if driver != "random" else None
     steps, done = 0, False
     while not done:
-        action = expert.predict(obs, deterministic=True)[0] if expert else int(rng.integers(env.action_space.n))
+        action = (
+            expert.predict(obs, deterministic=True)[0] if expert else int(rng.integers(env.action_space.n))
+        )
         start = time.process_time()
         obs, _, terminated, truncated, _ = env.step(action)
         seconds += time.process_time() - start
@@ -48,34 +50,50 @@ def _timed_episode(scenario: ScenarioConfig, seed: int, driver: str) -> tuple[fl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--exact-episodes", type=int, default=200)
     parser.add_argument("--speed-episodes", type=int, default=6)
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
-    lines = [heading("Fast simulation core"), "",
-             f"`python tools/bench/sim.py --exact-episodes {args.exact_episodes} --speed-episodes {args.speed_episodes}` "
-             f"(drive {drive.__version__}, highway-env 1.12)", "",
-             "| scenario | episodes | stock steps per CPU s | fast steps per CPU s | fast/stock |", "|---|---|---|---|---|"]
+    lines = [
+        heading("Fast simulation core"),
+        "",
+        f"`python tools/bench/sim.py --exact-episodes {args.exact_episodes} --speed-episodes {args.speed_episodes}` "
+        f"(drive {drive.__version__}, highway-env 1.12)",
+        "",
+        "| scenario | episodes | stock steps per CPU s | fast steps per CPU s | fast/stock |",
+        "|---|---|---|---|---|",
+    ]
     for name in SCENARIOS:
         seconds, steps = {"stock": 0.0, "fast": 0.0}, {"stock": 0, "fast": 0}
         for seed in range(args.speed_episodes):
             driver = "random" if seed % 2 else "rule"
             for sim in ("stock", "fast"):
-                episode_seconds, episode_steps = _timed_episode(ScenarioConfig(name=name, sim=sim), 9_000_000 + seed, driver)
+                episode_seconds, episode_steps = _timed_episode(
+                    ScenarioConfig(name=name, sim=sim), 9_000_000 + seed, driver
+                )
                 seconds[sim] += episode_seconds
                 steps[sim] += episode_steps
         rates = {sim: steps[sim] / seconds[sim] for sim in seconds}
-        lines.append(f"| {name} | {args.speed_episodes} | {rates['stock']:.1f} | {rates['fast']:.1f} | "
-                     f"{rates['fast'] / rates['stock']:.2f}x |")
+        lines.append(
+            f"| {name} | {args.speed_episodes} | {rates['stock']:.1f} | {rates['fast']:.1f} | "
+            f"{rates['fast'] / rates['stock']:.2f}x |"
+        )
         print(lines[-1], flush=True)
     differing = 0
     for seed in range(args.exact_episodes):
         scenario = ScenarioConfig(name="highway-fast")
-        if _episode(scenario.replace(sim="stock"), 9_000_000 + seed, "rule") != _episode(scenario.replace(sim="fast"), 9_000_000 + seed, "rule"):
+        if _episode(scenario.replace(sim="stock"), 9_000_000 + seed, "rule") != _episode(
+            scenario.replace(sim="fast"), 9_000_000 + seed, "rule"
+        ):
             differing += 1
-    lines += ["", f"Exactness: {args.exact_episodes - differing} of {args.exact_episodes} highway-fast rule episodes "
-              "identical step by step on both cores (targets: 7x on highway, 4x on highway-fast, 10x aimed at)."]
+    lines += [
+        "",
+        f"Exactness: {args.exact_episodes - differing} of {args.exact_episodes} highway-fast rule episodes "
+        "identical step by step on both cores (targets: 7x on highway, 4x on highway-fast, 10x aimed at).",
+    ]
     print(lines[-1], flush=True)
     if not args.no_write:
         append(lines)

@@ -31,7 +31,9 @@ def _ppo_step(model, obs: torch.Tensor, actions: torch.Tensor) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=40, help="gradient steps per measurement")
     parser.add_argument("--rounds", type=int, default=3, help="alternations of 1 and 2 threads")
     parser.add_argument("--no-write", action="store_true")
@@ -54,7 +56,9 @@ def main() -> None:
     cases = {
         "BC / PPO policy, batch 64": ppo_case(64),
         "BC / PPO policy, batch 256": ppo_case(256),
-        "SAC update (actor, 2 critics, targets), batch 64": lambda: sac.train(gradient_steps=1, batch_size=64),
+        "SAC update (actor, 2 critics, targets), batch 64": lambda: sac.train(
+            gradient_steps=1, batch_size=64
+        ),
     }
     seconds = {(name, n): 0.0 for name in cases for n in (1, 2)}
     for _ in range(args.rounds):
@@ -67,10 +71,15 @@ def main() -> None:
                     step()
                 seconds[(name, n_threads)] += time.perf_counter() - start
     per_step = {key: value / (args.rounds * args.steps) * 1e3 for key, value in seconds.items()}
-    lines = [heading("Torch threads for training"), "",
-             f"`python tools/bench/threads.py --steps {args.steps} --rounds {args.rounds}` (drive {drive.__version__}, "
-             f"torch {torch.__version__})", "",
-             "| gradient step | 1 thread ms | 2 threads ms | 2 threads / 1 thread |", "|---|---|---|---|"]
+    lines = [
+        heading("Torch threads for training"),
+        "",
+        f"`python tools/bench/threads.py --steps {args.steps} --rounds {args.rounds}` (drive {drive.__version__}, "
+        f"torch {torch.__version__})",
+        "",
+        "| gradient step | 1 thread ms | 2 threads ms | 2 threads / 1 thread |",
+        "|---|---|---|---|",
+    ]
     for name in cases:
         one, two = per_step[(name, 1)], per_step[(name, 2)]
         lines.append(f"| {name} | {one:.1f} | {two:.1f} | {two / one:.2f}x |")

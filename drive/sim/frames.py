@@ -1,8 +1,11 @@
-"""What is recorded at every simulation frame: the ego's state and its surroundings, as plain arrays.
+"""The frame source: what is recorded of the simulator at every simulation frame and policy step, as plain arrays.
 
 A policy step spans several simulation frames (5 on highway-fast, 15 on highway); lane changes and
 braking happen between policy steps, so the metrics of `drive.metrics` read these per-frame arrays,
-never the simulator. `FrameRecorder` hooks the road's `step` of one episode and appends one row per frame.
+never the simulator. `FrameRecorder` hooks the road's `step` of one episode and appends one row per frame
+(and, when asked, the rendered image); `ego_state` gives the ego's signals at a policy step. This module and
+the cores beside it are the only readers of highway-env's roads and vehicles: a second core provides the
+same records, and metrics, reports and datasets work unchanged.
 """
 
 from __future__ import annotations
@@ -69,6 +72,34 @@ def _on_some_lane(road: Any, point: np.ndarray, first: Any) -> bool:
     return any(lane.on_lane(point, margin=DRIVABLE_TOLERANCE_M) for lane in road.network.lanes_list())
 
 
+def on_road(road: Any, vehicle: Any, corners: np.ndarray | None = None) -> bool:
+    """drive's one meaning of on-road (nuPlan's drivable area): every corner of the vehicle's box lies on some
+    lane, within DRIVABLE_TOLERANCE_M. highway-env's own `vehicle.on_road` tests only the centre point."""
+    corners = vehicle.polygon()[:4] if corners is None else corners
+    return all(_on_some_lane(road, corner, vehicle.lane) for corner in corners)
+
+
+def step_periods(env: Any) -> tuple[float, float]:
+    """(seconds per policy step, seconds per simulation frame) of an env's scenario."""
+    config = env.unwrapped.config
+    return 1.0 / config["policy_frequency"], 1.0 / config["simulation_frequency"]
+
+
+def ego_state(env: Any) -> dict[str, float]:
+    """The ego's signals at a policy step (see `drive.rollout.EGO_SIGNALS`), before its action."""
+    base = env.unwrapped
+    vehicle = base.vehicle
+    return {
+        "speed_mps": float(vehicle.speed),
+        "accel_mps2": float(vehicle.action.get("acceleration", 0.0)),
+        "heading_rad": float(vehicle.heading),
+        "x_m": float(vehicle.position[0]),
+        "y_m": float(vehicle.position[1]),
+        "lane": int(vehicle.lane_index[2]) if vehicle.lane_index is not None else -1,
+        "on_road": on_road(base.road, vehicle),
+    }
+
+
 def hook_road_step(road: Any, after: Callable[[float], None]) -> None:
     """Call `after(dt)` once each simulation frame of this road has been stepped.
 
@@ -91,18 +122,21 @@ class FrameRecorder:
     every frame's dynamics and collision checks; recording stops after the first crashed frame.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, render: bool = False) -> None:
+        """`render`: also keep the env's rendered image of every frame (the env needs render_mode="rgb_array")."""
         self._rows: list[dict[str, Any]] = []
         self._neighbours: list[dict[str, np.ndarray]] = []
         self._stopped = False
+        self._render = render
+        self.images: list[np.ndarray] = []
 
     def start(self, env: Any) -> None:
         base = env.unwrapped
-        self._rows, self._neighbours, self._stopped = [], [], False
+        self._rows, self._neighbours, self._stopped, self.images = [], [], False, []
         self._env = base
         self._dt = 1.0 / base.config["simulation_frequency"]
         self._t = 0.0
-        self._previous_lane = None
+        self._previous_lane: tuple[Any, float] | None = None
         self._segments: dict[tuple[str, str], int] = {}
         hook_road_step(base.road, self._after_step)
         self._record()
@@ -112,6 +146,11 @@ class FrameRecorder:
         self._record()
 
     def _record(self) -> None:
+        if self._render:  # every frame the episode shows, the crashed one and those after it included
+            self.images.append(self._env.render())
+        self._record_signals()
+
+    def _record_signals(self) -> None:
         if self._stopped:
             return
         base = self._env
@@ -172,11 +211,12 @@ class FrameRecorder:
                 "ds_m": ds,
                 "speed_limit_mps": float(lane.speed_limit),
                 "target_speed_mps": float(getattr(ego, "target_speed", math.nan)),
-                "on_road": all(_on_some_lane(road, corner, lane) for corner in corners),
+                "on_road": on_road(road, ego, corners),
                 "spans_lanes": not all(lane.on_lane(corner) for corner in corners),
                 # Meta-action vehicles name the lane they steer to; continuous control counts as changing
                 # lane while its lateral speed towards another lane exceeds 0.5 m/s.
-                "changing_lane": target_index != ego.lane_index or abs(ego.speed * math.sin(heading_error)) > 0.5,
+                "changing_lane": target_index != ego.lane_index
+                or abs(ego.speed * math.sin(heading_error)) > 0.5,
                 "leader_gap_m": gap,
                 "leader_speed_mps": leader_speed,
                 "traffic_speed_mps": traffic_speed,
