@@ -13,10 +13,9 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from drive.dataset import DatasetError, Demonstrations, load_demonstrations
@@ -28,6 +27,7 @@ from drive.policies import (
     Network,
     PolicyError,
     actor_network,
+    make_sb3_logger,
     model_card,
     network_name,
     new_model,
@@ -35,6 +35,9 @@ from drive.policies import (
     set_training_threads,
 )
 from drive.runs import identity, open_run, write_atomically
+
+if TYPE_CHECKING:
+    import torch
 
 logger = logging.getLogger(__name__)
 
@@ -77,6 +80,8 @@ class FitConfig:
             raise ValueError(
                 f"class balance is {self.class_balance}: use a value from 0 (off) to 1 (fully balanced)"
             )
+        if self.ent_weight < 0 or self.l2_weight < 0:
+            raise ValueError("entropy and L2 weights must be >= 0")
         if self.learning_rate <= 0:
             raise ValueError(f"learning rate is {self.learning_rate}: use a positive value, e.g. 1e-3")
 
@@ -188,6 +193,8 @@ def _split(
 
 def _augment(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """Random shifts of up to 4 px (replicate padding) and a brightness change of up to 10%, per sample."""
+    import torch
+
     n, _, w, h = images.shape
     padded = torch.nn.functional.pad(images.float(), (4, 4, 4, 4), mode="replicate")
     dx = torch.randint(0, 9, (n,), generator=generator)
@@ -217,6 +224,8 @@ def _nll_terms(
     the data): beta-weighted with `for_training`, the loss the gradient steps follow; otherwise plain, a
     scale that does not drift as the stds shrink, so validation loss can stop training.
     """
+    import torch
+
     if ALGORITHMS[algorithm].bc_loss == "likelihood":
         _, log_prob, entropy = actor_network(model, algorithm).evaluate_actions(obs, actions)
         return log_prob, entropy
@@ -239,6 +248,8 @@ def _deterministic_actions(model: Any, algorithm: Algorithm, obs: torch.Tensor) 
 def _class_weights(actions: np.ndarray, train_idx: np.ndarray, balance: float) -> torch.Tensor:
     """(N,) loss weight of each sample: its label's training frequency to the power -balance, scaled so
     that the training samples' weights average 1 (all ones when balance is 0)."""
+    import torch
+
     if balance == 0.0:
         return torch.ones(len(actions))
     counts = np.bincount(actions[train_idx], minlength=int(actions.max()) + 1).astype(float)
@@ -269,6 +280,8 @@ def fit_policy(
         sb3_logger: an SB3 Logger; scalars go under `{log_prefix}/...`.
         checkpoint: file to save after every epoch and to resume from, if it exists.
     """
+    import torch
+
     set_training_threads()
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
@@ -400,20 +413,18 @@ def fit_policy(
 
 
 def _save_checkpoint(saved: dict[str, Any], path: Path) -> None:
+    import torch
+
     torch.save(saved, path)
-
-
-def make_sb3_logger(folder: Path) -> Any:
-    """SB3's logger writing stdout, CSV and TensorBoard, as every training stage does."""
-    from stable_baselines3.common.logger import configure
-
-    return configure(str(folder), ["stdout", "csv", "tensorboard"])
 
 
 def train_bc(config: BCConfig) -> BCResult:
     """Train a policy on `config.dataset` and save it to `config.out` with its model card."""
     demos = load_demonstrations(Path(config.dataset))
     scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    # Before the network is built: its initial weights depend on torch's thread count (orthogonal init), which
+    # would otherwise be whatever the process had (the core count in a fresh one, 1 after a training stage).
+    set_training_threads()
     env = make_env(scenario)
     try:
         check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))
@@ -423,7 +434,9 @@ def train_bc(config: BCConfig) -> BCResult:
             config.identity(),
             overwrite=config.overwrite,
             resume=config.resume,
+            must_resume=config.resume,
             marker=MODEL_FILE,
+            inputs=(Path(config.dataset),),
             what="a BC policy",
         )
         model = new_model(

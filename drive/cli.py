@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import gc
 import inspect
 import json
@@ -45,6 +46,7 @@ from drive.envs import ActionKind, ObservationKind, ScenarioConfig
 logger = logging.getLogger("drive")
 
 
+@functools.cache
 def _field_docs(cls: type) -> dict[str, str]:
     """Attribute docstrings of a dataclass (the string literal under each field), for --help texts."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
@@ -58,6 +60,11 @@ def _field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+@functools.cache
+def _type_hints(config: type) -> dict[str, Any]:
+    return typing.get_type_hints(config)
+
+
 def _option(
     parser: Any, flag: str, config: Any, name: str, *, default_text: str | None = None, **kwargs: Any
 ) -> None:
@@ -67,7 +74,7 @@ def _option(
     `default_text` replaces the "(default: ...)" note where the default is decided at run time.
     """
     field = config.__dataclass_fields__[name]
-    hint = typing.get_type_hints(config)[name]
+    hint = _type_hints(config)[name]
     options = (
         [a for a in typing.get_args(hint) if a is not type(None)]
         if typing.get_origin(hint) in (types.UnionType, typing.Union)
@@ -391,10 +398,11 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
     from drive.pipeline import PipelineConfig, run_pipeline
+    from drive.runs import read_json
 
     config = PipelineConfig.from_toml(Path(args.config))
     report = run_pipeline(config, Path(args.run_dir) if args.run_dir else None, progress=not args.no_progress)
-    summary = json.loads((report / "summary.json").read_text())
+    summary = read_json(report / "summary.json")
     print(f"{'policy':>16}  {'collisions':>20}  {'return':>7}  {'score':>6}  {'autonomy':>8}")
     for label, values in summary["policies"].items():
         low, high = values["collision_rate_ci"]
@@ -651,15 +659,15 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (
-        ValueError,
-        DatasetError,
-        FileNotFoundError,
-        FileExistsError,
-        PermissionError,
-        FloatingPointError,
-    ) as error:
+    except (ValueError, DatasetError, FloatingPointError) as error:
         print(f"drive {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a path the commands did not check themselves: say which, and why
+        if error.filename and error.strerror:
+            message = f"{error.filename}: {error.strerror}: check the path and its permissions"
+        else:
+            message = str(error)
+        print(f"drive {args.command}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(

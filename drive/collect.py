@@ -21,7 +21,7 @@ from drive.dataset import DatasetError, DatasetSpec, read_metadata, recover, wri
 from drive.envs import ScenarioConfig, make_env
 from drive.experts import check_expert_fits, expert_settings
 from drive.rollout import Backend, Episode, ExpertSource, LabellingPolicy, labelled, run_episodes
-from drive.runs import open_run
+from drive.runs import Run, open_run
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -138,10 +138,9 @@ def _recorded_identity(config: CollectConfig) -> Any:
     return read
 
 
-def _prepare_output(config: CollectConfig) -> list[int]:
-    """Open the dataset folder and return the seeds still to record."""
+def _prepare_output(config: CollectConfig) -> tuple[Run, list[int]]:
+    """Open (and lock) the dataset folder; returns the run and the seeds still to record."""
     out = Path(config.out)
-    recover(out)
     run = open_run(
         out,
         "dataset",
@@ -149,14 +148,15 @@ def _prepare_output(config: CollectConfig) -> list[int]:
         overwrite=config.overwrite,
         resume=config.resume,
         saved_identity=_recorded_identity(config),
+        before=recover,  # a commit that a killed writer left is finished or discarded first
         what="a dataset",
         error=DatasetError,
     )
     wanted = scenario_seeds("train", config.seed, config.n_episodes)
     if not run.resumed:
-        return wanted
+        return run, wanted
     done = set(read_metadata(out)["seeds"])
-    return [s for s in wanted if s not in done]
+    return run, [s for s in wanted if s not in done]
 
 
 class DisturbedExpert(LabellingPolicy):
@@ -192,7 +192,7 @@ class DisturbedExpertSource:
 
 def collect(config: CollectConfig) -> CollectResult:
     """Record `config.expert` on `config.scenario` into the LeRobot dataset at `config.out`."""
-    seeds = _prepare_output(config)
+    run, seeds = _prepare_output(config)
     spec = _dataset_spec(config)
     task = f"drive {config.scenario.name}: {config.expert} expert"
     disturbed = config.action_noise > 0
@@ -228,5 +228,6 @@ def collect(config: CollectConfig) -> CollectResult:
     bar.close()
     seconds = time.perf_counter() - start
     n_total = len(read_metadata(config.out)["seeds"]) if Path(config.out).exists() else 0
+    run.release()
     logger.info("recorded %d episodes (%d frames) in %.1f s into %s", len(seeds), frames, seconds, config.out)
     return CollectResult(Path(config.out), len(seeds), n_total, frames, seconds)

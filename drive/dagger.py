@@ -18,13 +18,14 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
-from drive.bc import FitConfig, check_demonstrations, fit_policy, make_sb3_logger
+from drive.bc import FitConfig, check_demonstrations, fit_policy
 from drive.dataset import (
     DatasetError,
     DatasetSpec,
     Demonstrations,
     load_demonstrations,
     read_metadata,
+    recover,
     write_episodes,
 )
 from drive.envs import ScenarioConfig, make_env
@@ -35,7 +36,9 @@ from drive.policies import (
     check_fits,
     copy_policy,
     load_model,
+    make_sb3_logger,
     model_card,
+    model_path,
     read_card,
     save_policy,
 )
@@ -199,10 +202,20 @@ def _dataset_spec(path: Path) -> DatasetSpec:
 
 def _start(config: DAggerConfig) -> tuple[Run, Path]:
     """Create or resume the run folder; returns the run and the aggregate dataset's path."""
-    run = open_run(config.out, "dagger", config.identity(), overwrite=config.overwrite, what="a DAgger run")
+    model_path(config.init)  # a one-line error now if --init holds no policy
+    inputs = (Path(config.init), *([Path(config.dataset)] if config.dataset else []))
+    run = open_run(
+        config.out,
+        "dagger",
+        config.identity(),
+        overwrite=config.overwrite,
+        inputs=inputs,
+        what="a DAgger run",
+    )
     dataset = run.work / "dataset"
     if "completed_round" in run.state:
         logger.info("resuming %s after round %d", run.out, run.state["completed_round"])
+        recover(dataset)  # a commit of the round that the killed run was writing
         return run, dataset
     source = Path(config.dataset) if config.dataset else None
     if source is None:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from drive.rollout import EGO_SIGNALS, Episode
+from drive.runs import read_json
 
 logger = logging.getLogger(__name__)
 
@@ -188,9 +189,16 @@ def _copy_for_update(src: Path, dst: Path) -> None:
 
 
 def read_metadata(path: Path) -> dict[str, Any]:
-    """drive's metadata of a dataset (scenario, expert, seeds, spec); DatasetError if it is not one."""
+    """drive's metadata of a dataset (scenario, expert, seeds, spec), after checking that the dataset is whole
+    (see `check_files`); DatasetError if it is not a dataset or is damaged. Reading writes nothing."""
     path = Path(path)
-    recover(path)
+    if not path.exists() and (_staging(path).exists() or _retired(path).exists()):
+        raise DatasetError(
+            f"{path} is in the middle of a commit (its writer is running, or was killed): wait for "
+            "it, or finish the commit with drive collect --resume"
+        )
+    if path.exists() and not path.is_dir():
+        raise DatasetError(f"{path} is a file, not a dataset folder: check the path")
     meta_file = path / DRIVE_META
     if not (path / "meta" / "info.json").exists():
         raise DatasetError(f"{path} is not a LeRobot dataset (no meta/info.json): check the path")
@@ -198,7 +206,93 @@ def read_metadata(path: Path) -> dict[str, Any]:
         raise DatasetError(
             f"{path} is a LeRobot dataset without drive's metadata ({DRIVE_META}): collect it with `drive collect`"
         )
-    return json.loads(meta_file.read_text())
+    meta = read_json(meta_file, DatasetError)
+    check_files(path, meta)
+    return meta
+
+
+def _data_files(path: Path) -> list[Path]:
+    """The files a commit writes once: frame data and the per-episode index."""
+    return sorted((path / "data").rglob("*.parquet")) + sorted(
+        (path / "meta" / "episodes").rglob("*.parquet")
+    )
+
+
+def _file_sizes(path: Path) -> dict[str, int]:
+    return {f.relative_to(path).as_posix(): f.stat().st_size for f in _data_files(path)}
+
+
+def _damaged(path: Path, name: str, why: str) -> DatasetError:
+    """The error for a damaged file, naming the episodes that lie in undamaged files."""
+    import pyarrow.parquet as pq
+
+    intact = ""
+    try:
+        index = pq.read_table(
+            [f for f in _data_files(path) if f.parts[-3] == "episodes"][0],
+            columns=["episode_index", "data/chunk_index", "data/file_index"],
+        ).to_pydict()
+        episodes = [
+            e
+            for e, chunk, file in zip(
+                index["episode_index"], index["data/chunk_index"], index["data/file_index"]
+            )
+            if f"data/chunk-{chunk:03d}/file-{file:03d}.parquet" != name
+        ]
+        intact = (
+            f"; episodes {_ranges(episodes)} lie in undamaged files" if episodes else "; no episode is intact"
+        )
+    except Exception:  # noqa: BLE001  (the episode index itself may be what is damaged)
+        pass
+    return DatasetError(
+        f"{path / name} is damaged ({why}){intact}. Every episode is reproducible from its seed: record the dataset "
+        "again with the same command and --overwrite (or into another --out)"
+    )
+
+
+def _ranges(values: list[int]) -> str:
+    """0, 1, 2, 5 -> "0-2, 5"."""
+    parts, start = [], None
+    for i, v in enumerate(values):
+        if start is None:
+            start = v
+        if i + 1 == len(values) or values[i + 1] != v + 1:
+            parts.append(f"{start}" if start == v else f"{start}-{v}")
+            start = None
+    return ", ".join(parts) if parts else "none"
+
+
+def check_files(path: Path, meta: dict[str, Any]) -> None:
+    """Raise DatasetError naming the file when a dataset is not whole: a data or episode file missing, not
+    the size it had when committed, or unreadable, LeRobot's metadata files missing, or frame and episode
+    counts other than the metadata's."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    for name in ("meta/info.json", "meta/tasks.parquet", "meta/stats.json"):
+        if not (path / name).is_file():
+            raise _damaged(path, name, "missing")
+    recorded: dict[str, int] = meta.get("files", {})  # datasets committed before sizes were kept have none
+    present = _file_sizes(path)
+    for name, size in recorded.items():
+        if name not in present:
+            raise _damaged(path, name, "missing")
+        if present[name] != size:
+            raise _damaged(path, name, f"{present[name]} bytes, {size} when committed")
+    frames = 0
+    for name in present:
+        try:
+            rows = pq.read_metadata(path / name).num_rows
+        except Exception as error:  # noqa: BLE001  (pyarrow raises several kinds for a broken file)
+            raise _damaged(path, name, f"unreadable: {error}") from None
+        frames += rows if name.startswith("data/") else 0
+    info = read_json(path / "meta" / "info.json", DatasetError)
+    if frames != info.get("total_frames") or len(meta.get("seeds", [])) != info.get("total_episodes"):
+        raise DatasetError(
+            f"{path} holds {frames} frames of {len(meta.get('seeds', []))} recorded episodes, but its metadata claims "
+            f"{info.get('total_frames')} frames of {info.get('total_episodes')}: record the dataset again with the "
+            "same command and --overwrite (every episode is reproducible from its seed)"
+        )
 
 
 def write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task: str) -> None:
@@ -245,6 +339,7 @@ def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task
         dataset.save_episode()
     dataset.finalize()
     meta["seeds"] = list(meta["seeds"]) + [int(e.seed) for e in episodes]
+    meta["files"] = _file_sizes(stage)  # what every later open checks the files against
     (stage / DRIVE_META).write_text(json.dumps(meta, indent=2))
     (stage / _COMPLETE_MARK).touch()
     if path.exists():

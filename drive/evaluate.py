@@ -86,6 +86,12 @@ class EvalConfig:
             raise ValueError("no policy to evaluate: pass --policy at least once")
         if len(set(self.policies)) != len(self.policies):
             raise ValueError("a policy is named twice: pass each --policy once")
+        labels = [PolicySource(spec).label for spec in self.policies]
+        twice = sorted({label for label in labels if labels.count(label) > 1})
+        if twice:
+            raise ValueError(
+                f"two policies are labelled {', '.join(twice)}: name each with its own LABEL=PATH in --policy"
+            )
         for name in ("n_episodes", "n_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name.removeprefix('n_')} is {getattr(self, name)}: use at least 1")
@@ -145,14 +151,6 @@ class TakeoverSource:
         return TakeoverSupervisor(
             ExpertSource(self.fallback).build(scenario, env, seed), self.config.intervention_s, self.config
         )
-
-
-def _label(spec: str, taken: set[str]) -> str:
-    label = PolicySource(spec).label
-    while label in taken:
-        label += "'"
-    taken.add(label)
-    return label
 
 
 def _episodes(
@@ -273,16 +271,16 @@ def evaluate(config: EvalConfig) -> EvalResult:
         overwrite=config.overwrite,
         staged=True,
         marker=SUMMARY_FILE,
+        inputs=tuple(Path(PolicySource(s).path) for s in config.policies if not PolicySource(s).is_expert),
         what="a report",
     )
     if run.resumed:
         logger.info("resuming the unfinished evaluation in %s", run.work)
     work = run.work
     seeds = scenario_seeds(config.seed_range, config.first_seed, config.n_episodes)
-    start = time.monotonic()
+    start, elapsed_before = time.monotonic(), float(run.state.get("elapsed_s", 0.0))
     modes = ["counting", "takeover"] if config.autonomy_mode == "both" else [config.autonomy_mode]
-    taken: set[str] = set()
-    labels = {spec: _label(spec, taken) for spec in config.policies}
+    labels = {spec: PolicySource(spec).label for spec in config.policies}
     reference = next((s for s in config.policies if PolicySource(s).path == REFERENCE_DRIVER), None)
     if reference is not None and "counting" in modes and config.scenario.action == "discrete":
         # The reference driver is being evaluated anyway: its own run gives the distances (its progress
@@ -291,12 +289,15 @@ def evaluate(config: EvalConfig) -> EvalResult:
         references = {row["seed"]: row["distance_m"] for row in rows}
     else:
         references = _reference_distances(config, seeds, work)
-    parts = {
-        labels[spec]: {
-            mode: _evaluate_part(config, spec, labels[spec], mode, seeds, references, work) for mode in modes
-        }
-        for spec in config.policies
-    }
+    parts: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for spec in config.policies:
+        for mode in modes:
+            parts.setdefault(labels[spec], {})[mode] = _evaluate_part(
+                config, spec, labels[spec], mode, seeds, references, work
+            )
+            # The time so far, kept with the finished parts, so a resumed evaluation reports the whole run's.
+            run.state["elapsed_s"] = elapsed_before + time.monotonic() - start
+            run.save()
     meta = {
         "scenario": config.scenario.name,
         "scenario_config": config.scenario.resolved(),
@@ -307,7 +308,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "policy_specs": {labels[s]: s for s in config.policies},
         "metrics_config": config.metrics.to_dict(),
         **provenance(),
-        "elapsed_s": time.monotonic() - start,
+        "elapsed_s": elapsed_before + time.monotonic() - start,
     }
     summary = summarize_report(meta, parts, config.metrics)
     rows = [row for modes_rows in parts.values() for mode_rows in modes_rows.values() for row in mode_rows]

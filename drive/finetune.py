@@ -21,15 +21,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
-import torch
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from tqdm import tqdm
 
-from drive.bc import make_sb3_logger
 from drive.dataset import DatasetError, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import ROW_FIGURES, validation_row
@@ -44,6 +40,7 @@ from drive.policies import (
     copy_policy,
     load_model,
     load_replay_buffer,
+    make_sb3_logger,
     model_card,
     new_model,
     read_card,
@@ -53,6 +50,9 @@ from drive.policies import (
 )
 from drive.runs import Run, identity, open_run, write_csv
 from drive.seeding import SEED_RANGES
+
+if TYPE_CHECKING:
+    import torch
 
 logger = logging.getLogger(__name__)
 
@@ -117,6 +117,12 @@ class FinetuneConfig:
 
     def __post_init__(self) -> None:
         check_algorithm_fits(self.algorithm, self.scenario)
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma is {self.gamma}: use a discount factor in (0, 1], e.g. 0.8")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning rate is {self.learning_rate}: use a positive value, e.g. 1e-4")
+        if self.kl_weight < 0 or self.kl_decay_steps < 1:
+            raise ValueError("the KL weight must be >= 0 and its decay at least 1 step")
         if not ALGORITHMS[self.algorithm].off_policy:
             object.__setattr__(self, "demo_ratio", 0.0)  # only a replay buffer replays demonstrations
         for name in ("total_timesteps", "n_envs", "eval_every", "n_eval_episodes", "n_steps", "batch_size"):
@@ -174,29 +180,48 @@ def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndar
     }
 
 
-class DemoMixReplayBuffer(ReplayBuffer):
-    """SB3's replay buffer, with a fixed share of every batch drawn from demonstrations (RLPD)."""
+@functools.cache
+def _demo_mix_replay_buffer_class() -> type:
+    """SB3's replay buffer, with a fixed share of every batch drawn from demonstrations (RLPD); built on first
+    use, so that importing this module does not import torch and SB3."""
+    import torch
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
-    demos: dict[str, np.ndarray] | None = None
-    demo_ratio: float = 0.0
+    class DemoMixReplayBuffer(ReplayBuffer):
+        demos: dict[str, np.ndarray] | None = None
+        demo_ratio: float = 0.0
 
-    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
-        online_size = self.buffer_size if self.full else self.pos
-        if self.demos is None or self.demo_ratio == 0.0:
-            return super().sample(batch_size, env)
-        n_demo = batch_size if online_size == 0 else round(self.demo_ratio * batch_size)
-        index = np.random.randint(0, len(self.demos["actions"]), size=n_demo)  # SB3 seeds numpy's global RNG
-        demo = ReplayBufferSamples(
-            observations=self.to_torch(self.demos["observations"][index]),
-            actions=self.to_torch(self.demos["actions"][index]),
-            next_observations=self.to_torch(self.demos["next_observations"][index]),
-            dones=self.to_torch(self.demos["dones"][index, None]),
-            rewards=self.to_torch(self.demos["rewards"][index, None]),
-        )
-        if n_demo == batch_size:
-            return demo
-        online = super().sample(batch_size - n_demo, env)
-        return ReplayBufferSamples(*(torch.cat([a, b]) for a, b in zip(demo, online, strict=True)))  # type: ignore[list-item]
+        def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
+            online_size = self.buffer_size if self.full else self.pos
+            if self.demos is None or self.demo_ratio == 0.0:
+                return super().sample(batch_size, env)
+            n_demo = batch_size if online_size == 0 else round(self.demo_ratio * batch_size)
+            index = np.random.randint(
+                0, len(self.demos["actions"]), size=n_demo
+            )  # SB3 seeds numpy's global RNG
+            demo = ReplayBufferSamples(
+                observations=self.to_torch(self.demos["observations"][index]),
+                actions=self.to_torch(self.demos["actions"][index]),
+                next_observations=self.to_torch(self.demos["next_observations"][index]),
+                dones=self.to_torch(self.demos["dones"][index, None]),
+                rewards=self.to_torch(self.demos["rewards"][index, None]),
+            )
+            if n_demo == batch_size:
+                return demo
+            online = super().sample(batch_size - n_demo, env)
+            # Fields SB3 leaves unset (None) stay unset; the others are the two parts one after the other.
+            pairs: list[tuple[Any, Any]] = list(zip(demo, online, strict=True))
+            joined: list[Any] = [None if a is None else torch.cat([a, b]) for a, b in pairs]
+            return ReplayBufferSamples(*joined)
+
+    return DemoMixReplayBuffer
+
+
+def __getattr__(name: str) -> Any:
+    if name == "DemoMixReplayBuffer":
+        return _demo_mix_replay_buffer_class()
+    raise AttributeError(f"module 'drive.finetune' has no attribute {name!r}")
 
 
 # --------------------------------------------------------------------------------------------- guards
@@ -225,6 +250,7 @@ def _set_actor_frozen(model: Any, algorithm: Algorithm, frozen: bool) -> None:
 
 
 def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> Any:
+    import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
     pull = ALGORITHMS[config.algorithm].pull
@@ -404,7 +430,7 @@ def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
         # and the critic warm-up takes the place of those random steps.
         "learning_starts": 0 if config.init is not None else 1_000,
         "ent_coef": "auto_0.01" if config.init is not None else "auto",
-        "replay_buffer_class": DemoMixReplayBuffer,
+        "replay_buffer_class": _demo_mix_replay_buffer_class(),
     }
 
 
@@ -473,8 +499,14 @@ def _resume_or_build(
 
 def finetune(config: FinetuneConfig) -> FinetuneResult:
     """Fine-tune (or train from scratch) and save the best evaluated model to `config.out`."""
+    inputs = tuple(Path(p) for p in (config.init, config.demo_dataset) if p is not None)
     run = open_run(
-        config.out, "finetune", config.identity(), overwrite=config.overwrite, what="a fine-tuning run"
+        config.out,
+        "finetune",
+        config.identity(),
+        overwrite=config.overwrite,
+        inputs=inputs,
+        what="a fine-tuning run",
     )
     run.state = {"curve": [], "next_eval": 0, "best": None, "last_checkpoint": None, **run.state}
     out, state = run.work, run.state

@@ -24,7 +24,16 @@ import drive
 from drive.envs import ScenarioConfig
 from drive.experts import expert_settings
 from drive.policies import Algorithm
-from drive.runs import copy_tree, identity, provenance, write_json, write_text
+from drive.runs import (
+    FolderLock,
+    RunError,
+    copy_tree,
+    identity,
+    provenance,
+    read_json,
+    write_json,
+    write_text,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -52,11 +61,19 @@ class PipelineConfig:
 
     @classmethod
     def from_toml(cls, path: Path) -> PipelineConfig:
+        if Path(path).is_dir():
+            raise ValueError(
+                f"{path} is a folder, not a pipeline config: pass a TOML file such as configs/quick.toml"
+            )
         try:
             data = tomllib.loads(Path(path).read_text())
         except FileNotFoundError:
             raise FileNotFoundError(
                 f"no pipeline config at {path}: see configs/ for quick.toml and full.toml"
+            ) from None
+        except UnicodeDecodeError:
+            raise ValueError(
+                f"{path} is not a text file: pass a TOML file such as configs/quick.toml"
             ) from None
         except tomllib.TOMLDecodeError as error:
             raise ValueError(f"{path} is not valid TOML ({error})") from None
@@ -68,6 +85,12 @@ class PipelineConfig:
             )
         if "name" not in data or "scenario" not in data:
             raise ValueError(f"{path} needs a name and a [scenario] table")
+        if not isinstance(data["scenario"], dict):
+            raise ValueError(f"{path}: scenario must be a table, [scenario], not a value")
+        unknown = sorted(set(data["scenario"]) - set(ScenarioConfig.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"{path}: unknown key {', '.join(unknown)} in [scenario]")
+        _check_types(data, path)
         ScenarioConfig(**data["scenario"])  # validates the scenario now, with its own message
         for section, allowed in _section_keys().items():
             if not isinstance(data.get(section, {}), dict):
@@ -77,7 +100,67 @@ class PipelineConfig:
                 raise ValueError(
                     f"{path}: unknown key {', '.join(unknown)} in [{section}] (known: {', '.join(sorted(allowed))})"
                 )
-        return cls(**data, source=Path(path))
+        config = cls(**data, source=Path(path))
+        try:
+            config.stage_configs()  # every stage's own range checks, before anything is written
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
+        return config
+
+    def stage_configs(self) -> list[Any]:
+        """The configs of every stage, with placeholder paths: building them runs their checks."""
+        from drive.bc import FitConfig
+        from drive.collect import CollectConfig
+        from drive.dagger import CLASS_BALANCE, DAggerConfig
+        from drive.evaluate import EvalConfig
+        from drive.finetune import FinetuneConfig
+
+        scenario = ScenarioConfig(**self.scenario)
+        continuous = scenario.replace(action="continuous")
+        teacher = self.collect.get("expert", "rule")
+        if "episodes" not in self.collect:
+            raise ValueError("[collect] needs episodes, the number of demonstrations to record")
+        ppo = {k: v for k, v in self.ppo.items() if k != "init"}
+        if self.ppo.get("init", "dagger") not in ("bc", "dagger"):
+            raise ValueError(
+                f'[ppo] init = {self.ppo["init"]!r}: use "bc" or "dagger", the policy PPO starts from'
+            )
+        here = Path(".")
+        configs = [
+            CollectConfig(
+                scenario=scenario,
+                expert=teacher,
+                n_episodes=self.collect["episodes"],
+                action_noise=self.collect.get("action_noise", 0.0),
+                seed=self.seed,
+                n_workers=self.workers,
+            ),
+            DAggerConfig(
+                scenario=scenario,
+                expert=teacher,
+                init=here,
+                out=here,
+                fit=FitConfig(seed=self.seed, **{"class_balance": CLASS_BALANCE, **self.bc}),
+                n_workers=self.workers,
+                **self.dagger,
+            ),
+            FinetuneConfig(algorithm="ppo", scenario=scenario, init=here, out=here, seed=self.seed, **ppo),
+            EvalConfig(scenario=scenario, n_workers=self.workers, **self.eval),
+        ]
+        if self.continuous.get("enabled", True):
+            expert = self.continuous.get("expert", "pursuit")
+            configs += [
+                CollectConfig(
+                    scenario=continuous,
+                    expert=expert,
+                    n_episodes=self.continuous.get("episodes", self.collect["episodes"]),
+                    action_noise=self.continuous.get("action_noise", 0.0),
+                ),
+                FinetuneConfig(
+                    algorithm="sac", scenario=continuous, init=here, out=here, seed=self.seed, **self.sac
+                ),
+            ]
+        return configs
 
     def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "source"}
@@ -154,6 +237,71 @@ def _section_keys() -> dict[str, set[str]]:
     }
 
 
+def _field_types() -> dict[str, dict[str, Any]]:
+    """The type each key of each section must have, from its stage config's annotations."""
+    from typing import get_type_hints
+
+    from drive.bc import FitConfig
+    from drive.collect import CollectConfig
+    from drive.dagger import DAggerConfig
+    from drive.evaluate import EvalConfig
+    from drive.finetune import FinetuneConfig
+
+    hints = {
+        cls: get_type_hints(cls)
+        for cls in (FitConfig, CollectConfig, DAggerConfig, EvalConfig, FinetuneConfig)
+    }
+    collect = {"expert": str, "episodes": int, "action_noise": float}
+    return {
+        "": {"name": str, "seed": int, "workers": int},
+        "scenario": get_type_hints(ScenarioConfig),
+        "collect": collect,
+        "bc": hints[FitConfig],
+        "dagger": hints[DAggerConfig],
+        "ppo": {**hints[FinetuneConfig], "init": str},
+        "continuous": {**collect, "enabled": bool},
+        "sac": hints[FinetuneConfig],
+        "scratch": {"ppo": bool, "sac": bool},
+        "eval": hints[EvalConfig],
+    }
+
+
+def _expected(hint: Any) -> tuple[str, Callable[[Any], bool]] | None:
+    """A type's name for messages and a test of a TOML value against it (None: a type TOML cannot hold)."""
+    import types
+    from typing import Literal, Union, get_args, get_origin
+
+    if get_origin(hint) in (Union, types.UnionType):
+        hint = next(a for a in get_args(hint) if a is not type(None))
+    if get_origin(hint) is Literal:
+        choices = get_args(hint)
+        return "one of " + ", ".join(map(repr, choices)), lambda v: v in choices
+    if hint is bool:
+        return "true or false", lambda v: isinstance(v, bool)
+    if hint is int:
+        return "a whole number", lambda v: isinstance(v, int) and not isinstance(v, bool)
+    if hint is float:
+        return "a number", lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+    if hint in (str, Path):
+        return "a string", lambda v: isinstance(v, str)
+    if get_origin(hint) is tuple:
+        return "a list", lambda v: isinstance(v, list)
+    return None
+
+
+def _check_types(data: dict[str, Any], path: Path) -> None:
+    """One line naming the key and the type it needs, for every value of the wrong type."""
+    for section, types in _field_types().items():
+        values = data if section == "" else data.get(section, {})
+        for key, value in values.items():
+            if section == "" and isinstance(value, dict):
+                continue  # a section, checked on its own
+            check = _expected(types[key]) if key in types else None
+            if check is not None and not check[1](value):
+                where = key if section == "" else f"[{section}] {key}"
+                raise ValueError(f"{path}: {where} = {value!r} is not {check[0]}")
+
+
 def _key(settings: dict[str, Any], inputs: list[str]) -> str:
     blob = json.dumps(
         {"settings": settings, "inputs": inputs, "drive": drive.__version__}, sort_keys=True, default=str
@@ -180,7 +328,7 @@ class _Runner:
         key = _key(settings, [self.keys[i] for i in inputs])
         self.keys[name] = key
         record = out / STAGE_FILE
-        if record.is_file() and json.loads(record.read_text()).get("key") == key:
+        if record.is_file() and read_json(record).get("key") == key:
             logger.info("stage %s: up to date (key %s), skipped", name, key)
             self.skipped.append(name)
             return out
@@ -212,12 +360,17 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     from drive.finetune import FinetuneConfig, finetune
     from drive.report import compare_reports
 
+    config.stage_configs()  # every setting checked before anything is written
     ppo_settings = dict(config.ppo)
     ppo_init = ppo_settings.pop("init", "dagger")
-    if ppo_init not in ("bc", "dagger"):
-        raise ValueError(f'[ppo] init = {ppo_init!r}: use "bc" or "dagger", the policy PPO starts from')
     root = Path(root or Path("runs") / config.name)
-    root.mkdir(parents=True, exist_ok=True)
+    if root.exists() and not root.is_dir():
+        raise RunError(f"--run-dir {root} is a file, not a folder: choose another --run-dir")
+    lock = FolderLock(root)  # held until the pipeline returns: one pipeline per run folder
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as failure:
+        raise RunError(f"cannot create {root} ({failure.strerror}): choose another --run-dir") from None
     write_json(
         root / "config.json", {"config": config.to_dict(), "source": str(config.source), **provenance()}
     )
@@ -274,7 +427,10 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         progress=progress,
     )
     bc = runner.stage(
-        "bc", _settings(cloning), ["collect"], lambda out, resume: train_bc(replace(cloning, resume=resume))
+        "bc",
+        _settings(cloning),
+        ["collect"],
+        lambda out, resume: train_bc(replace(cloning, resume=resume and cloning.out.exists())),
     )
     aggregation = DAggerConfig(
         scenario=scenario,
@@ -323,7 +479,9 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             "bc-continuous",
             _settings(actor_cloning),
             ["collect-continuous"],
-            lambda out, resume: train_bc(replace(actor_cloning, resume=resume)),
+            lambda out, resume: train_bc(
+                replace(actor_cloning, resume=resume and actor_cloning.out.exists())
+            ),
         )
         sac = finetune_stage("sac-finetune", "sac", continuous, "bc-continuous", config.sac)
         policies["continuous"] = [
@@ -359,7 +517,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     else:
         copy_tree(reports[0], final)
     specs = [spec for track in policies.values() for spec in track]
-    write_text(root / HEADLINE_FILE, headline_table(json.loads((final / "summary.json").read_text()), specs))
+    write_text(root / HEADLINE_FILE, headline_table(read_json(final / "summary.json"), specs))
     write_json(
         root / "pipeline.json",
         {
@@ -370,6 +528,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             "headline": str(root / HEADLINE_FILE),
         },
     )
+    lock.release()
     return final
 
 

@@ -12,6 +12,7 @@ import contextlib
 import functools
 import json
 import logging
+import sys
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,7 @@ import gymnasium as gym
 
 from drive.envs import ActionKind, ObservationKind, ScenarioConfig
 from drive.rollout import ExpertSource
-from drive.runs import install, provenance, write_atomically, write_json
+from drive.runs import install, provenance, read_json, write_atomically, write_json
 from drive.seeding import global_generators_kept
 
 logger = logging.getLogger(__name__)
@@ -63,6 +64,37 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         "SAC", ("continuous",), "qf", "actor", "beta_nll", "action_distance", off_policy=True
     ),
 }
+
+
+def make_sb3_logger(folder: Path) -> Any:
+    """SB3's logger writing stdout, CSV (logs/progress.csv) and TensorBoard, as every training stage does.
+
+    A resumed run appends to the CSV rows already written: SB3's own CSV writer would start the file again."""
+    from stable_baselines3.common.logger import (
+        CSVOutputFormat,
+        HumanOutputFormat,
+        Logger,
+        TensorBoardOutputFormat,
+    )
+
+    class AppendingCSV(CSVOutputFormat):
+        def __init__(self, filename: str) -> None:  # SB3's own opens the file with "w+", which empties it
+            existing = Path(filename).is_file() and Path(filename).stat().st_size > 0
+            self.file = open(filename, "r+" if existing else "w+")
+            self.keys: list[str] = []
+            self.separator, self.quotechar = ",", '"'
+            if existing:
+                self.keys = self.file.readline().rstrip("\n").split(self.separator)
+                self.file.seek(0, 2)
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    formats = [
+        HumanOutputFormat(sys.stdout),
+        AppendingCSV(str(folder / "progress.csv")),
+        TensorBoardOutputFormat(str(folder)),
+    ]
+    return Logger(folder=str(folder), output_formats=formats)
 
 
 def sb3_class(name: str) -> Any:
@@ -312,7 +344,7 @@ def policy_folder(path: Path) -> Path | None:
 def read_card(path: Path) -> dict[str, Any]:
     """The model card of a drive policy (its folder or its zip), or {} for a bare SB3 zip."""
     folder = policy_folder(path)
-    return json.loads((folder / CARD_FILE).read_text()) if folder is not None else {}
+    return read_json(folder / CARD_FILE, PolicyError) if folder is not None else {}
 
 
 def write_card(path: Path, card: dict[str, Any]) -> None:

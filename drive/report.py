@@ -21,7 +21,7 @@ import numpy as np
 
 from drive.envs import traffic_settings
 from drive.metrics import HIGHER_IS_BETTER, MetricsConfig, summarize_report
-from drive.runs import open_run, write_json
+from drive.runs import open_run, read_json, write_json
 
 logger = logging.getLogger(__name__)
 
@@ -352,11 +352,15 @@ def compare_reports(
 
     if len(folders) < 2:
         raise ReportError("compare needs at least two report folders")
+    resolved = [Path(f).resolve() for f in folders]
+    twice = sorted({str(f) for f, r in zip(folders, resolved) if resolved.count(r) > 1})
+    if twice:
+        raise ReportError(f"{', '.join(twice)} is named twice: compare each report once")
     summaries, tables = [], []
     for folder in folders:
         if not (folder / "summary.json").is_file() or not (folder / "episodes.parquet").is_file():
             raise ReportError(f"{folder} is not a drive eval report (no summary.json / episodes.parquet)")
-        summaries.append(json.loads((folder / "summary.json").read_text()))
+        summaries.append(read_json(folder / "summary.json", ReportError))
         tables.append(pd.read_parquet(folder / "episodes.parquet"))
     first = summaries[0]
     same = lambda key, s: (
@@ -378,6 +382,7 @@ def compare_reports(
         overwrite=overwrite,
         staged=True,
         marker="summary.json",
+        inputs=tuple(folders),
         what="a report",
         error=ReportError,
     )

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import fcntl
 import json
 import math
+import os
 import platform
 import shutil
 import subprocess
@@ -69,6 +71,23 @@ def differences(saved: dict[str, Any], current: dict[str, Any], prefix: str = ""
         new_text = "unset" if new is missing else json.dumps(new)
         parts.append(f"{prefix}{key} {old_text} there, {new_text} here")
     return "; ".join(parts)
+
+
+def read_json(path: Path, error: type[Exception] | None = None) -> Any:
+    """Read a JSON file that drive wrote, with a one-line error naming it when it is damaged."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as failure:
+        raise (error or RunError)(
+            f"{path} is damaged (not valid JSON at line {failure.lineno}): restore it from a "
+            "copy, or delete the folder that holds it and run the command again"
+        ) from None
+    except UnicodeDecodeError:
+        raise (error or RunError)(
+            f"{path} is damaged (not text): restore it from a copy, or delete the folder "
+            "that holds it and run the command again"
+        ) from None
 
 
 def partial_path(path: Path) -> Path:
@@ -131,6 +150,60 @@ class RunError(ValueError):
     """An output folder that cannot be used as asked; the message says what to do."""
 
 
+class FolderLock:
+    """An exclusive OS lock on an output folder (`flock` on a hidden file beside it), held until `release` or
+    until the process ends: the kernel drops it when a process dies, so kill -9 leaves no stale lock."""
+
+    def __init__(self, folder: Path, error: type[Exception] = RunError) -> None:
+        folder = Path(folder)
+        self.path = folder.parent / f".{folder.name}.lock"
+        self._fd: int | None = None
+        existing = next(p for p in folder.parents if p.exists())
+        if not existing.is_dir():
+            raise error(f"{existing} is a file, not a folder: choose another --out")
+        try:
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as failure:
+            raise error(
+                f"cannot write to {folder.parent} ({failure.strerror}): choose another --out"
+            ) from None
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(self._fd)
+            self._fd = None
+            raise error(
+                f"{folder} is being written by another drive process (PID {holder}): wait for it to "
+                "finish, or choose another --out"
+            ) from None
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the lock
+            self._fd = None
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def _resolved(path: Path) -> Path:
+    return Path(path).expanduser().resolve()
+
+
+def check_not_an_input(out: Path, inputs: list[Path], error: type[Exception] = RunError) -> None:
+    """Refuse an output folder that is or holds one of the command's own inputs, which replacing it would
+    delete. (An output inside an input is fine: a checkpoint's evaluation lives in its folder.)"""
+    target = _resolved(out)
+    for given in inputs:
+        source = _resolved(given)
+        if source == target or source.is_relative_to(target):
+            raise error(f"--out {out} would overwrite the command's own input {given}: choose another --out")
+
+
 @dataclass
 class Run:
     """One stage's output folder while the stage writes it.
@@ -149,6 +222,7 @@ class Run:
     state: dict[str, Any]
     resumed: bool
     state_file: Path
+    lock: FolderLock | None = None
 
     def save(self) -> None:
         """Write the state file atomically."""
@@ -164,6 +238,11 @@ class Run:
             self.work.replace(self.out)
             self.state_file = self.out / self.state_file.name
 
+    def release(self) -> None:
+        """Let another process write the folder (also done when the process ends)."""
+        if self.lock is not None:
+            self.lock.release()
+
 
 def _state_name(kind: str) -> str:
     return f"{kind}-state.json"
@@ -171,6 +250,11 @@ def _state_name(kind: str) -> str:
 
 def _holds_something(folder: Path) -> bool:
     return folder.is_dir() and any(folder.iterdir())
+
+
+def _listing(folder: Path) -> str:
+    names = sorted(p.name + ("/" if p.is_dir() else "") for p in folder.iterdir())
+    return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
 
 
 def open_run(
@@ -183,6 +267,9 @@ def open_run(
     staged: bool = False,
     marker: str | None = None,
     saved_identity: Callable[[Path], dict[str, Any] | None] | None = None,
+    before: Callable[[Path], None] | None = None,
+    inputs: tuple[Path, ...] = (),
+    must_resume: bool = False,
     what: str | None = None,
     error: type[Exception] = RunError,
 ) -> Run:
@@ -192,7 +279,9 @@ def open_run(
       work with the same settings, which gives the same result, and replaces `out` when it finishes).
     - An unfinished run with the same settings continues when `resume` is set; with other settings, or when
       `resume` is not set, the error names the differing settings and the options that would proceed.
-    - A finished run, or a folder holding anything else, is refused.
+    - A finished run, or a folder holding anything else, is refused; `overwrite` replaces only a folder that
+      holds this kind's output, never anything else, and never one of the command's `inputs`.
+    - The folder is locked for this process (see `FolderLock`): a second writer is refused, naming the first.
 
     Args:
         identity: the settings a continued run must share with the run it continues (plain JSON data).
@@ -201,6 +290,10 @@ def open_run(
             state file (outputs written before drive kept one).
         saved_identity: for outputs that record their settings themselves (a dataset's metadata): returns
             them for a folder that holds such an output, else None. Such runs never finish.
+        before: called with `out` once the folder is locked, before it is inspected (a dataset finishes a
+            commit that a killed writer left).
+        inputs: the command's own inputs, which `out` must not be, hold or lie inside.
+        must_resume: `resume` was asked for explicitly, so finding nothing to continue is an error.
         what: how messages name the output, e.g. "a DAgger run" (default "a {kind} run").
         error: the exception class of refusals.
     """
@@ -209,11 +302,26 @@ def open_run(
     identity = json.loads(json.dumps(identity, default=str))
     work = out.parent / f".{out.name}.partial" if staged else out
     state_file = work / _state_name(kind)
-    holds_output = lambda folder: (
-        (folder / _state_name(kind)).is_file() or bool(marker and (folder / marker).is_file())
-    )
     if out.exists() and not out.is_dir():
         raise error(f"{out} is a file, not a folder: choose another --out")
+    check_not_an_input(out, list(inputs), error)
+    lock = FolderLock(out, error)
+    if before is not None:
+        before(out)
+
+    def holds_output(folder: Path) -> bool:
+        if saved_identity is not None:
+            try:
+                return saved_identity(folder) is not None
+            except ValueError:
+                return False
+        return (folder / _state_name(kind)).is_file() or bool(marker and (folder / marker).is_file())
+
+    if overwrite and _holds_something(out) and not holds_output(out):
+        raise error(
+            f"{out} holds files that are not {what} ({_listing(out)}): --overwrite replaces only drive's "
+            "own output; move them away or choose another --out"
+        )
     if overwrite and out.exists() and not staged:
         shutil.rmtree(out)
     if staged and _holds_something(out) and not overwrite:
@@ -224,7 +332,7 @@ def open_run(
         saved = saved_identity(out) if _holds_something(out) else None
         state = {"config": saved} if saved is not None else None
     else:
-        state = json.loads(state_file.read_text()) if state_file.is_file() else None
+        state = read_json(state_file, error) if state_file.is_file() else None
         if state is None and not staged and holds_output(out):
             state = {"config": identity, "finished": True}
     if state is not None and state.get("config") != identity:
@@ -243,14 +351,24 @@ def open_run(
             raise error(
                 f"{out} already holds {what}: pass --resume to continue it, or --overwrite to replace it"
             )
-        return Run(out=out, work=work, kind=kind, state=state, resumed=True, state_file=state_file)
+        return Run(out=out, work=work, kind=kind, state=state, resumed=True, state_file=state_file, lock=lock)
+    if must_resume:
+        raise error(f"nothing to resume at {out}: drop --resume to start a new {what.removeprefix('a ')}")
     if staged and work.exists():
         shutil.rmtree(work)
     elif _holds_something(work):
         raise error(
             f"{out} exists and is not {what}: choose another --out, or pass --overwrite to replace it"
         )
-    run = Run(out=out, work=work, kind=kind, state={"config": identity}, resumed=False, state_file=state_file)
+    run = Run(
+        out=out,
+        work=work,
+        kind=kind,
+        state={"config": identity},
+        resumed=False,
+        state_file=state_file,
+        lock=lock,
+    )
     try:
         if saved_identity is None:
             work.mkdir(parents=True, exist_ok=True)

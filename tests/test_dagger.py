@@ -154,6 +154,7 @@ def test_a_round_killed_after_writing_its_episodes_reports_them(bc_policy, tmp_p
     rewound = clean  # rewound in place: the run's settings include its folder
     state = json.loads((rewound / "dagger-state.json").read_text())
     state.update(completed_round=1, rounds=state["rounds"][:1], policy=str(rewound / "rounds" / "round-1"))
+    state.pop("finished")  # killed in round 2: the run never finished
     # Labels from a rule with other thresholds must not be mixed with this rule's.
     state["config"]["expert_settings"]["brake_ttc_s"] += 1.0
     (rewound / "dagger-state.json").write_text(json.dumps(state))

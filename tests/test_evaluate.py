@@ -258,17 +258,21 @@ def test_a_killed_evaluation_resumes(report, tmp_path):
         args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
     work = tmp_path / ".killed.partial"
+    state = work / "eval-state.json"
     deadline = time.monotonic() + 300
-    while not list(work.glob("rows-rule-*.json")) and time.monotonic() < deadline:
+    while not (state.is_file() and "elapsed_s" in state.read_text()) and time.monotonic() < deadline:
         time.sleep(0.2)
     os.killpg(process.pid, signal.SIGKILL)
     process.wait()
     assert list(work.glob("rows-rule-*.json")) and not out.exists()
+    elapsed_before_kill = json.loads(state.read_text())["elapsed_s"]
     result = run("eval", "--policy", "rule", "--policy", "idle", *SMALL, "--videos", "0", "--out", str(out))
     assert "resuming" in result.stderr
     for policy in ("rule", "idle"):  # the same episodes as the uninterrupted fixture run
         pd.testing.assert_frame_equal(_rows(out, policy), _rows(report, policy))
     assert not work.exists()
+    # The report's time covers the whole evaluation, the part before the kill included.
+    assert json.loads((out / "summary.json").read_text())["elapsed_s"] > elapsed_before_kill > 0
 
 
 def _browser() -> str | None:

@@ -20,8 +20,22 @@ import pytest
 GOLDEN_FILE = Path(__file__).with_name("golden.json")
 # Figures that depend on the clock, the machine or the paths, not on the simulation or the learning.
 NOT_RESULTS = ("seconds", "elapsed_s", "rollout_s", "round_s", "samples_per_s")
-# Digests that a deliberate change altered, with the reason; each is then compared with its new value.
-CHANGED_BY_DESIGN: dict[str, str] = {}
+# Every re-recording of golden.json: the figures a deliberate change altered, and why. The test compares all
+# figures with the file as it now stands.
+CHANGED_BY_DESIGN: dict[str, str] = {
+    "dagger/rounds/*/mean_speed_mps*, score_ci*, finetune/curve/*/mean_speed_mps_ci*, score_ci*": (
+        "added: DAgger's and fine-tuning's validation rows are one function's now, with every figure's interval"
+    ),
+    "dagger/rounds/*/return_ci_* -> return_mean_ci_*, eval/summary/*/return_ci -> return_mean_ci": (
+        "renamed, values equal: summary.json's return interval is named like every other mean's"
+    ),
+    "weights/bc, weights/dagger, weights/ppo, dagger/rounds/0/val_loss (1.9014835 -> 1.9014834)": (
+        "BC now sets torch's training thread count before it builds the network: its initial weights depended "
+        "on the process's thread count (2 in a fresh process here, 1 after another stage had trained); every "
+        "dataset, DAgger figure and evaluation is unchanged"
+    ),
+    "ego.on_road of every dataset": "unchanged: the corner test agrees with highway-env's flag on these episodes",
+}
 
 
 def _digest(array: Any) -> str:

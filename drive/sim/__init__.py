@@ -11,10 +11,22 @@ identical (tests/test_sim.py compares full episodes of every scenario).
 from __future__ import annotations
 
 import functools
+from typing import Any
 
-from drive.sim.observation import FastKinematicObservation
-from drive.sim.road import FastRoad
-from drive.sim.vehicles import FAST_VEHICLE_CLASSES
+# The cores import highway-env, which takes seconds: they load on first use, so that importing the frame
+# source (drive.sim.frames) or `drive --help` does not pay for them.
+
+
+def __getattr__(name: str) -> Any:
+    if name == "FastKinematicObservation":
+        from drive.sim.observation import FastKinematicObservation
+
+        return FastKinematicObservation
+    if name == "FastRoad":
+        from drive.sim.road import FastRoad
+
+        return FastRoad
+    raise AttributeError(f"module 'drive.sim' has no attribute {name!r}")
 
 
 @functools.cache
@@ -22,6 +34,10 @@ def fast_env_class(base: type) -> type:
     """`base` with the fast core installed at every reset."""
     from highway_env.envs.common.observation import KinematicObservation
     from highway_env.road.road import Road
+
+    from drive.sim.observation import FastKinematicObservation
+    from drive.sim.road import FastRoad
+    from drive.sim.vehicles import FAST_VEHICLE_CLASSES
 
     class FastEnv(base):  # type: ignore[misc, valid-type]
         def _reset(self) -> None:
