@@ -37,8 +37,9 @@ lint: install
 	$(PY) -m ruff check drive tests tools
 	$(PY) -m mypy
 
+# Two workers, one test file each at a time (module fixtures are built once): most tests drive one process.
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 test-slow: install
 	$(PY) -m pytest -q -m slow

@@ -215,6 +215,9 @@ def _demo_mix_replay_buffer_class() -> type:
             joined: list[Any] = [None if a is None else torch.cat([a, b]) for a, b in pairs]
             return ReplayBufferSamples(*joined)
 
+    # Pickled with SB3's checkpoints: found again as drive.finetune.DemoMixReplayBuffer (the module's __getattr__).
+    DemoMixReplayBuffer.__qualname__ = "DemoMixReplayBuffer"
+    DemoMixReplayBuffer.__module__ = __name__
     return DemoMixReplayBuffer
 
 

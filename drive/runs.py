@@ -150,6 +150,9 @@ class RunError(ValueError):
     """An output folder that cannot be used as asked; the message says what to do."""
 
 
+_HELD: dict[Path, FolderLock] = {}  # the folder locks this process holds, by lock file
+
+
 class FolderLock:
     """An exclusive OS lock on an output folder (`flock` on a hidden file beside it), held until `release` or
     until the process ends: the kernel drops it when a process dies, so kill -9 leaves no stale lock."""
@@ -158,6 +161,12 @@ class FolderLock:
         folder = Path(folder)
         self.path = folder.parent / f".{folder.name}.lock"
         self._fd: int | None = None
+        # Locks keep processes apart. In one process a stage runs to its end or fails before the next one
+        # opens the folder, so a lock this process still holds (a failed run's, not yet collected) is handed over.
+        self.path = _resolved(self.path)
+        held = _HELD.pop(self.path, None)
+        if held is not None:
+            held.release()
         existing = next(p for p in folder.parents if p.exists())
         if not existing.is_dir():
             raise error(f"{existing} is a file, not a folder: choose another --out")
@@ -180,11 +189,14 @@ class FolderLock:
             ) from None
         os.ftruncate(self._fd, 0)
         os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+        _HELD[self.path] = self
 
     def release(self) -> None:
         if self._fd is not None:
             os.close(self._fd)  # closing the descriptor drops the lock
             self._fd = None
+            if _HELD and _HELD.get(self.path) is self:  # _HELD is None while the interpreter shuts down
+                del _HELD[self.path]
 
     def __del__(self) -> None:
         self.release()
@@ -229,7 +241,7 @@ class Run:
         write_json(self.state_file, self.state)
 
     def finish(self) -> None:
-        """Mark the run finished; a staged run's work folder replaces `out` in one rename."""
+        """Mark the run finished (a staged run's work folder replaces `out` in one rename) and unlock it."""
         self.state["finished"] = True
         self.save()
         if self.work != self.out:
@@ -237,6 +249,7 @@ class Run:
                 shutil.rmtree(self.out)
             self.work.replace(self.out)
             self.state_file = self.out / self.state_file.name
+        self.release()
 
     def release(self) -> None:
         """Let another process write the folder (also done when the process ends)."""

@@ -389,8 +389,12 @@ def test_a_killed_bc_is_refused_without_resume_and_resumes_with_the_whole_log(da
     assert drive(*args, "--resume").returncode == 0
     rows = (out / "logs" / "progress.csv").read_text().splitlines()
     header = rows[0].split(",")
-    epochs = [float(r.split(",")[header.index("bc/epoch")]) for r in rows[1:]]
-    assert epochs == [float(e) for e in range(1, 41)], epochs
+    epochs = [int(float(r.split(",")[header.index("bc/epoch")])) for r in rows[1:]]
+    # Every epoch of the run, in order; the epoch the kill interrupted after its row was written (but before
+    # its checkpoint) ran twice, and the log says so.
+    assert sorted(set(epochs)) == list(range(1, 41)) and epochs == sorted(epochs) and len(epochs) <= 41, (
+        epochs
+    )
 
 
 def test_a_zip_inside_a_policy_folder_reads_that_folders_card(data):
@@ -400,8 +404,11 @@ def test_a_zip_inside_a_policy_folder_reads_that_folders_card(data):
 
 
 if __name__ == "__main__":
+    import re
+
+    temporary = re.compile(r"/tmp/pytest-of-[^/]+/pytest-\d+/[^/ ]+/?")  # each test's own folder
     print("| command | exit code | first line |\n|---|---|---|")
     for line in Path(sys.argv[1]).read_text().splitlines():
         case = json.loads(line)
-        command = " ".join(Path(a).name if "/tmp/" in a else a for a in case["command"])
-        print(f"| `{command}` | {case['rc']} | {case['first_line'].replace('|', '/')} |")
+        command = temporary.sub("", " ".join(case["command"]))
+        print(f"| `{command}` | {case['rc']} | {temporary.sub('', case['first_line']).replace('|', '/')} |")
