@@ -27,6 +27,7 @@ from drive.policies import (
     Network,
     PolicyError,
     actor_network,
+    check_algorithm_fits,
     make_sb3_logger,
     model_card,
     network_name,
@@ -164,13 +165,10 @@ def check_demonstrations(
             f"{what} holds {'continuous' if demos.actions.ndim > 1 else 'discrete'} actions but the scenario "
             f"is {scenario.action}: collect with a matching expert or --action"
         )
-    actions = ALGORITHMS[algorithm].actions
-    if scenario.action not in actions:
-        fitting = [name for name, spec in ALGORITHMS.items() if scenario.action in spec.actions]
-        raise PolicyError(
-            f"{what} holds {scenario.action} actions and {algorithm.upper()} needs {' or '.join(actions)} ones: "
-            f"train --for {' or '.join(fitting)}, or collect with an expert of those actions"
-        )
+    try:
+        check_algorithm_fits(algorithm, scenario)
+    except PolicyError as error:
+        raise PolicyError(f"{what}: {error}") from None
     for name, values in (("observations", demos.observations), ("actions", demos.actions)):
         if np.issubdtype(values.dtype, np.floating) and not np.isfinite(values).all():
             bad = int((~np.isfinite(values)).reshape(len(values), -1).any(axis=1).sum())

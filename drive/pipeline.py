@@ -399,6 +399,19 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             lambda out, resume: collect(replace(collection, resume=resume and collection.out.exists())),
         )
 
+    def bc_stage(name: str, data_stage: str, algorithm: Algorithm) -> Path:
+        """Behavioural cloning of stage `data_stage`'s demonstrations, for `algorithm`'s policy."""
+        cloning = BCConfig(
+            dataset=runner.folder(data_stage) / "dataset",
+            out=runner.folder(name) / "policy",
+            algorithm=algorithm,
+            fit=fit(config.bc),
+            progress=progress,
+        )
+        # A stage killed before BC opened its folder has nothing to resume.
+        resumed = lambda out, resume: train_bc(replace(cloning, resume=resume and cloning.out.exists()))
+        return runner.stage(name, _settings(cloning), [data_stage], resumed)
+
     def finetune_stage(
         name: str, algorithm: Algorithm, on: ScenarioConfig, init_stage: str | None, settings: dict[str, Any]
     ) -> Path:
@@ -420,18 +433,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
 
     teacher = config.collect.get("expert", "rule")
     collect_stage("collect", teacher, scenario, config.collect)
-    cloning = BCConfig(
-        dataset=runner.folder("collect") / "dataset",
-        out=runner.folder("bc") / "policy",
-        fit=fit(config.bc),
-        progress=progress,
-    )
-    bc = runner.stage(
-        "bc",
-        _settings(cloning),
-        ["collect"],
-        lambda out, resume: train_bc(replace(cloning, resume=resume and cloning.out.exists())),
-    )
+    bc = bc_stage("bc", "collect", "ppo")
     aggregation = DAggerConfig(
         scenario=scenario,
         expert=teacher,
@@ -468,21 +470,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         if "action_noise" in config.continuous:
             settings["action_noise"] = config.continuous["action_noise"]
         collect_stage("collect-continuous", expert, continuous, settings)
-        actor_cloning = BCConfig(
-            dataset=runner.folder("collect-continuous") / "dataset",
-            out=runner.folder("bc-continuous") / "policy",
-            algorithm="sac",
-            fit=fit(config.bc),
-            progress=progress,
-        )
-        cont_bc = runner.stage(
-            "bc-continuous",
-            _settings(actor_cloning),
-            ["collect-continuous"],
-            lambda out, resume: train_bc(
-                replace(actor_cloning, resume=resume and actor_cloning.out.exists())
-            ),
-        )
+        cont_bc = bc_stage("bc-continuous", "collect-continuous", "sac")
         sac = finetune_stage("sac-finetune", "sac", continuous, "bc-continuous", config.sac)
         policies["continuous"] = [
             expert,
