@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 import drive
-from drive.dataset import DatasetError, DatasetSpec, read_metadata, recover, write_episodes
+from drive.dataset import DRIVE_META, DatasetError, DatasetSpec, read_metadata, recover, write_episodes
 from drive.envs import ScenarioConfig, make_env
 from drive.experts import check_expert_fits, expert_settings
 from drive.rollout import Backend, Episode, ExpertSource, LabellingPolicy, labelled, run_episodes
@@ -149,6 +149,7 @@ def _prepare_output(config: CollectConfig) -> tuple[Run, list[int]]:
         resume=config.resume,
         saved_identity=_recorded_identity(config),
         before=recover,  # a commit that a killed writer left is finished or discarded first
+        marker=DRIVE_META,
         what="a dataset",
         error=DatasetError,
     )

@@ -323,6 +323,8 @@ def open_run(
         before(out)
 
     def holds_output(folder: Path) -> bool:
+        if marker and (folder / marker).is_file():  # even a damaged one, which --overwrite must replace
+            return True
         if saved_identity is not None:
             try:
                 return saved_identity(folder) is not None

@@ -244,6 +244,10 @@ def test_a_truncated_data_file_is_named_by_every_command_that_reads_it(data, tmp
         line = one_line(result)
         assert result.returncode == 2 and str(part.relative_to(dataset)) in line and "damaged" in line, line
     assert "--overwrite" in one_line(drive(*commands[0]))
+    # What the message says to do works: the same command with --overwrite records the dataset again.
+    again = drive("collect", "--episodes", "4", "--overwrite", "--out", dataset, *TINY)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert loads(dataset) == 4
 
 
 def test_damaged_json_is_named(data, tmp_path):
