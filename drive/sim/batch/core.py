@@ -1,0 +1,228 @@
+"""`BatchCore`: N highway episodes as arrays, stepped in lockstep by compiled kernels.
+
+The state of env e lives in row e of (envs, vehicles) arrays, the ego in column 0 and traffic after it in
+road order. Spawning is `HighwayEnv._create_vehicles` written out for the straight road: the same draws
+from each env's generator, in the same order, with the same arithmetic (`Vehicle.create_random`,
+`IDMVehicle.randomize_behavior`), so seed s gives the road that `env.reset(seed=s)` gives. Stepping,
+observing and rewarding are the kernels of `dynamics` and `observe`.
+
+Supported: highway and highway-fast with the kinematics observation, meta-actions (MDPVehicle) or
+continuous actions (Vehicle), and every --lanes/--vehicles/--density/--duration/--target-speeds
+setting. `unsupported_reason` names anything else, and `--sim fast` runs it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from drive.envs import KINEMATICS_FEATURES, ScenarioConfig
+
+# highway-env's settings the core reproduces; any other value of these keys is refused.
+_MODELLED = {
+    "other_vehicles_type": "highway_env.vehicle.behavior.IDMVehicle",
+    "controlled_vehicles": 1,
+    "initial_lane_id": None,
+    "show_trajectories": False,
+    "manual_control": False,
+    "offroad_terminal": False,
+    "neighbour_vehicles_connected_lanes": False,
+    "normalize_reward": True,
+    "lane_change_reward": 0,
+}
+# The straight road is 10,000 m long; beyond this many simulated seconds a vehicle could reach its end,
+# where highway-env picks a next road that the core does not model.
+MAX_DURATION_S = 200.0
+_EGO_SPEED = 25.0  # HighwayEnv._create_vehicles spawns the ego at this speed
+
+
+def unsupported_reason(scenario: ScenarioConfig) -> str | None:
+    """Why the batched core cannot run `scenario`, or None when it can."""
+    if scenario.name not in ("highway", "highway-fast"):
+        return f"the batched core simulates highway and highway-fast, not {scenario.name}"
+    if scenario.observation != "kinematics":
+        return f"the batched core builds the kinematics observation, not {scenario.observation}"
+    config = scenario.resolved()
+    for key, value in _MODELLED.items():
+        if config.get(key) != value:
+            return f"the batched core does not model {key}={config.get(key)!r}"
+    if config["duration"] > MAX_DURATION_S:
+        return f"the batched core models episodes up to {MAX_DURATION_S:g} s, not {config['duration']} s"
+    if config["simulation_frequency"] % config["policy_frequency"]:
+        return "the batched core needs a simulation frequency that is a multiple of the policy frequency"
+    return None
+
+
+@dataclass
+class StepResult:
+    observations: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    reward_terms: np.ndarray  # (envs, 4): collision, right lane, high speed, on road
+
+
+REWARD_TERMS = ("collision_reward", "right_lane_reward", "high_speed_reward", "on_road_reward")
+
+
+class BatchCore:
+    """`num_envs` episodes of one scenario; `reset` and `step` work on all envs or on a mask of them."""
+
+    def __init__(self, scenario: ScenarioConfig, num_envs: int):
+        reason = unsupported_reason(scenario)
+        if reason is not None:
+            raise ValueError(f"{reason}: --sim fast runs it")
+        if num_envs < 1:
+            raise ValueError(f"num_envs is {num_envs}: use at least 1")
+        from drive.sim.batch import dynamics, observe  # compiled on first use (cached on disk)
+
+        self._dynamics, self._observe = dynamics, observe
+        config = scenario.resolved()
+        self.scenario = scenario
+        self.num_envs = num_envs
+        self.lanes = int(config["lanes_count"])
+        self.traffic = int(config["vehicles_count"])
+        self.density = config["vehicles_density"]
+        self.ego_spacing = config["ego_spacing"]
+        self.continuous = scenario.action == "continuous"
+        self.target_speeds = np.asarray(scenario.target_speeds, dtype=float)
+        self.frames = int(config["simulation_frequency"] // config["policy_frequency"])
+        self.dt = 1 / config["simulation_frequency"]
+        self.policy_period = 1 / config["policy_frequency"]
+        self.duration = config["duration"]
+        self.traffic_collides = scenario.name != "highway-fast"  # HighwayEnvFast: only the ego checks
+        self.rows = scenario.observed_vehicles
+        ranges = config["observation"]["features_range"]
+        self.ranges = np.array([ranges[f] for f in ("x", "y", "vx", "vy")], dtype=float)
+        assert tuple(config["observation"]["features"]) == KINEMATICS_FEATURES
+        self.reward_weights = np.array(
+            [config["collision_reward"], config["right_lane_reward"], config["high_speed_reward"]],
+            dtype=float,
+        )
+        self.speed_range = np.asarray(config["reward_speed_range"], dtype=float)
+        n, v = num_envs, self.traffic + 1
+        self.x, self.y = np.zeros((n, v)), np.zeros((n, v))
+        self.heading, self.speed = np.zeros((n, v)), np.zeros((n, v))
+        self.lane, self.target_lane = np.zeros((n, v), dtype=np.int64), np.zeros((n, v), dtype=np.int64)
+        self.target_speed, self.has_target = np.zeros((n, v)), np.zeros((n, v), dtype=bool)
+        self.speed_index = np.zeros(n, dtype=np.int64)
+        self.timer, self.delta = np.zeros((n, v)), np.zeros((n, v))
+        self.steering, self.acceleration = np.zeros((n, v)), np.zeros((n, v))
+        self.crashed = np.zeros((n, v), dtype=bool)
+        self.impact, self.has_impact = np.zeros((n, v, 2)), np.zeros((n, v), dtype=bool)
+        self.count = np.zeros(n, dtype=np.int64)
+        self.time = np.zeros(n)
+        self.generators: list[np.random.Generator | None] = [None] * n
+
+    # -- reset -------------------------------------------------------------------------------------------
+
+    def reset(self, mask: np.ndarray | None = None, seeds: list[int | None] | None = None) -> np.ndarray:
+        """Start a new episode in each env of `mask` (all by default); `seeds[e]` reseeds env e's generator
+        as `env.reset(seed=...)` does, None continues it. Returns every env's observation."""
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        for e in np.flatnonzero(mask).tolist():
+            seed = None if seeds is None else seeds[e]
+            if seed is not None or self.generators[e] is None:
+                self.generators[e] = seeding.np_random(seed)[0]
+            generator = self.generators[e]
+            assert generator is not None
+            self._spawn(e, generator)
+        return self.observe(mask)
+
+    def _spawn(self, e: int, rng: np.random.Generator) -> None:
+        dyn = self._dynamics
+        lanes = self.lanes
+        self.x[e], self.y[e], self.heading[e], self.speed[e] = 0.0, 0.0, 0.0, 0.0
+        self.crashed[e], self.has_impact[e], self.impact[e] = False, False, 0.0
+        self.steering[e], self.acceleration[e], self.timer[e], self.delta[e] = 0.0, 0.0, 0.0, 0.0
+        self.target_speed[e], self.has_target[e] = 0.0, False
+        self.time[e] = 0
+        xs: list[float] = []
+        for i in range(self.traffic + 1):
+            # Vehicle.create_random: road, lane, speed, then a gap behind the last vehicle.
+            rng.choice(["0"])
+            rng.choice(["1"])
+            lane = int(rng.choice(lanes))
+            speed = _EGO_SPEED if i == 0 else rng.uniform(0.7 * dyn.SPEED_LIMIT, 0.8 * dyn.SPEED_LIMIT)
+            spacing = self.ego_spacing if i == 0 else 1 / self.density
+            default_spacing = 12 + 1.0 * speed
+            offset = spacing * default_spacing * np.exp(-5 / 40 * lanes)
+            x0 = np.max(xs) if xs else 3 * offset
+            x0 += offset * rng.uniform(0.9, 1.1)
+            # lane.position(x0, 0) = start + x0 * (1, 0) + 0 * (-0, 1)
+            x = 0.0 + x0 * 1.0 + 0 * -0.0
+            y = lane * dyn.LANE_WIDTH + x0 * 0.0 + 0 * 1.0
+            xs.append(float(x))
+            self.x[e, i], self.y[e, i], self.speed[e, i] = x, y, speed
+            closest = dyn.closest_lane(x, y, 0.0, lanes)
+            self.lane[e, i] = self.target_lane[e, i] = closest
+            if i == 0:
+                if not self.continuous:  # MDPVehicle: the set-point nearest the spawn speed
+                    index = dyn.speed_to_index(speed, self.target_speeds)
+                    self.speed_index[e] = index
+                    self.target_speed[e, 0] = self.target_speeds[index]
+                    self.has_target[e, 0] = True
+            else:  # IDMVehicle.__init__, then randomize_behavior
+                self.target_speed[e, i] = speed
+                self.has_target[e, i] = True
+                self.timer[e, i] = (np.sum(np.array([x, y])) * np.pi) % dyn.LANE_CHANGE_DELAY
+                self.delta[e, i] = rng.uniform(low=3.5, high=4.5)
+        self.count[e] = self.traffic + 1
+
+    # -- step --------------------------------------------------------------------------------------------
+
+    def commands(self, actions: np.ndarray) -> np.ndarray:
+        """ContinuousAction.get_action for every env: [-1, 1]^2 to (acceleration m/s^2, steering rad), in
+        the actions' own float type as highway-env computes it, then as float64."""
+        actions = np.asarray(actions)
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("continuous actions must be finite: got NaN or infinity")
+        actions = np.clip(actions, -1, 1)
+        acceleration = -5 + (actions[:, 0] - -1) * (5.0 - -5) / (1 - -1)
+        steering = -np.pi / 4 + (actions[:, 1] - -1) * (np.pi / 4 - -np.pi / 4) / (1 - -1)
+        return np.stack([acceleration, steering], axis=1).astype(np.float64)
+
+    def step(self, actions: np.ndarray, mask: np.ndarray | None = None) -> StepResult:
+        """One policy step of every env in `mask` (all by default) with `actions` (envs,) or (envs, 2)."""
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if self.continuous:
+            commands, meta = self.commands(actions), np.zeros(self.num_envs, dtype=np.int64)
+        else:
+            commands, meta = np.zeros((self.num_envs, 2)), np.asarray(actions, dtype=np.int64).reshape(-1)
+        self.time[mask] += self.policy_period
+        self._dynamics.simulate(
+            mask, meta, commands, self.continuous,
+            self.x, self.y, self.heading, self.speed, self.lane, self.target_lane, self.target_speed,
+            self.has_target, self.speed_index, self.timer, self.delta, self.steering, self.acceleration,
+            self.crashed, self.impact, self.has_impact, self.count,
+            self.lanes, self.target_speeds, self.frames, self.dt, self.traffic_collides,
+        )  # fmt: skip
+        observations = self.observe(mask)
+        rewards, terms = np.zeros(self.num_envs), np.zeros((self.num_envs, 4))
+        self._observe.rewards(
+            mask, self.x, self.y, self.heading, self.speed, self.lane, self.target_lane, self.crashed,
+            not self.continuous, self.lanes, self.reward_weights, self.speed_range, True, rewards, terms,
+        )  # fmt: skip
+        terminated = self.crashed[:, 0].copy()
+        truncated = self.time >= self.duration
+        return StepResult(observations, rewards, terminated & mask, truncated & mask, terms)
+
+    def observe(self, mask: np.ndarray | None = None) -> np.ndarray:
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        out = np.zeros((self.num_envs, self.rows, len(KINEMATICS_FEATURES)), dtype=np.float32)
+        self._observe.observe(
+            mask, self.x, self.y, self.heading, self.speed, self.lane, self.count, self.ranges, out
+        )
+        return out
+
+    def ego_info(self, e: int, action: Any, terms: np.ndarray) -> dict[str, Any]:
+        """highway-env's step info for env e: speed, crashed, action and the reward terms."""
+        return {
+            "speed": float(self.speed[e, 0]),
+            "crashed": bool(self.crashed[e, 0]),
+            "action": action,
+            "rewards": dict(zip(REWARD_TERMS, terms.tolist(), strict=True)),
+        }
