@@ -22,8 +22,8 @@ os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 ScenarioName = Literal["highway", "highway-fast", "merge", "roundabout"]
 ObservationKind = Literal["kinematics", "image"]
 ActionKind = Literal["discrete", "continuous"]
-# The two cores simulate the same world bit for bit, so configs that differ only in `sim` compare equal.
-SimCore = Literal["fast", "stock"]
+# The cores simulate the same world bit for bit, so configs that differ only in `sim` compare equal.
+SimCore = Literal["fast", "stock", "batch"]
 
 SCENARIOS: tuple[str, ...] = get_args(ScenarioName)
 OBSERVATIONS: tuple[str, ...] = get_args(ObservationKind)
@@ -97,7 +97,7 @@ class ScenarioConfig:
     target_speeds_mps: tuple[float, ...] | None = None
     """Cruise set-points of the discrete meta-actions in m/s (default highway-env's 20, 25, 30)."""
     sim: SimCore = dataclasses.field(default="fast", compare=False)
-    """Simulation core: fast (drive's exact accelerated core, bitwise identical results) or stock (highway-env's own)."""
+    """Simulation core: fast (drive's exact accelerated core), batch (drive's compiled core, highway scenarios with kinematics; bitwise identical results) or stock (highway-env's own)."""
 
     def __post_init__(self) -> None:
         if self.name not in SCENARIOS:
@@ -106,8 +106,8 @@ class ScenarioConfig:
             raise ValueError(
                 f"unknown observation {self.observation!r}: choose one of {', '.join(OBSERVATIONS)}"
             )
-        if self.sim not in ("fast", "stock"):
-            raise ValueError(f"unknown simulation core {self.sim!r}: choose fast or stock")
+        if self.sim not in get_args(SimCore):
+            raise ValueError(f"unknown simulation core {self.sim!r}: choose fast, stock or batch")
         if self.action not in ACTIONS:
             raise ValueError(f"unknown action {self.action!r}: choose one of {', '.join(ACTIONS)}")
         if self.observed_vehicles < 10:
@@ -138,6 +138,16 @@ class ScenarioConfig:
             raise ValueError(f"{self.name} supports discrete actions only: drop --action continuous")
         if self.target_speeds_mps is not None and self.action != "discrete":
             raise ValueError("target_speeds_mps applies to discrete meta-actions only")
+        if self.sim == "batch":
+            reason = self.batch_unsupported_reason()
+            if reason is not None:
+                raise ValueError(f"--sim batch: {reason}; --sim fast runs it")
+
+    def batch_unsupported_reason(self) -> str | None:
+        """Why the batched core cannot run this scenario, or None when it can."""
+        from drive.sim.batch.core import unsupported_reason
+
+        return unsupported_reason(self.name, self.resolved())
 
     @property
     def env_id(self) -> str:
@@ -279,7 +289,38 @@ def _highway_env_class(name: str) -> Any:
 
 def make_env(scenario: ScenarioConfig, render_mode: str | None = None) -> gym.Env:
     """Build the gymnasium env for a scenario, with the standard wrappers (time limit, order enforcing)."""
+    if scenario.sim == "batch" and render_mode is not None:
+        raise ValueError("the batched core does not render: --sim fast renders the same episodes")
     return gym.make(scenario.env_id, render_mode=render_mode, **scenario.to_dict())
+
+
+def make_vector_env(scenario: ScenarioConfig, num_envs: int) -> gym.vector.VectorEnv:
+    """`num_envs` envs of a scenario in lockstep: the batched core for `sim="batch"`, else the chosen
+    exact core in gymnasium's SyncVectorEnv (what `gym.make_vec(scenario.env_id, ...)` returns)."""
+    if scenario.sim == "batch":
+        from drive.sim.batch.env import spaces_of
+        from drive.sim.batch.vector import BatchVectorEnv
+
+        config = scenario.resolved()
+        return BatchVectorEnv(_batch_core(scenario, num_envs), *spaces_of(config))
+    fields = scenario.to_dict()
+    return gym.vector.SyncVectorEnv([lambda: gym.make(scenario.env_id, **fields) for _ in range(num_envs)])
+
+
+def make_sb3_vec_env(scenario: ScenarioConfig, num_envs: int) -> Any:
+    """The batched core as an SB3 VecEnv of `num_envs` envs (`PPO("MlpPolicy", venv)` trains on it)."""
+    if scenario.sim != "batch":
+        raise ValueError(f"make_sb3_vec_env runs the batched core: got sim={scenario.sim!r}")
+    from drive.sim.batch.env import spaces_of
+    from drive.sim.batch.vec_env import BatchVecEnv
+
+    return BatchVecEnv(_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()))
+
+
+def _batch_core(scenario: ScenarioConfig, num_envs: int) -> Any:
+    from drive.sim.batch.core import BatchCore
+
+    return BatchCore(scenario.name, scenario.resolved(), num_envs, _default_target_speeds())
 
 
 def _make_highway_env(render_mode: str | None = None, **scenario_fields: Any) -> gym.Env:
@@ -290,12 +331,25 @@ def _make_highway_env(render_mode: str | None = None, **scenario_fields: Any) ->
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     scenario = ScenarioConfig.from_dict(scenario_fields)
+    if scenario.sim == "batch":
+        from drive.sim.batch.env import BatchEnv
+
+        return BatchEnv(scenario.name, scenario.resolved(), _default_target_speeds())
     env_class = _highway_env_class(scenario.name)
     if scenario.sim == "fast":
         from drive.sim import fast_env_class
 
         env_class = fast_env_class(env_class)
     return env_class(config=scenario.to_highway_config(), render_mode=render_mode)
+
+
+def _make_vector_env(num_envs: int = 1, **scenario_fields: Any) -> gym.vector.VectorEnv:
+    """gymnasium vector entry point of the `drive/...` ids: the batched core unless `sim` names another
+    (merge and roundabout run on the exact core, in a SyncVectorEnv)."""
+    if "sim" not in scenario_fields:
+        default = ScenarioConfig.from_dict(scenario_fields)
+        scenario_fields["sim"] = "batch" if default.batch_unsupported_reason() is None else "fast"
+    return make_vector_env(ScenarioConfig.from_dict(scenario_fields), num_envs)
 
 
 def register_envs() -> None:
@@ -307,6 +361,7 @@ def register_envs() -> None:
         gym.register(
             id=env_id,
             entry_point=_make_highway_env,
+            vector_entry_point=_make_vector_env,
             kwargs={"name": name},
             # highway-env ends episodes itself through `duration` (truncated); no extra TimeLimit.
             max_episode_steps=None,

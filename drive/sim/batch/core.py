@@ -19,8 +19,6 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from drive.envs import KINEMATICS_FEATURES, ScenarioConfig
-
 # highway-env's settings the core reproduces; any other value of these keys is refused.
 _MODELLED = {
     "other_vehicles_type": "highway_env.vehicle.behavior.IDMVehicle",
@@ -39,20 +37,42 @@ MAX_DURATION_S = 200.0
 _EGO_SPEED = 25.0  # HighwayEnv._create_vehicles spawns the ego at this speed
 
 
-def unsupported_reason(scenario: ScenarioConfig) -> str | None:
-    """Why the batched core cannot run `scenario`, or None when it can."""
-    if scenario.name not in ("highway", "highway-fast"):
-        return f"the batched core simulates highway and highway-fast, not {scenario.name}"
-    if scenario.observation != "kinematics":
-        return f"the batched core builds the kinematics observation, not {scenario.observation}"
-    config = scenario.resolved()
+# The kinematics observation the core builds (drive's: envs.ScenarioConfig.to_highway_config).
+FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h", "lat_off", "ang_off")
+_OBSERVATION = {"absolute": False, "normalize": True, "clip": True, "see_behind": True, "order": "sorted"}
+_ACTIONS = ("DiscreteMetaAction", "ContinuousAction")
+SCENARIOS = ("highway", "highway-fast")
+
+
+def unsupported_reason(name: str, config: dict[str, Any]) -> str | None:
+    """Why the batched core cannot run scenario `name` with the resolved highway-env `config`, or None."""
+    if name not in SCENARIOS:
+        return f"the batched core simulates {' and '.join(SCENARIOS)}, not {name}"
+    observation = config["observation"]
+    if observation.get("type") != "Kinematics":
+        return f"the batched core builds the kinematics observation, not {observation.get('type')}"
+    if tuple(observation.get("features", ())) != FEATURES or set(observation.get("features_range", {})) != {
+        "x",
+        "y",
+        "vx",
+        "vy",
+    }:
+        return "the batched core builds drive's kinematics features and ranges only"
+    for key, value in _OBSERVATION.items():
+        if observation.get(key) != value:
+            return f"the batched core does not model the observation's {key}={observation.get(key)!r}"
+    action = config["action"]
+    if action.get("type") not in _ACTIONS:
+        return f"the batched core does not model the {action.get('type')} action"
+    if action["type"] == "ContinuousAction" and not (
+        action.get("longitudinal", True) and action.get("lateral", True) and action.get("clip", True)
+    ):
+        return "the batched core models continuous actions with both axes, clipped"
     for key, value in _MODELLED.items():
         if config.get(key) != value:
             return f"the batched core does not model {key}={config.get(key)!r}"
     if config["duration"] > MAX_DURATION_S:
         return f"the batched core models episodes up to {MAX_DURATION_S:g} s, not {config['duration']} s"
-    if config["simulation_frequency"] % config["policy_frequency"]:
-        return "the batched core needs a simulation frequency that is a multiple of the policy frequency"
     return None
 
 
@@ -71,8 +91,9 @@ REWARD_TERMS = ("collision_reward", "right_lane_reward", "high_speed_reward", "o
 class BatchCore:
     """`num_envs` episodes of one scenario; `reset` and `step` work on all envs or on a mask of them."""
 
-    def __init__(self, scenario: ScenarioConfig, num_envs: int):
-        reason = unsupported_reason(scenario)
+    def __init__(self, name: str, config: dict[str, Any], num_envs: int, default_target_speeds: np.ndarray):
+        """`config`: the resolved highway-env config of scenario `name` (ScenarioConfig.resolved())."""
+        reason = unsupported_reason(name, config)
         if reason is not None:
             raise ValueError(f"{reason}: --sim fast runs it")
         if num_envs < 1:
@@ -80,24 +101,23 @@ class BatchCore:
         from drive.sim.batch import dynamics, observe  # compiled on first use (cached on disk)
 
         self._dynamics, self._observe = dynamics, observe
-        config = scenario.resolved()
-        self.scenario = scenario
         self.num_envs = num_envs
         self.lanes = int(config["lanes_count"])
         self.traffic = int(config["vehicles_count"])
         self.density = config["vehicles_density"]
         self.ego_spacing = config["ego_spacing"]
-        self.continuous = scenario.action == "continuous"
-        self.target_speeds = np.asarray(scenario.target_speeds, dtype=float)
+        self.continuous = config["action"]["type"] == "ContinuousAction"
+        self.target_speeds = np.asarray(
+            config["action"].get("target_speeds", default_target_speeds), dtype=float
+        )
         self.frames = int(config["simulation_frequency"] // config["policy_frequency"])
         self.dt = 1 / config["simulation_frequency"]
         self.policy_period = 1 / config["policy_frequency"]
         self.duration = config["duration"]
-        self.traffic_collides = scenario.name != "highway-fast"  # HighwayEnvFast: only the ego checks
-        self.rows = scenario.observed_vehicles
+        self.traffic_collides = name != "highway-fast"  # HighwayEnvFast: only the ego checks collisions
+        self.rows = int(config["observation"]["vehicles_count"])
         ranges = config["observation"]["features_range"]
         self.ranges = np.array([ranges[f] for f in ("x", "y", "vx", "vy")], dtype=float)
-        assert tuple(config["observation"]["features"]) == KINEMATICS_FEATURES
         self.reward_weights = np.array(
             [config["collision_reward"], config["right_lane_reward"], config["high_speed_reward"]],
             dtype=float,
@@ -201,18 +221,24 @@ class BatchCore:
             self.lanes, self.target_speeds, self.frames, self.dt, self.traffic_collides,
         )  # fmt: skip
         observations = self.observe(mask)
+        rewards, terms = self.rewards(mask)
+        terminated = self.crashed[:, 0].copy()
+        truncated = self.time >= self.duration
+        return StepResult(observations, rewards, terminated & mask, truncated & mask, terms)
+
+    def rewards(self, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """HighwayEnv's reward of each env's current state, and its terms (envs, 4)."""
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         rewards, terms = np.zeros(self.num_envs), np.zeros((self.num_envs, 4))
         self._observe.rewards(
             mask, self.x, self.y, self.heading, self.speed, self.lane, self.target_lane, self.crashed,
             not self.continuous, self.lanes, self.reward_weights, self.speed_range, True, rewards, terms,
         )  # fmt: skip
-        terminated = self.crashed[:, 0].copy()
-        truncated = self.time >= self.duration
-        return StepResult(observations, rewards, terminated & mask, truncated & mask, terms)
+        return rewards, terms
 
     def observe(self, mask: np.ndarray | None = None) -> np.ndarray:
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-        out = np.zeros((self.num_envs, self.rows, len(KINEMATICS_FEATURES)), dtype=np.float32)
+        out = np.zeros((self.num_envs, self.rows, len(FEATURES)), dtype=np.float32)
         self._observe.observe(
             mask, self.x, self.y, self.heading, self.speed, self.lane, self.count, self.ranges, out
         )
