@@ -1,0 +1,187 @@
+"""The batched core is exact: the same seed and actions give the exact core's episodes bit for bit; envs in
+lockstep do not see each other; its vector interfaces follow gymnasium's and SB3's conventions."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from drive.envs import ScenarioConfig, make_env, make_sb3_vec_env, make_vector_env, register_envs
+from drive.experts import make_expert
+
+register_envs()
+
+
+def _vehicles(env: gym.Env) -> list:
+    base = env.unwrapped
+    if hasattr(base, "core"):  # the batched core: row 0 of its arrays
+        core = base.core
+        return [
+            (
+                core.x[0, i],
+                core.y[0, i],
+                core.speed[0, i],
+                core.heading[0, i],
+                int(core.lane[0, i]),
+                bool(core.crashed[0, i]),
+            )
+            for i in range(int(core.count[0]))
+        ]
+    return [
+        (v.position[0], v.position[1], v.speed, v.heading, int(v.lane_index[2]), bool(v.crashed))
+        for v in base.road.vehicles
+    ]
+
+
+def _episode(scenario: ScenarioConfig, seed: int, driver: str) -> list:
+    """Every step of one episode: observation bytes, reward bits, flags, info and every vehicle's state."""
+    env = make_env(scenario)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    expert = make_expert(driver, scenario, env, rng=rng) if driver != "random" else None
+    steps = [(obs.tobytes(), _vehicles(env))]
+    done = False
+    while not done:
+        if expert is not None:
+            action, _ = expert.predict(obs, deterministic=True)
+        elif scenario.action == "discrete":
+            action = int(rng.integers(env.action_space.n))
+        else:
+            action = rng.uniform(-1, 1, size=2).astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        terms = [float(v) for v in info["rewards"].values()]
+        info_values = (float(info["speed"]), bool(info["crashed"]), terms)
+        steps.append(
+            (obs.tobytes(), np.float64(reward).tobytes(), terminated, truncated, info_values, _vehicles(env))
+        )
+        done = terminated or truncated
+    return steps
+
+
+CASES = [
+    ("highway-fast", "discrete", "random", {}),
+    ("highway-fast", "discrete", "rule", {}),
+    ("highway-fast", "continuous", "random", {}),
+    ("highway-fast", "continuous", "pursuit", {}),
+    ("highway", "discrete", "random", {"duration_s": 8}),
+    ("highway", "discrete", "rule", {"duration_s": 8}),
+    (
+        "highway-fast",
+        "discrete",
+        "random",
+        {
+            "lanes_count": 5,
+            "vehicles_count": 30,
+            "vehicles_density": 1.6,
+            "target_speeds_mps": (10, 15, 20, 25, 30),
+        },
+    ),
+    ("highway", "continuous", "random", {"lanes_count": 2, "vehicles_count": 12, "duration_s": 8}),
+]
+
+
+@pytest.mark.parametrize("name, action, driver, knobs", CASES)
+def test_batched_and_exact_episodes_are_bitwise_identical(name, action, driver, knobs):
+    scenario = ScenarioConfig(name=name, action=action, **knobs)
+    for seed in (0, 11):
+        exact = _episode(scenario, seed, driver)
+        batched = _episode(scenario.replace(sim="batch"), seed, driver)
+        assert len(exact) == len(batched), f"seed {seed}: {len(exact)} vs {len(batched)} steps"
+        for t, (a, b) in enumerate(zip(exact, batched, strict=True)):
+            assert a == b, f"{name} {action} {driver} {knobs}, seed {seed}: step {t} differs"
+
+
+def _run_lockstep(venv: gym.vector.VectorEnv, seeds: list[int], steps: int, actions: np.ndarray) -> list:
+    obs, _ = venv.reset(seed=seeds)
+    trace = [obs.copy()]
+    for t in range(steps):
+        obs, reward, terminated, truncated, _ = venv.step(actions[t, : venv.num_envs])
+        trace.append((obs.copy(), reward.copy(), terminated.copy(), truncated.copy()))
+    return trace
+
+
+def test_envs_in_lockstep_match_separate_runs_whatever_their_number():
+    """Seven envs stepped together (through crashes and autoresets) give what each gives alone, and the
+    first three give the same whether three or seven run."""
+    scenario = ScenarioConfig(name="highway-fast", duration_s=6, sim="batch")
+    seeds = [5, 6, 7, 8, 9, 10, 11]
+    rng = np.random.default_rng(0)
+    steps = 70  # several episodes each: 6 s episodes, and random actions crash some earlier
+    actions = rng.integers(0, 5, size=(steps, len(seeds)))
+    together = _run_lockstep(make_vector_env(scenario, len(seeds)), seeds, steps, actions)
+    fewer = _run_lockstep(make_vector_env(scenario, 3), seeds[:3], steps, actions)
+    ended = 0
+    for e, seed in enumerate(seeds):
+        alone = _run_lockstep(make_vector_env(scenario, 1), [seed], steps, actions[:, e : e + 1])
+        assert np.array_equal(alone[0][0], together[0][e])
+        for t in range(1, steps + 1):
+            for k in range(4):
+                assert np.array_equal(alone[t][k][0], together[t][k][e]), f"env {e}, step {t}"
+            ended += bool(together[t][2][e] or together[t][3][e])
+        if e < 3:
+            for t in range(1, steps + 1):
+                for k in range(4):
+                    assert np.array_equal(fewer[t][k][e], together[t][k][e])
+    assert ended >= 2 * len(seeds), "the run should cross several autoresets per env"
+
+
+def test_the_vector_env_autoresets_on_the_next_step_and_continues_the_generator():
+    """gymnasium's NEXT_STEP: the step after an episode's end returns the next episode's first observation,
+    reward 0 and no flags; that episode is what a single env gives on its second reset without a seed."""
+    scenario = ScenarioConfig(name="highway-fast", duration_s=2, sim="batch")
+    venv = gym.make_vec(scenario.env_id, num_envs=2, duration_s=2)
+    assert venv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
+    obs, _ = venv.reset(seed=[3, 4])
+    for _ in range(2):  # 2 s at 1 Hz: the second step truncates
+        obs, reward, terminated, truncated, _ = venv.step(np.array([1, 1]))
+    assert truncated.all()
+    obs, reward, terminated, truncated, _ = venv.step(np.array([1, 1]))
+    assert np.array_equal(reward, [0.0, 0.0]) and not terminated.any() and not truncated.any()
+    single = make_env(scenario)
+    single.reset(seed=3)
+    second, _ = single.reset()
+    assert np.array_equal(obs[0], second)
+
+
+def test_the_sb3_vec_env_resets_in_the_same_step_and_keeps_the_terminal_observation():
+    scenario = ScenarioConfig(name="highway-fast", duration_s=2, sim="batch")
+    venv = make_sb3_vec_env(scenario, 2)
+    venv.seed(3)
+    first = venv.reset()
+    single = make_env(scenario)
+    assert np.array_equal(first[1], single.reset(seed=4)[0])
+    for _ in range(2):
+        obs, rewards, dones, infos = venv.step(np.array([1, 1]))
+        last, _, _, truncated, _ = single.step(1)
+    assert dones.all() and truncated
+    assert np.array_equal(infos[1]["terminal_observation"], last)
+    assert infos[1]["TimeLimit.truncated"]
+    assert np.array_equal(obs[1], single.reset()[0])
+
+
+def test_ppo_trains_on_the_sb3_vec_env():
+    from stable_baselines3 import PPO
+
+    venv = make_sb3_vec_env(ScenarioConfig(name="highway-fast", sim="batch"), 4)
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, seed=0)
+    model.learn(64)
+    assert model.num_timesteps == 64
+
+
+def test_make_vec_gives_the_batched_core_and_the_exact_one_on_request():
+    assert type(gym.make_vec("drive/highway-fast-v0", num_envs=2)).__name__ == "BatchVectorEnv"
+    assert isinstance(gym.make_vec("drive/highway-fast-v0", num_envs=2, sim="fast"), gym.vector.SyncVectorEnv)
+    assert isinstance(gym.make_vec("drive/merge-v0", num_envs=2), gym.vector.SyncVectorEnv)
+
+
+@pytest.mark.parametrize(
+    "fields, unsupported",
+    [
+        ({"name": "merge"}, "not merge"),
+        ({"name": "roundabout"}, "not roundabout"),
+        ({"name": "highway", "observation": "image"}, "GrayscaleObservation"),
+        ({"name": "highway", "duration_s": 500}, "up to 200 s"),
+    ],
+)
+def test_what_the_batched_core_does_not_model_is_refused_with_the_way_out(fields, unsupported):
+    with pytest.raises(ValueError, match=f"{unsupported}.*--sim fast runs it"):
+        ScenarioConfig(sim="batch", **fields)
