@@ -185,3 +185,24 @@ def test_make_vec_gives_the_batched_core_and_the_exact_one_on_request():
 def test_what_the_batched_core_does_not_model_is_refused_with_the_way_out(fields, unsupported):
     with pytest.raises(ValueError, match=f"{unsupported}.*--sim fast runs it"):
         ScenarioConfig(sim="batch", **fields)
+
+
+@pytest.mark.parametrize("action, driver", [("discrete", "rule"), ("continuous", "pursuit")])
+def test_the_frame_source_records_the_same_frames_from_either_core(action, driver):
+    """drive's episode record (per-frame ego and neighbour signals, per-step ego state) is the same from the
+    batched core's views as from highway-env's objects, so metrics, datasets and reports work unchanged."""
+    from drive.rollout import run_episode
+
+    scenario = ScenarioConfig(action=action)
+    episodes = []
+    for sim in ("fast", "batch"):
+        env = make_env(scenario.replace(sim=sim))
+        expert = make_expert(driver, scenario, env, rng=np.random.default_rng(3))
+        episodes.append(run_episode(env, expert, seed=3))
+    exact, batched = episodes
+    assert exact.frames.keys() == batched.frames.keys() and len(exact.frames["t_s"]) > 30
+    for name in exact.frames:
+        assert np.array_equal(exact.frames[name], batched.frames[name], equal_nan=True), name
+    for name in exact.ego:
+        assert np.array_equal(exact.ego[name], batched.ego[name]), name
+    assert np.array_equal(exact.observations, batched.observations)

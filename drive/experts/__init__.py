@@ -68,6 +68,10 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
             f"expert {name!r} decides from the kinematics observation of simulator copies, not from images: "
             f"use one of the experts {', '.join(fitting)} for {scenario.observation} observations"
         )
+    if spec.privileged and scenario.sim == "batch":
+        raise ValueError(
+            f"expert {name!r} reads highway-env's simulator, which --sim batch replaces: use --sim fast"
+        )
 
 
 def expert_config(name: str, scenario: ScenarioConfig) -> Any:

@@ -135,6 +135,7 @@ class BatchCore:
         self.impact, self.has_impact = np.zeros((n, v, 2)), np.zeros((n, v), dtype=bool)
         self.count = np.zeros(n, dtype=np.int64)
         self.time = np.zeros(n)
+        self.trace = np.zeros((n, 0, v, 6))
         self.generators: list[np.random.Generator | None] = [None] * n
 
     # -- reset -------------------------------------------------------------------------------------------
@@ -205,20 +206,25 @@ class BatchCore:
         steering = -np.pi / 4 + (actions[:, 1] - -1) * (np.pi / 4 - -np.pi / 4) / (1 - -1)
         return np.stack([acceleration, steering], axis=1).astype(np.float64)
 
-    def step(self, actions: np.ndarray, mask: np.ndarray | None = None) -> StepResult:
-        """One policy step of every env in `mask` (all by default) with `actions` (envs,) or (envs, 2)."""
+    def step(self, actions: np.ndarray, mask: np.ndarray | None = None, trace: bool = False) -> StepResult:
+        """One policy step of every env in `mask` (all by default) with `actions` (envs,) or (envs, 2).
+
+        With `trace`, `self.trace` holds each simulation frame's vehicle states afterwards (envs, frames,
+        vehicles, 6: x, y, heading, speed, lane, crashed)."""
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         if self.continuous:
             commands, meta = self.commands(actions), np.zeros(self.num_envs, dtype=np.int64)
         else:
             commands, meta = np.zeros((self.num_envs, 2)), np.asarray(actions, dtype=np.int64).reshape(-1)
         self.time[mask] += self.policy_period
+        shape = (self.num_envs, self.frames if trace else 0, self.traffic + 1, 6)
+        self.trace = np.zeros(shape)
         self._dynamics.simulate(
             mask, meta, commands, self.continuous,
             self.x, self.y, self.heading, self.speed, self.lane, self.target_lane, self.target_speed,
             self.has_target, self.speed_index, self.timer, self.delta, self.steering, self.acceleration,
             self.crashed, self.impact, self.has_impact, self.count,
-            self.lanes, self.target_speeds, self.frames, self.dt, self.traffic_collides,
+            self.lanes, self.target_speeds, self.frames, self.dt, self.traffic_collides, self.trace,
         )  # fmt: skip
         observations = self.observe(mask)
         rewards, terms = self.rewards(mask)

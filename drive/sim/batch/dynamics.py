@@ -131,16 +131,25 @@ def reachable(x: float, y: float, lane: int) -> bool:
 
 
 @jit
-def neighbours(x: np.ndarray, y: np.ndarray, count: int, i: int, lane: int) -> tuple[int, int]:
+def lane_members(x: np.ndarray, y: np.ndarray, count: int, lanes: int, out: np.ndarray) -> None:
+    """out[k, j]: whether vehicle j is on lane k for the neighbour search (stock: on_lane, margin 1 m)."""
+    for k in range(lanes):
+        for j in range(count):
+            out[k, j] = on_lane(x[j], y[j], k, 1.0)
+
+
+@jit
+def neighbours(x: np.ndarray, members: np.ndarray, count: int, i: int, lane: int) -> tuple[int, int]:
     """Stock `Road.neighbour_vehicles(i, lane)`: (leader, follower) indexes on that lane, -1 for none.
 
     The leader is the nearest at or ahead of i's coordinate (ties: the last in road order), the follower
-    the nearest behind (ties: the first)."""
+    the nearest behind (ties: the first). `members` is `lane_members` of the frame."""
     s = x[i]
     front, rear = -1, -1
     s_front, s_rear = 0.0, 0.0
+    on = members[lane]
     for j in range(count):
-        if j == i or not on_lane(x[j], y[j], lane, 1.0):
+        if j == i or not on[j]:
             continue
         s_v = x[j]
         if s <= s_v and (front < 0 or s_v <= s_front):
@@ -207,7 +216,7 @@ def speed_to_index(speed: float, target_speeds: np.ndarray) -> int:
 @jit
 def mobil(
     x: np.ndarray,
-    y: np.ndarray,
+    members: np.ndarray,
     speed: np.ndarray,
     heading: np.ndarray,
     target_speed: np.ndarray,
@@ -219,7 +228,7 @@ def mobil(
     candidate: int,
 ) -> bool:
     """Stock `IDMVehicle.mobil(candidate)` for a vehicle with no route."""
-    new_preceding, new_following = neighbours(x, y, count, i, candidate)
+    new_preceding, new_following = neighbours(x, members, count, i, candidate)
     new_following_a = idm_acceleration(
         x, speed, heading, target_speed, has_target, delta, new_following, new_preceding
     )
@@ -228,7 +237,7 @@ def mobil(
     )
     if new_following_pred_a < -LANE_CHANGE_MAX_BRAKING_IMPOSED:
         return False
-    old_preceding, old_following = neighbours(x, y, count, i, lane[i])
+    old_preceding, old_following = neighbours(x, members, count, i, lane[i])
     self_pred_a = idm_acceleration(x, speed, heading, target_speed, has_target, delta, i, new_preceding)
     self_a = idm_acceleration(x, speed, heading, target_speed, has_target, delta, i, old_preceding)
     old_following_a = idm_acceleration(x, speed, heading, target_speed, has_target, delta, old_following, i)
@@ -247,6 +256,7 @@ def mobil(
 def change_lane_policy(
     x: np.ndarray,
     y: np.ndarray,
+    members: np.ndarray,
     speed: np.ndarray,
     heading: np.ndarray,
     target_speed: np.ndarray,
@@ -280,7 +290,7 @@ def change_lane_policy(
             continue
         if abs(speed[i]) < 1:
             continue
-        if mobil(x, y, speed, heading, target_speed, has_target, lane, count, i, delta, side):
+        if mobil(x, members, speed, heading, target_speed, has_target, lane, count, i, delta, side):
             target_lane[i] = side
 
 
@@ -376,11 +386,7 @@ def _collide(
     a: np.ndarray,
     b: np.ndarray,
 ) -> None:
-    """Stock `RoadObject.handle_collisions(i, j)` between two vehicles."""
-    dx, dy = x[j] - x[i], y[j] - y[i]
-    reach = (DIAGONAL + DIAGONAL) / 2 + speed[i] * dt
-    if abs(dx) > reach + 1.0 or math.sqrt(dx * dx + dy * dy) > reach:  # the first test only saves the root
-        return
+    """Stock `RoadObject.handle_collisions(i, j)` between two vehicles, past its spherical pre-check."""
     rectangle(x[i], y[i], heading[i], a)
     rectangle(x[j], y[j], heading[j], b)
     intersecting, will_intersect, tx, ty = polygons_intersecting(
@@ -465,74 +471,96 @@ def simulate(
     frames: int,
     dt: float,
     traffic_collides: bool,
+    trace: np.ndarray,
 ) -> None:
     """One policy step of every active env: `frames` simulation frames, the ego's action on the first.
 
     Arrays are (envs, vehicles), the ego at index 0 and traffic after it in road order; `count[e]` vehicles
     exist in env e. `meta_actions` (envs,) are meta-actions, `commands` (envs, 2) continuous
     (acceleration, steering) already mapped to m/s^2 and rad. `traffic_collides` is False on highway-fast,
-    where only the ego checks collisions."""
+    where only the ego checks collisions. When `trace` (envs, frames, vehicles, 6) has frames, each frame's
+    x, y, heading, speed, lane and crashed flag land in it once the frame's collisions are checked."""
     a = np.empty((5, 2))
     b = np.empty((5, 2))
+    members = np.empty((lanes, x.shape[1]), dtype=np.bool_)
     for e in range(active.shape[0]):
         if not active[e]:
             continue
         n = count[e]
         xe, ye, he, ve = x[e], y[e], heading[e], speed[e]
+        lane_e, target_lane_e, target_speed_e, has_target_e = (
+            lane[e],
+            target_lane[e],
+            target_speed[e],
+            has_target[e],
+        )
+        timer_e, delta_e, steering_e, acceleration_e = timer[e], delta[e], steering[e], acceleration[e]
+        crashed_e, impact_e, has_impact_e = crashed[e], impact[e], has_impact[e]
         for frame in range(frames):
             # The ego's action (ActionType.act), first frame only.
             if frame == 0:
                 if continuous:
-                    acceleration[e, 0] = commands[e, 0]
-                    steering[e, 0] = commands[e, 1]
+                    acceleration_e[0] = commands[e, 0]
+                    steering_e[0] = commands[e, 1]
                 else:
                     action = meta_actions[e]
                     if action == FASTER or action == SLOWER:
                         index = speed_to_index(ve[0], target_speeds) + (1 if action == FASTER else -1)
                         index = int(clip(index, 0, target_speeds.size - 1))
                         speed_index[e] = index
-                        target_speed[e, 0] = target_speeds[index]
+                        target_speed_e[0] = target_speeds[index]
                     elif action == LANE_LEFT or action == LANE_RIGHT:
-                        side = target_lane[e, 0] + (1 if action == LANE_RIGHT else -1)
+                        side = target_lane_e[0] + (1 if action == LANE_RIGHT else -1)
                         side = int(clip(side, 0, lanes - 1))
                         if reachable(xe[0], ye[0], side):
-                            target_lane[e, 0] = side
-            # Road.act: the ego's low-level control, then traffic in road order.
+                            target_lane_e[0] = side
+            # Road.act: the ego's low-level control, then traffic in road order. Nobody moves while acting,
+            # so lane membership holds for the whole phase.
             if not continuous:
-                steering[e, 0] = clip(
-                    steering_control(xe[0], ye[0], he[0], ve[0], target_lane[e, 0]),
+                steering_e[0] = clip(
+                    steering_control(xe[0], ye[0], he[0], ve[0], target_lane_e[0]),
                     -MAX_STEERING_ANGLE,
                     MAX_STEERING_ANGLE,
                 )
-                acceleration[e, 0] = KP_A * (target_speed[e, 0] - ve[0])
+                acceleration_e[0] = KP_A * (target_speed_e[0] - ve[0])
+            lane_members(xe, ye, n, lanes, members)
             for i in range(1, n):
-                if crashed[e, i]:
+                if crashed_e[i]:
                     continue
                 change_lane_policy(
-                    xe, ye, ve, he, target_speed[e], has_target[e], lane[e], target_lane[e], timer[e],
-                    n, lanes, i, delta[e, i],
+                    xe, ye, members, ve, he, target_speed_e, has_target_e, lane_e, target_lane_e, timer_e,
+                    n, lanes, i, delta_e[i],
                 )  # fmt: skip
-                steer = steering_control(xe[i], ye[i], he[i], ve[i], target_lane[e, i])
-                steering[e, i] = clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
-                front, _ = neighbours(xe, ye, n, i, lane[e, i])
-                acc = idm_acceleration(xe, ve, he, target_speed[e], has_target[e], delta[e, i], i, front)
-                if lane[e, i] != target_lane[e, i]:
-                    front, _ = neighbours(xe, ye, n, i, target_lane[e, i])
+                steer = steering_control(xe[i], ye[i], he[i], ve[i], target_lane_e[i])
+                steering_e[i] = clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+                front, _ = neighbours(xe, members, n, i, lane_e[i])
+                acc = idm_acceleration(xe, ve, he, target_speed_e, has_target_e, delta_e[i], i, front)
+                if lane_e[i] != target_lane_e[i]:
+                    front, _ = neighbours(xe, members, n, i, target_lane_e[i])
                     target_acc = idm_acceleration(
-                        xe, ve, he, target_speed[e], has_target[e], delta[e, i], i, front
+                        xe, ve, he, target_speed_e, has_target_e, delta_e[i], i, front
                     )
                     if target_acc < acc:
                         acc = target_acc
-                acceleration[e, i] = clip(acc, -ACC_MAX, ACC_MAX)
+                acceleration_e[i] = clip(acc, -ACC_MAX, ACC_MAX)
             # Road.step: every vehicle moves and finds its lane, then collisions in pair order.
             for i in range(n):
                 if i > 0:
-                    timer[e, i] += dt
+                    timer_e[i] += dt
                 _integrate(
-                    xe, ye, he, ve, steering[e], acceleration[e], crashed[e], impact[e], has_impact[e], i, dt
+                    xe, ye, he, ve, steering_e, acceleration_e, crashed_e, impact_e, has_impact_e, i, dt
                 )
-                lane[e, i] = closest_lane(xe[i], ye[i], he[i], lanes)
-            for i in range(n):
+                lane_e[i] = closest_lane(xe[i], ye[i], he[i], lanes)
+            for i in range(n if traffic_collides else 1):
+                reach = (DIAGONAL + DIAGONAL) / 2 + ve[i] * dt
                 for j in range(i + 1, n):
-                    if i == 0 or traffic_collides:
-                        _collide(xe, ye, he, ve, crashed[e], impact[e], has_impact[e], i, j, dt, a, b)
+                    # Stock's spherical pre-check; |dx| beyond it by 1 m is surely beyond, without the root.
+                    dx, dy = xe[j] - xe[i], ye[j] - ye[i]
+                    if abs(dx) > reach + 1.0 or math.sqrt(dx * dx + dy * dy) > reach:
+                        continue
+                    _collide(xe, ye, he, ve, crashed_e, impact_e, has_impact_e, i, j, dt, a, b)
+            if trace.shape[1]:
+                for i in range(n):
+                    trace[e, frame, i, 0], trace[e, frame, i, 1] = xe[i], ye[i]
+                    trace[e, frame, i, 2], trace[e, frame, i, 3] = he[i], ve[i]
+                    trace[e, frame, i, 4], trace[e, frame, i, 5] = lane_e[i], crashed_e[i]

@@ -2,6 +2,11 @@
 
 It is a `BatchCore` of one env with highway-env's single-env conventions: `reset(seed=...)` as
 `AbstractEnv.reset`, `step` returning highway-env's info, `config` the resolved highway-env config.
+
+For the frame source (`drive.sim.frames`), `road` and `vehicle` are read-only views of the core's state
+with the attributes it reads from highway-env's objects (positions, lanes, rectangles, neighbour search),
+on highway-env's own lane objects. A recorder hooks `road.step`, as on the exact core; while one is
+hooked, each step replays its simulation frames through the views, so the records are the exact core's.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from drive.sim.batch import dynamics
 from drive.sim.batch.core import FEATURES, BatchCore
 
 
@@ -23,14 +29,84 @@ def spaces_of(config: dict[str, Any]) -> tuple[gym.Space, gym.Space]:
     return observation, gym.spaces.Discrete(5)
 
 
+class VehicleView:
+    """One vehicle of the core, as the frame source reads a highway-env vehicle."""
+
+    LENGTH = dynamics.LENGTH
+    WIDTH = dynamics.WIDTH
+
+    def __init__(self, road: RoadView, index: int) -> None:
+        self.road, self.index = road, index
+        self.position = np.zeros(2)
+        self.heading = self.speed = 0.0
+        self.crashed = False
+        self.lane_index: tuple[str, str, int] = ("0", "1", 0)
+        self.lane: Any = None
+        self.action: dict[str, float] = {}
+
+    def polygon(self) -> np.ndarray:
+        corners = np.empty((5, 2))
+        dynamics.rectangle(float(self.position[0]), float(self.position[1]), self.heading, corners)
+        return corners
+
+
+class RoadView:
+    """The core's road for the frame source: highway-env's straight-road network and the vehicle views."""
+
+    def __init__(self, network: Any, core: BatchCore) -> None:
+        self.network, self.core = network, core
+        self.vehicles = [VehicleView(self, i) for i in range(int(core.count[0]))]
+        self._lanes = [network.get_lane(("0", "1", k)) for k in range(core.lanes)]
+
+    def show(self, state: np.ndarray | None = None) -> None:
+        """Point the views at the core's current state, or at one traced frame (vehicles x 6)."""
+        core = self.core
+        for i, vehicle in enumerate(self.vehicles):
+            if state is None:
+                x, y, heading, speed = core.x[0, i], core.y[0, i], core.heading[0, i], core.speed[0, i]
+                lane, crashed = int(core.lane[0, i]), bool(core.crashed[0, i])
+            else:
+                x, y, heading, speed = state[i, 0], state[i, 1], state[i, 2], state[i, 3]
+                lane, crashed = int(state[i, 4]), bool(state[i, 5])
+            vehicle.position = np.array([x, y])
+            vehicle.heading, vehicle.speed, vehicle.crashed = float(heading), float(speed), crashed
+            vehicle.lane_index, vehicle.lane = ("0", "1", lane), self._lanes[lane]
+        ego = self.vehicles[0]
+        ego.action = {"steering": float(core.steering[0, 0]), "acceleration": float(core.acceleration[0, 0])}
+        if not core.continuous:  # an MDPVehicle's set-points; the continuous ego has none
+            ego.target_lane_index = ("0", "1", int(core.target_lane[0, 0]))  # type: ignore[attr-defined]
+            ego.target_speed = float(core.target_speed[0, 0])  # type: ignore[attr-defined]
+
+    def neighbour_vehicles(self, vehicle: VehicleView, lane_index: Any = None) -> tuple[Any, Any]:
+        lane = (lane_index or vehicle.lane_index)[2]
+        positions = np.array([v.position for v in self.vehicles])
+        count = len(self.vehicles)
+        members = np.empty((self.core.lanes, count), dtype=bool)
+        dynamics.lane_members(positions[:, 0], positions[:, 1], count, self.core.lanes, members)
+        front, rear = dynamics.neighbours(positions[:, 0], members, count, vehicle.index, lane)
+        return (self.vehicles[front] if front >= 0 else None, self.vehicles[rear] if rear >= 0 else None)
+
+    def step(self, dt: float) -> None:
+        """Nothing to simulate here (the core did); the frame source hooks this to take its records."""
+
+    @property
+    def hooked(self) -> bool:
+        return "step" in self.__dict__
+
+
 class BatchEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, name: str, config: dict[str, Any], default_target_speeds: np.ndarray):
+        from highway_env.road.road import RoadNetwork
+
         self.config = config
         self.core = BatchCore(name, config, 1, default_target_speeds)
         self.observation_space, self.action_space = spaces_of(config)
         self.render_mode = None
+        self._network = RoadNetwork.straight_road_network(self.core.lanes, speed_limit=dynamics.SPEED_LIMIT)
+        self.road: RoadView | None = None  # built at each reset, as highway-env builds its road
+        self.vehicle: VehicleView | None = None
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -39,11 +115,21 @@ class BatchEnv(gym.Env):
         if options:
             raise ValueError(f"the batched core takes no reset options (got {sorted(options)})")
         observation = self.core.reset(seeds=[seed])[0]
+        self.road = RoadView(self._network, self.core)  # a new road each episode, as highway-env builds
+        self.road.show()
+        self.vehicle = self.road.vehicles[0]
         return observation, self.core.ego_info(0, None, self.core.rewards()[1][0])
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         actions = np.asarray(action)[None] if self.core.continuous else np.array([int(action)])
-        result = self.core.step(actions)
+        assert self.road is not None, "reset comes first"
+        recording = self.road.hooked
+        result = self.core.step(actions, trace=recording)
+        if recording:
+            for frame in self.core.trace[0]:
+                self.road.show(frame)
+                self.road.step(self.core.dt)
+        self.road.show()
         info = self.core.ego_info(0, action, result.reward_terms[0])
         return (
             result.observations[0],
