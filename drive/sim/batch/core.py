@@ -34,7 +34,6 @@ _MODELLED = {
 # The straight road is 10,000 m long; beyond this many simulated seconds a vehicle could reach its end,
 # where highway-env picks a next road that the core does not model.
 MAX_DURATION_S = 200.0
-_EGO_SPEED = 25.0  # HighwayEnv._create_vehicles spawns the ego at this speed
 
 
 # The kinematics observation the core builds (drive's: envs.ScenarioConfig.to_highway_config).
@@ -106,6 +105,7 @@ class BatchCore:
         self.traffic = int(config["vehicles_count"])
         self.density = config["vehicles_density"]
         self.ego_spacing = config["ego_spacing"]
+        self.spacing_factor = float(np.exp(-5 / 40 * self.lanes))  # Vehicle.create_random's, computed by numpy
         self.continuous = config["action"]["type"] == "ContinuousAction"
         self.target_speeds = np.asarray(
             config["action"].get("target_speeds", default_target_speeds), dtype=float
@@ -154,44 +154,27 @@ class BatchCore:
         return self.observe(mask)
 
     def _spawn(self, e: int, rng: np.random.Generator) -> None:
-        dyn = self._dynamics
-        lanes = self.lanes
-        self.x[e], self.y[e], self.heading[e], self.speed[e] = 0.0, 0.0, 0.0, 0.0
-        self.crashed[e], self.has_impact[e], self.impact[e] = False, False, 0.0
-        self.steering[e], self.acceleration[e], self.timer[e], self.delta[e] = 0.0, 0.0, 0.0, 0.0
-        self.target_speed[e], self.has_target[e] = 0.0, False
+        for rows in (self.x, self.y, self.heading, self.speed, self.steering, self.acceleration, self.timer):
+            rows[e] = 0.0
+        self.delta[e], self.target_speed[e], self.impact[e] = 0.0, 0.0, 0.0
+        self.crashed[e], self.has_impact[e], self.has_target[e] = False, False, False
         self.time[e] = 0
-        xs: list[float] = []
-        for i in range(self.traffic + 1):
-            # Vehicle.create_random: road, lane, speed, then a gap behind the last vehicle.
-            rng.choice(["0"])
-            rng.choice(["1"])
-            lane = int(rng.choice(lanes))
-            speed = _EGO_SPEED if i == 0 else rng.uniform(0.7 * dyn.SPEED_LIMIT, 0.8 * dyn.SPEED_LIMIT)
-            spacing = self.ego_spacing if i == 0 else 1 / self.density
-            default_spacing = 12 + 1.0 * speed
-            offset = spacing * default_spacing * np.exp(-5 / 40 * lanes)
-            x0 = np.max(xs) if xs else 3 * offset
-            x0 += offset * rng.uniform(0.9, 1.1)
-            # lane.position(x0, 0) = start + x0 * (1, 0) + 0 * (-0, 1)
-            x = 0.0 + x0 * 1.0 + 0 * -0.0
-            y = lane * dyn.LANE_WIDTH + x0 * 0.0 + 0 * 1.0
-            xs.append(float(x))
-            self.x[e, i], self.y[e, i], self.speed[e, i] = x, y, speed
-            closest = dyn.closest_lane(x, y, 0.0, lanes)
-            self.lane[e, i] = self.target_lane[e, i] = closest
-            if i == 0:
-                if not self.continuous:  # MDPVehicle: the set-point nearest the spawn speed
-                    index = dyn.speed_to_index(speed, self.target_speeds)
-                    self.speed_index[e] = index
-                    self.target_speed[e, 0] = self.target_speeds[index]
-                    self.has_target[e, 0] = True
-            else:  # IDMVehicle.__init__, then randomize_behavior
-                self.target_speed[e, i] = speed
-                self.has_target[e, i] = True
-                self.timer[e, i] = (np.sum(np.array([x, y])) * np.pi) % dyn.LANE_CHANGE_DELAY
-                self.delta[e, i] = rng.uniform(low=3.5, high=4.5)
-        self.count[e] = self.traffic + 1
+        # The draws of Vehicle.create_random, in its order. Its three `choice`s of the road's start node, end
+        # node and lane draw as one `integers(lanes)` does (a one-element choice draws nothing), and
+        # `uniform(a, b)` is a + (b - a) * random(): the same values, the generator left in the same state.
+        n = self.traffic + 1
+        lanes_drawn, uniforms = np.zeros(n, dtype=np.int64), np.zeros((n, 3))
+        lanes_drawn[0], uniforms[0, 1] = rng.integers(self.lanes), rng.random()
+        for i in range(1, n):
+            lanes_drawn[i] = rng.integers(self.lanes)
+            uniforms[i] = rng.random(3)  # speed, gap, then randomize_behavior's delta
+        self._dynamics.place_vehicles(
+            e, lanes_drawn, uniforms, self.lanes, self.spacing_factor, self.ego_spacing, 1 / self.density,
+            not self.continuous, self.target_speeds,
+            self.x, self.y, self.speed, self.lane, self.target_lane, self.target_speed, self.has_target,
+            self.speed_index, self.timer, self.delta,
+        )  # fmt: skip
+        self.count[e] = n
 
     # -- step --------------------------------------------------------------------------------------------
 

@@ -444,6 +444,61 @@ def _integrate(
 
 
 @jit
+def place_vehicles(
+    e: int,
+    lanes_drawn: np.ndarray,
+    uniforms: np.ndarray,
+    lanes: int,
+    spacing_factor: float,
+    ego_spacing: float,
+    traffic_spacing: float,
+    meta_actions: bool,
+    target_speeds: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    speed: np.ndarray,
+    lane: np.ndarray,
+    target_lane: np.ndarray,
+    target_speed: np.ndarray,
+    has_target: np.ndarray,
+    speed_index: np.ndarray,
+    timer: np.ndarray,
+    delta: np.ndarray,
+) -> None:
+    """HighwayEnv._create_vehicles for env e from its draws: per vehicle the lane (`lanes_drawn`) and the
+    uniforms of Vehicle.create_random (speed, gap) and IDMVehicle.randomize_behavior (delta); the ego draws
+    only its gap (uniforms[0, 1]). `spacing_factor` is stock's np.exp(-5 / 40 * lanes)."""
+    furthest = 0.0
+    for i in range(lanes_drawn.size):
+        k = lanes_drawn[i]
+        if i == 0:
+            v = 25.0  # the ego's spawn speed
+        else:
+            v = 0.7 * SPEED_LIMIT + (0.8 * SPEED_LIMIT - 0.7 * SPEED_LIMIT) * uniforms[i, 0]
+        spacing = ego_spacing if i == 0 else traffic_spacing
+        offset = spacing * (12 + 1.0 * v) * spacing_factor
+        x0 = 3 * offset if i == 0 else furthest
+        x0 += offset * (0.9 + (1.1 - 0.9) * uniforms[i, 1])
+        # lane.position(x0, 0) = start + x0 * (1, 0) + 0 * (-0, 1)
+        px = 0.0 + x0 * 1.0 + 0 * -0.0
+        py = k * LANE_WIDTH + x0 * 0.0 + 0 * 1.0
+        furthest = px if i == 0 or px > furthest else furthest
+        x[e, i], y[e, i], speed[e, i] = px, py, v
+        lane[e, i] = target_lane[e, i] = closest_lane(px, py, 0.0, lanes)
+        if i == 0:
+            if meta_actions:  # MDPVehicle: the set-point nearest the spawn speed
+                index = speed_to_index(v, target_speeds)
+                speed_index[e] = index
+                target_speed[e, 0] = target_speeds[index]
+                has_target[e, 0] = True
+        else:  # IDMVehicle.__init__, then randomize_behavior
+            target_speed[e, i] = v
+            has_target[e, i] = True
+            timer[e, i] = ((px + py) * np.pi) % LANE_CHANGE_DELAY
+            delta[e, i] = 3.5 + (4.5 - 3.5) * uniforms[i, 2]
+
+
+@jit
 def simulate(
     active: np.ndarray,
     meta_actions: np.ndarray,
