@@ -160,11 +160,12 @@ def neighbours(x: np.ndarray, members: np.ndarray, count: int, i: int, lane: int
 
 
 @jit
-def desired_gap(speed: np.ndarray, heading: np.ndarray, ego: int, front: int) -> float:
-    """Stock `IDMVehicle.desired_gap`, projected: dv = (v_ego - v_front) . direction_ego."""
-    c, s = math.cos(heading[ego]), math.sin(heading[ego])
-    dvx = speed[ego] * c - speed[front] * math.cos(heading[front])
-    dvy = speed[ego] * s - speed[front] * math.sin(heading[front])
+def desired_gap(speed: np.ndarray, cos_h: np.ndarray, sin_h: np.ndarray, ego: int, front: int) -> float:
+    """Stock `IDMVehicle.desired_gap`, projected: dv = (v_ego - v_front) . direction_ego. `cos_h`, `sin_h`
+    are the vehicles' heading cosines and sines of the frame."""
+    c, s = cos_h[ego], sin_h[ego]
+    dvx = speed[ego] * c - speed[front] * cos_h[front]
+    dvy = speed[ego] * s - speed[front] * sin_h[front]
     dv = dvx * c + dvy * s
     return DISTANCE_WANTED + speed[ego] * TIME_WANTED + speed[ego] * dv / TWO_SQRT_AB
 
@@ -173,7 +174,8 @@ def desired_gap(speed: np.ndarray, heading: np.ndarray, ego: int, front: int) ->
 def idm_acceleration(
     x: np.ndarray,
     speed: np.ndarray,
-    heading: np.ndarray,
+    cos_h: np.ndarray,
+    sin_h: np.ndarray,
     target_speed: np.ndarray,
     has_target: np.ndarray,
     delta: float,
@@ -188,7 +190,7 @@ def idm_acceleration(
     acceleration = COMFORT_ACC_MAX * (1 - (ego_speed / abs(not_zero(ego_target_speed))) ** delta)
     if front >= 0:
         d = x[front] - x[ego]
-        ratio = desired_gap(speed, heading, ego, front) / not_zero(d)
+        ratio = desired_gap(speed, cos_h, sin_h, ego, front) / not_zero(d)
         acceleration -= COMFORT_ACC_MAX * (ratio * ratio)
     return acceleration
 
@@ -218,7 +220,8 @@ def mobil(
     x: np.ndarray,
     members: np.ndarray,
     speed: np.ndarray,
-    heading: np.ndarray,
+    cos_h: np.ndarray,
+    sin_h: np.ndarray,
     target_speed: np.ndarray,
     has_target: np.ndarray,
     lane: np.ndarray,
@@ -230,19 +233,19 @@ def mobil(
     """Stock `IDMVehicle.mobil(candidate)` for a vehicle with no route."""
     new_preceding, new_following = neighbours(x, members, count, i, candidate)
     new_following_a = idm_acceleration(
-        x, speed, heading, target_speed, has_target, delta, new_following, new_preceding
+        x, speed, cos_h, sin_h, target_speed, has_target, delta, new_following, new_preceding
     )
     new_following_pred_a = idm_acceleration(
-        x, speed, heading, target_speed, has_target, delta, new_following, i
+        x, speed, cos_h, sin_h, target_speed, has_target, delta, new_following, i
     )
     if new_following_pred_a < -LANE_CHANGE_MAX_BRAKING_IMPOSED:
         return False
     old_preceding, old_following = neighbours(x, members, count, i, lane[i])
-    self_pred_a = idm_acceleration(x, speed, heading, target_speed, has_target, delta, i, new_preceding)
-    self_a = idm_acceleration(x, speed, heading, target_speed, has_target, delta, i, old_preceding)
-    old_following_a = idm_acceleration(x, speed, heading, target_speed, has_target, delta, old_following, i)
+    self_pred_a = idm_acceleration(x, speed, cos_h, sin_h, target_speed, has_target, delta, i, new_preceding)
+    self_a = idm_acceleration(x, speed, cos_h, sin_h, target_speed, has_target, delta, i, old_preceding)
+    old_following_a = idm_acceleration(x, speed, cos_h, sin_h, target_speed, has_target, delta, old_following, i)
     old_following_pred_a = idm_acceleration(
-        x, speed, heading, target_speed, has_target, delta, old_following, old_preceding
+        x, speed, cos_h, sin_h, target_speed, has_target, delta, old_following, old_preceding
     )
     jerk = (
         self_pred_a
@@ -258,7 +261,8 @@ def change_lane_policy(
     y: np.ndarray,
     members: np.ndarray,
     speed: np.ndarray,
-    heading: np.ndarray,
+    cos_h: np.ndarray,
+    sin_h: np.ndarray,
     target_speed: np.ndarray,
     has_target: np.ndarray,
     lane: np.ndarray,
@@ -275,7 +279,7 @@ def change_lane_policy(
         for j in range(count):
             if j != i and lane[j] != target_lane[i] and has_target[j] and target_lane[j] == target_lane[i]:
                 d = x[j] - x[i]
-                d_star = desired_gap(speed, heading, i, j)
+                d_star = desired_gap(speed, cos_h, sin_h, i, j)
                 if 0 < d < d_star:
                     target_lane[i] = lane[i]
                     break
@@ -290,7 +294,7 @@ def change_lane_policy(
             continue
         if abs(speed[i]) < 1:
             continue
-        if mobil(x, members, speed, heading, target_speed, has_target, lane, count, i, delta, side):
+        if mobil(x, members, speed, cos_h, sin_h, target_speed, has_target, lane, count, i, delta, side):
             target_lane[i] = side
 
 
@@ -538,6 +542,7 @@ def simulate(
     a = np.empty((5, 2))
     b = np.empty((5, 2))
     members = np.empty((lanes, x.shape[1]), dtype=np.bool_)
+    cos_h, sin_h = np.empty(x.shape[1]), np.empty(x.shape[1])
     for e in range(active.shape[0]):
         if not active[e]:
             continue
@@ -579,21 +584,23 @@ def simulate(
                 )
                 acceleration_e[0] = KP_A * (target_speed_e[0] - ve[0])
             lane_members(xe, ye, n, lanes, members)
+            for i in range(n):
+                cos_h[i], sin_h[i] = math.cos(he[i]), math.sin(he[i])
             for i in range(1, n):
                 if crashed_e[i]:
                     continue
                 change_lane_policy(
-                    xe, ye, members, ve, he, target_speed_e, has_target_e, lane_e, target_lane_e, timer_e,
+                    xe, ye, members, ve, cos_h, sin_h, target_speed_e, has_target_e, lane_e, target_lane_e, timer_e,
                     n, lanes, i, delta_e[i],
                 )  # fmt: skip
                 steer = steering_control(xe[i], ye[i], he[i], ve[i], target_lane_e[i])
                 steering_e[i] = clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
                 front, _ = neighbours(xe, members, n, i, lane_e[i])
-                acc = idm_acceleration(xe, ve, he, target_speed_e, has_target_e, delta_e[i], i, front)
+                acc = idm_acceleration(xe, ve, cos_h, sin_h, target_speed_e, has_target_e, delta_e[i], i, front)
                 if lane_e[i] != target_lane_e[i]:
                     front, _ = neighbours(xe, members, n, i, target_lane_e[i])
                     target_acc = idm_acceleration(
-                        xe, ve, he, target_speed_e, has_target_e, delta_e[i], i, front
+                        xe, ve, cos_h, sin_h, target_speed_e, has_target_e, delta_e[i], i, front
                     )
                     if target_acc < acc:
                         acc = target_acc
