@@ -1,6 +1,8 @@
 """The batched core is exact: the same seed and actions give the exact core's episodes bit for bit; envs in
 lockstep do not see each other; its vector interfaces follow gymnasium's and SB3's conventions."""
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -32,12 +34,16 @@ def _vehicles(env: gym.Env) -> list:
     ]
 
 
-def _episode(scenario: ScenarioConfig, seed: int, driver: str) -> list:
-    """Every step of one episode: observation bytes, reward bits, flags, info and every vehicle's state."""
+def _episode(scenario: ScenarioConfig, seed: int, driver: Any) -> list:
+    """Every step of one episode: observation bytes, reward bits, flags, info and every vehicle's state.
+    `driver`: an expert's name, "random" (seeded uniform actions) or a predictor (a loaded policy)."""
     env = make_env(scenario)
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    expert = make_expert(driver, scenario, env, rng=rng) if driver != "random" else None
+    if isinstance(driver, str):
+        expert = make_expert(driver, scenario, env, rng=rng) if driver != "random" else None
+    else:
+        expert = driver
     steps = [(obs.tobytes(), _vehicles(env))]
     done = False
     while not done:
