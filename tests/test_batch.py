@@ -184,13 +184,31 @@ def test_make_vec_gives_the_batched_core_and_the_exact_one_on_request():
     [
         ({"name": "merge"}, "not merge"),
         ({"name": "roundabout"}, "not roundabout"),
-        ({"name": "highway", "observation": "image"}, "GrayscaleObservation"),
         ({"name": "highway", "duration_s": 500}, "up to 200 s"),
     ],
 )
 def test_what_the_batched_core_does_not_model_is_refused_with_the_way_out(fields, unsupported):
     with pytest.raises(ValueError, match=f"{unsupported}.*--sim fast runs it"):
         ScenarioConfig(sim="batch", **fields)
+
+
+@pytest.mark.parametrize(
+    "key, value, named",
+    [
+        ("other_vehicles_type", "highway_env.vehicle.behavior.LinearVehicle", "other_vehicles_type"),
+        ("controlled_vehicles", 2, "controlled_vehicles"),
+        ("offroad_terminal", True, "offroad_terminal"),
+        ("observation", {"type": "OccupancyGrid"}, "OccupancyGrid"),
+        ("action", {"type": "DiscreteAction"}, "DiscreteAction"),
+    ],
+)
+def test_a_highway_env_setting_the_batched_core_does_not_model_is_named(key, value, named):
+    from drive.sim.batch.core import BatchCore, unsupported_reason
+
+    config = ScenarioConfig().resolved() | {key: value}
+    assert named in unsupported_reason("highway-fast", config)
+    with pytest.raises(ValueError, match=f"{named}.*--sim fast runs it"):
+        BatchCore("highway-fast", config, 1, np.array([20.0, 25.0, 30.0]))
 
 
 @pytest.mark.parametrize("action, driver", [("discrete", "rule"), ("continuous", "pursuit")])
@@ -212,3 +230,33 @@ def test_the_frame_source_records_the_same_frames_from_either_core(action, drive
     for name in exact.ego:
         assert np.array_equal(exact.ego[name], batched.ego[name]), name
     assert np.array_equal(exact.observations, batched.observations)
+
+
+def _image_frames(scenario: ScenarioConfig, seed: int, driver: str) -> tuple[list, list]:
+    env = make_env(scenario)
+    obs, _ = env.reset(seed=seed)
+    expert = make_expert(driver, scenario, env, rng=np.random.default_rng(seed))
+    frames, vehicles = [obs], [_vehicles(env)]
+    done = False
+    while not done:
+        action, _ = expert.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, _ = env.step(action)
+        frames.append(obs)
+        vehicles.append(_vehicles(env))
+        done = terminated or truncated
+    return frames, vehicles
+
+
+@pytest.mark.parametrize("action, driver", [("discrete", "rule"), ("continuous", "pursuit")])
+def test_the_batched_image_observation_agrees_with_highway_envs(action, driver):
+    """The rasterised stacks match highway-env's pygame frames; the simulation behind them is the same."""
+    scenario = ScenarioConfig(observation="image", action=action, duration_s=12)
+    exact, exact_vehicles = _image_frames(scenario, 2, driver)
+    batched, batched_vehicles = _image_frames(scenario.replace(sim="batch"), 2, driver)
+    assert exact_vehicles == batched_vehicles
+    assert all(
+        a.shape == b.shape == (4, 128, 64) and a.dtype == b.dtype == np.uint8 for a, b in zip(exact, batched)
+    )
+    agreement = np.mean([np.mean(a == b) for a, b in zip(exact, batched, strict=True)])
+    assert agreement > 0.9999, agreement
+    assert np.array_equal(exact[0], batched[0])  # the first stack: three empty frames and the first view

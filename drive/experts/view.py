@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 from drive.envs import ScenarioConfig
 
@@ -24,12 +25,23 @@ class KinematicsView:
 
         config = scenario.replace(observation="kinematics").to_highway_config()["observation"]
         config.pop("type")
-        observation_class = FastKinematicObservation if scenario.sim == "fast" else KinematicObservation
         self.expert = expert
+        self._batch_core = getattr(env.unwrapped, "core", None)  # the batched core computes it itself
+        if self._batch_core is not None:
+            ranges = config["features_range"]
+            self._rows = int(config["vehicles_count"])
+            self._ranges = np.array([ranges[f] for f in ("x", "y", "vx", "vy")], dtype=float)
+            return
+        observation_class = FastKinematicObservation if scenario.sim == "fast" else KinematicObservation
         self.observation = observation_class(env.unwrapped, **config)
+
+    def kinematics(self) -> np.ndarray:
+        if self._batch_core is not None:
+            return self._batch_core.kinematics(self._rows, self._ranges)[0]
+        return self.observation.observe()
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ):
         """SB3's PolicyPredictor interface; `observation` (the image) is not what the expert reads."""
-        return self.expert.predict(self.observation.observe(), state, episode_start, deterministic)
+        return self.expert.predict(self.kinematics(), state, episode_start, deterministic)

@@ -40,6 +40,7 @@ MAX_DURATION_S = 200.0
 FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h", "lat_off", "ang_off")
 _OBSERVATION = {"absolute": False, "normalize": True, "clip": True, "see_behind": True, "order": "sorted"}
 _ACTIONS = ("DiscreteMetaAction", "ContinuousAction")
+_IMAGE_KEYS = ("observation_shape", "stack_size", "weights", "scaling", "centering_position")
 SCENARIOS = ("highway", "highway-fast")
 
 
@@ -48,16 +49,21 @@ def unsupported_reason(name: str, config: dict[str, Any]) -> str | None:
     if name not in SCENARIOS:
         return f"the batched core simulates {' and '.join(SCENARIOS)}, not {name}"
     observation = config["observation"]
-    if observation.get("type") != "Kinematics":
-        return f"the batched core builds the kinematics observation, not {observation.get('type')}"
-    if tuple(observation.get("features", ())) != FEATURES or set(observation.get("features_range", {})) != {
+    if observation.get("type") == "GrayscaleObservation":
+        unknown = set(observation) - {"type", *_IMAGE_KEYS}
+        if unknown:
+            return f"the batched core does not model the image observation's {', '.join(sorted(unknown))}"
+        observation = {}
+    elif observation.get("type") != "Kinematics":
+        return f"the batched core builds the kinematics and grayscale observations, not {observation.get('type')}"
+    elif tuple(observation.get("features", ())) != FEATURES or set(observation.get("features_range", {})) != {
         "x",
         "y",
         "vx",
         "vy",
     }:
         return "the batched core builds drive's kinematics features and ranges only"
-    for key, value in _OBSERVATION.items():
+    for key, value in _OBSERVATION.items() if observation else ():
         if observation.get(key) != value:
             return f"the batched core does not model the observation's {key}={observation.get(key)!r}"
     action = config["action"]
@@ -105,7 +111,9 @@ class BatchCore:
         self.traffic = int(config["vehicles_count"])
         self.density = config["vehicles_density"]
         self.ego_spacing = config["ego_spacing"]
-        self.spacing_factor = float(np.exp(-5 / 40 * self.lanes))  # Vehicle.create_random's, computed by numpy
+        self.spacing_factor = float(
+            np.exp(-5 / 40 * self.lanes)
+        )  # Vehicle.create_random's, computed by numpy
         self.continuous = config["action"]["type"] == "ContinuousAction"
         self.target_speeds = np.asarray(
             config["action"].get("target_speeds", default_target_speeds), dtype=float
@@ -115,9 +123,12 @@ class BatchCore:
         self.policy_period = 1 / config["policy_frequency"]
         self.duration = config["duration"]
         self.traffic_collides = name != "highway-fast"  # HighwayEnvFast: only the ego checks collisions
-        self.rows = int(config["observation"]["vehicles_count"])
-        ranges = config["observation"]["features_range"]
-        self.ranges = np.array([ranges[f] for f in ("x", "y", "vx", "vy")], dtype=float)
+        observation = config["observation"]
+        self.images = observation["type"] == "GrayscaleObservation"
+        self.rows = int(observation.get("vehicles_count", 0))
+        if not self.images:
+            ranges = observation["features_range"]
+            self.ranges = np.array([ranges[f] for f in ("x", "y", "vx", "vy")], dtype=float)
         self.reward_weights = np.array(
             [config["collision_reward"], config["right_lane_reward"], config["high_speed_reward"]],
             dtype=float,
@@ -137,6 +148,10 @@ class BatchCore:
         self.time = np.zeros(n)
         self.trace = np.zeros((n, 0, v, 6))
         self.generators: list[np.random.Generator | None] = [None] * n
+        if self.images:
+            from drive.sim.batch.raster import Rasteriser
+
+            self.rasteriser = Rasteriser(observation, config["centering_position"], n, self.lanes)
 
     # -- reset -------------------------------------------------------------------------------------------
 
@@ -151,7 +166,7 @@ class BatchCore:
             generator = self.generators[e]
             assert generator is not None
             self._spawn(e, generator)
-        return self.observe(mask)
+        return self.observe(mask, restart=True)
 
     def _spawn(self, e: int, rng: np.random.Generator) -> None:
         for rows in (self.x, self.y, self.heading, self.speed, self.steering, self.acceleration, self.timer):
@@ -225,11 +240,21 @@ class BatchCore:
         )  # fmt: skip
         return rewards, terms
 
-    def observe(self, mask: np.ndarray | None = None) -> np.ndarray:
+    def observe(self, mask: np.ndarray | None = None, restart: bool = False) -> np.ndarray:
+        """Every env's observation, updated for those in `mask`; `restart`: their episodes just began
+        (an image stack starts empty)."""
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-        out = np.zeros((self.num_envs, self.rows, len(FEATURES)), dtype=np.float32)
+        if self.images:
+            return self.rasteriser.draw(self, mask, mask if restart else np.zeros_like(mask))
+        return self.kinematics(self.rows, self.ranges, mask)
+
+    def kinematics(self, rows: int, ranges: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """drive's kinematics observation of each env (`rows` vehicles, `ranges` of x, y, vx, vy), as
+        FastKinematicObservation builds it; image scenarios' experts read it."""
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        out = np.zeros((self.num_envs, rows, len(FEATURES)), dtype=np.float32)
         self._observe.observe(
-            mask, self.x, self.y, self.heading, self.speed, self.lane, self.count, self.ranges, out
+            mask, self.x, self.y, self.heading, self.speed, self.lane, self.count, ranges, out
         )
         return out
 

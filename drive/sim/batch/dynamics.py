@@ -243,7 +243,9 @@ def mobil(
     old_preceding, old_following = neighbours(x, members, count, i, lane[i])
     self_pred_a = idm_acceleration(x, speed, cos_h, sin_h, target_speed, has_target, delta, i, new_preceding)
     self_a = idm_acceleration(x, speed, cos_h, sin_h, target_speed, has_target, delta, i, old_preceding)
-    old_following_a = idm_acceleration(x, speed, cos_h, sin_h, target_speed, has_target, delta, old_following, i)
+    old_following_a = idm_acceleration(
+        x, speed, cos_h, sin_h, target_speed, has_target, delta, old_following, i
+    )
     old_following_pred_a = idm_acceleration(
         x, speed, cos_h, sin_h, target_speed, has_target, delta, old_following, old_preceding
     )
@@ -305,8 +307,8 @@ def rectangle(x: float, y: float, heading: float, out: np.ndarray) -> None:
     for k in range(4):
         px = -HALF_LENGTH if k < 2 else HALF_LENGTH
         py = -WIDTH / 2 if k == 0 or k == 3 else WIDTH / 2
-        out[k, 0] = _fma(-s, py, c * px) + x
-        out[k, 1] = _fma(c, py, s * px) + y
+        out[k, 0] = _fma(-s, py, c * px) + x  # type: ignore[call-arg]
+        out[k, 1] = _fma(c, py, s * px) + y  # type: ignore[call-arg]
     out[4, 0] = out[0, 0]
     out[4, 1] = out[0, 1]
 
@@ -596,7 +598,9 @@ def simulate(
                 steer = steering_control(xe[i], ye[i], he[i], ve[i], target_lane_e[i])
                 steering_e[i] = clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
                 front, _ = neighbours(xe, members, n, i, lane_e[i])
-                acc = idm_acceleration(xe, ve, cos_h, sin_h, target_speed_e, has_target_e, delta_e[i], i, front)
+                acc = idm_acceleration(
+                    xe, ve, cos_h, sin_h, target_speed_e, has_target_e, delta_e[i], i, front
+                )
                 if lane_e[i] != target_lane_e[i]:
                     front, _ = neighbours(xe, members, n, i, target_lane_e[i])
                     target_acc = idm_acceleration(

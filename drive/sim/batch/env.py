@@ -22,8 +22,13 @@ from drive.sim.batch.core import FEATURES, BatchCore
 
 def spaces_of(config: dict[str, Any]) -> tuple[gym.Space, gym.Space]:
     """The observation and action spaces highway-env builds for `config` (kinematics, meta or continuous)."""
-    rows = int(config["observation"]["vehicles_count"])
-    observation = gym.spaces.Box(low=-np.inf, high=np.inf, shape=(rows, len(FEATURES)), dtype=np.float32)
+    settings = config["observation"]
+    if settings["type"] == "GrayscaleObservation":
+        shape = (int(settings["stack_size"]), *(int(v) for v in settings["observation_shape"]))
+        observation: gym.Space = gym.spaces.Box(low=0, high=255, shape=shape, dtype=np.uint8)
+    else:
+        rows = int(settings["vehicles_count"])
+        observation = gym.spaces.Box(low=-np.inf, high=np.inf, shape=(rows, len(FEATURES)), dtype=np.float32)
     if config["action"]["type"] == "ContinuousAction":
         return observation, gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
     return observation, gym.spaces.Discrete(5)

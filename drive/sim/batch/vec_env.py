@@ -48,7 +48,9 @@ class BatchVecEnv(VecEnv):
             infos.append(info)
         observations = result.observations
         if done.any():
-            observations = np.where(done[:, None, None], self.core.reset(done), observations)
+            observations = np.where(
+                done.reshape(-1, *[1] * (observations.ndim - 1)), self.core.reset(done), observations
+            )
         return observations, result.rewards.astype(np.float32), done, infos
 
     def close(self) -> None:

@@ -71,7 +71,11 @@ class BatchVectorEnv(gym.vector.VectorEnv):
         result = self.core.step(actions, running)
         observations = result.observations
         if restarting.any():
-            observations = np.where(restarting[:, None, None], self.core.reset(restarting), observations)
+            observations = np.where(
+                restarting.reshape(-1, *[1] * (observations.ndim - 1)),
+                self.core.reset(restarting),
+                observations,
+            )
         rewards = np.where(running, result.rewards, 0.0)
         terminated, truncated = result.terminated & running, result.truncated & running
         self._ended = terminated | truncated
