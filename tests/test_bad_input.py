@@ -416,3 +416,22 @@ if __name__ == "__main__":
         case = json.loads(line)
         command = temporary.sub("", " ".join(case["command"]))
         print(f"| `{command}` | {case['rc']} | {temporary.sub('', case['first_line']).replace('|', '/')} |")
+
+
+def test_what_the_batched_core_does_not_run_says_that_the_exact_core_does(tmp_path):
+    cases = [
+        (
+            ["collect", "--scenario", "merge", "--sim", "batch", "--episodes", "1"],
+            "not merge; --sim fast runs it",
+        ),
+        (["collect", "--scenario", "roundabout", "--sim", "batch", "--episodes", "1"], "--sim fast runs it"),
+        (["collect", *TINY, "--sim", "batch", "--expert", "planner", "--episodes", "1"], "use --sim fast"),
+        (
+            ["collect", "--scenario", "highway", "--duration", "500", "--sim", "batch", "--episodes", "1"],
+            "up to 200 s",
+        ),
+    ]
+    for command, message in cases:
+        result = drive(*command, "--out", tmp_path / "d")
+        assert result.returncode == 2 and message in one_line(result), (command, result.stderr)
+        assert not (tmp_path / "d").exists()
