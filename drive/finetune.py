@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from drive.dataset import DatasetError, load_demonstrations
-from drive.envs import ScenarioConfig, make_env
+from drive.envs import ScenarioConfig, make_env, make_sb3_vec_env
 from drive.evaluate import ROW_FIGURES, validation_row
 from drive.policies import (
     ALGORITHMS,
@@ -75,7 +75,7 @@ class FinetuneConfig:
     total_timesteps: int = 100_000
     """Environment steps (policy decisions, summed over parallel envs), warm-up included."""
     n_envs: int = 2
-    """Parallel environments, each in its own process."""
+    """Parallel environments, each in its own process (with --sim batch: all in one, in lockstep)."""
     seed: int = 0
     """Training seed: network initialisation, sampling, and the RL traffic seeds (2,000,000 + 1,000 x seed)."""
     network: Network = "attention"
@@ -390,8 +390,10 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run) -> None:
 
 def _vec_env(config: FinetuneConfig) -> Any:
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
+    if config.scenario.sim == "batch":  # all envs in lockstep in this process; the same episodes
+        return VecMonitor(make_sb3_vec_env(config.scenario, config.n_envs))
     return make_vec_env(
         functools.partial(make_env, config.scenario),
         n_envs=config.n_envs,

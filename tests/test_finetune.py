@@ -286,3 +286,25 @@ def test_loading_a_policy_leaves_the_global_generators_alone(policies):
     load_model(policies["bc"])
     load_model(policies["sac-bc"])
     assert draws() == expected
+
+
+def test_finetuning_on_the_batched_core_trains_the_same_policy(policies, tmp_path):
+    """Two envs in lockstep on the batched core give PPO the episodes two exact-core processes give: the
+    same weights come out, and the same curve."""
+    runs = {}
+    for sim in ("fast", "batch"):
+        config = _small(scenario=TINY.replace(sim=sim), init=policies["bc"], out=tmp_path / sim, n_envs=2)
+        finetune(config)
+        runs[sim] = torch.load(_policy_weights(tmp_path / sim), weights_only=True)
+    assert runs["fast"].keys() == runs["batch"].keys()
+    for name, weights in runs["fast"].items():
+        assert torch.equal(weights, runs["batch"][name]), name
+    assert (tmp_path / "fast" / "curve.csv").read_text() == (tmp_path / "batch" / "curve.csv").read_text()
+
+
+def _policy_weights(run: Path) -> Path:
+    import zipfile
+
+    with zipfile.ZipFile(run / "model.zip") as archive:
+        (run / "policy.pth").write_bytes(archive.read("policy.pth"))
+    return run / "policy.pth"
