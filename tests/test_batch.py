@@ -260,3 +260,14 @@ def test_the_batched_image_observation_agrees_with_highway_envs(action, driver):
     agreement = np.mean([np.mean(a == b) for a, b in zip(exact, batched, strict=True)])
     assert agreement > 0.9999, agreement
     assert np.array_equal(exact[0], batched[0])  # the first stack: three empty frames and the first view
+
+
+@pytest.mark.parametrize("observation", ["kinematics", "image"])
+@pytest.mark.parametrize("action", ["discrete", "continuous"])
+def test_gymnasiums_env_checker_passes_the_batched_env(observation, action):
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("drive/highway-fast-v0", observation=observation, action=action, sim="batch").unwrapped
+    check_env(env, skip_render_check=True)
+    exact = make_env(ScenarioConfig(observation=observation, action=action))
+    assert env.observation_space == exact.observation_space and env.action_space == exact.action_space
