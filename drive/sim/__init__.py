@@ -6,6 +6,9 @@ stock highway-env 1.12, in the same order, and skip only repeated work: lane coo
 once per object and lane per simulation frame, neighbour searches once per vehicle and lane per frame,
 and the kinematics observation is assembled with numpy instead of pandas. Trajectories stay bitwise
 identical (tests/test_sim.py compares full episodes of every scenario).
+
+`drive.sim.batch` is the second core: the straight-road scenarios as arrays, many envs in lockstep,
+compiled with numba (`--sim batch`), with the same bits again (tests/test_batch.py).
 """
 
 from __future__ import annotations
