@@ -157,6 +157,16 @@ def _pix(length: float, scaling: float) -> int:
 
 
 @jit
+def _stripe(
+    frame: np.ndarray, start: float, end: float, origin_x: float, row: int, scaling: float, level: int
+) -> None:
+    """LaneGraphics.draw_stripes for one stripe from `start` to `end` m along the road, on pixel row `row`."""
+    start, end = min(max(start, 0.0), LANE_LENGTH), min(max(end, 0.0), LANE_LENGTH)
+    if abs(start - end) > 0.5 * STRIPE_LENGTH:
+        _line(frame, _pix(start - origin_x, scaling), _pix(end - origin_x, scaling), row, level)
+
+
+@jit
 def draw_frames(
     active: np.ndarray,
     x: np.ndarray,
@@ -193,28 +203,12 @@ def draw_frames(
                 row = _pix(k * LANE_WIDTH + lateral - origin_y, scaling)
                 edge = (side == 0 and k == 0) or (side == 1 and k == lanes - 1)
                 if edge:  # a continuous line over the whole window
-                    start = min(max(s0 + 0 * STRIPE_SPACING, 0.0), LANE_LENGTH)
-                    end = min(max(s0 + stripes * STRIPE_SPACING + STRIPE_LENGTH, 0.0), LANE_LENGTH)
-                    if abs(start - end) > 0.5 * STRIPE_LENGTH:
-                        _line(
-                            frame,
-                            _pix(start - origin_x, scaling),
-                            _pix(end - origin_x, scaling),
-                            row,
-                            marking,
-                        )
+                    end = s0 + stripes * STRIPE_SPACING + STRIPE_LENGTH
+                    _stripe(frame, s0 + 0 * STRIPE_SPACING, end, origin_x, row, scaling, marking)
                 elif side == 0:  # stripes between lanes (the lane on the other side draws none)
                     for n in range(stripes):
-                        start = min(max(s0 + n * STRIPE_SPACING, 0.0), LANE_LENGTH)
-                        end = min(max(s0 + n * STRIPE_SPACING + STRIPE_LENGTH, 0.0), LANE_LENGTH)
-                        if abs(start - end) > 0.5 * STRIPE_LENGTH:
-                            _line(
-                                frame,
-                                _pix(start - origin_x, scaling),
-                                _pix(end - origin_x, scaling),
-                                row,
-                                marking,
-                            )
+                        start = s0 + n * STRIPE_SPACING
+                        _stripe(frame, start, start + STRIPE_LENGTH, origin_x, row, scaling, marking)
         for i in range(count[e]):
             sprite = sprite_ids[e, i]
             if sprite < 0:
