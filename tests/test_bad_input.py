@@ -426,10 +426,6 @@ def test_what_the_batched_core_does_not_run_says_that_the_exact_core_does(tmp_pa
         ),
         (["collect", "--scenario", "roundabout", "--sim", "batch", "--episodes", "1"], "--sim fast runs it"),
         (["collect", *TINY, "--sim", "batch", "--expert", "planner", "--episodes", "1"], "use --sim fast"),
-        (
-            ["collect", "--scenario", "highway", "--duration", "500", "--sim", "batch", "--episodes", "1"],
-            "up to 200 s",
-        ),
     ]
     for command, message in cases:
         result = drive(*command, "--out", tmp_path / "d")

@@ -82,6 +82,8 @@ CASES = [
         },
     ),
     ("highway", "continuous", "random", {"lanes_count": 2, "vehicles_count": 12, "duration_s": 8}),
+    # Sparse traffic spawns past the road's 10 km end, where highway-env finds no next road.
+    ("highway-fast", "discrete", "rule", {"vehicles_count": 30, "vehicles_density": 0.04, "duration_s": 10}),
 ]
 
 
@@ -184,7 +186,6 @@ def test_make_vec_gives_the_batched_core_and_the_exact_one_on_request():
     [
         ({"name": "merge"}, "not merge"),
         ({"name": "roundabout"}, "not roundabout"),
-        ({"name": "highway", "duration_s": 500}, "up to 200 s"),
     ],
 )
 def test_what_the_batched_core_does_not_model_is_refused_with_the_way_out(fields, unsupported):

@@ -6,9 +6,10 @@ from each env's generator, in the same order, with the same arithmetic (`Vehicle
 `IDMVehicle.randomize_behavior`), so seed s gives the road that `env.reset(seed=s)` gives. Stepping,
 observing and rewarding are the kernels of `dynamics` and `observe`.
 
-Supported: highway and highway-fast with the kinematics observation, meta-actions (MDPVehicle) or
-continuous actions (Vehicle), and every --lanes/--vehicles/--density/--duration/--target-speeds
-setting. `unsupported_reason` names anything else, and `--sim fast` runs it.
+Supported: highway and highway-fast with the kinematics or the image observation, meta-actions
+(MDPVehicle) or continuous actions (Vehicle), and every --lanes/--vehicles/--density/--duration/
+--target-speeds setting. Past the road's 10 km end highway-env finds no next road and keeps each
+vehicle's lane, as the core does. `unsupported_reason` names anything else, and `--sim fast` runs it.
 """
 
 from __future__ import annotations
@@ -29,12 +30,7 @@ _MODELLED = {
     "offroad_terminal": False,
     "neighbour_vehicles_connected_lanes": False,
     "normalize_reward": True,
-    "lane_change_reward": 0,
 }
-# The straight road is 10,000 m long; beyond this many simulated seconds a vehicle could reach its end,
-# where highway-env picks a next road that the core does not model.
-MAX_DURATION_S = 200.0
-
 
 # The kinematics observation the core builds (drive's: envs.ScenarioConfig.to_highway_config).
 FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h", "lat_off", "ang_off")
@@ -56,12 +52,9 @@ def unsupported_reason(name: str, config: dict[str, Any]) -> str | None:
         observation = {}
     elif observation.get("type") != "Kinematics":
         return f"the batched core builds the kinematics and grayscale observations, not {observation.get('type')}"
-    elif tuple(observation.get("features", ())) != FEATURES or set(observation.get("features_range", {})) != {
-        "x",
-        "y",
-        "vx",
-        "vy",
-    }:
+    elif tuple(observation.get("features", ())) != FEATURES or set(
+        observation.get("features_range", {})
+    ) != set(FEATURES[1:5]):
         return "the batched core builds drive's kinematics features and ranges only"
     for key, value in _OBSERVATION.items() if observation else ():
         if observation.get(key) != value:
@@ -69,15 +62,13 @@ def unsupported_reason(name: str, config: dict[str, Any]) -> str | None:
     action = config["action"]
     if action.get("type") not in _ACTIONS:
         return f"the batched core does not model the {action.get('type')} action"
-    if action["type"] == "ContinuousAction" and not (
-        action.get("longitudinal", True) and action.get("lateral", True) and action.get("clip", True)
-    ):
-        return "the batched core models continuous actions with both axes, clipped"
+    if not (action.get("longitudinal", True) and action.get("lateral", True)):
+        return "the batched core models actions with both their longitudinal and lateral parts"
+    if action["type"] == "ContinuousAction" and not action.get("clip", True) or action.get("dynamical"):
+        return "the batched core models clipped continuous actions of the kinematic vehicle"
     for key, value in _MODELLED.items():
         if config.get(key) != value:
             return f"the batched core does not model {key}={config.get(key)!r}"
-    if config["duration"] > MAX_DURATION_S:
-        return f"the batched core models episodes up to {MAX_DURATION_S:g} s, not {config['duration']} s"
     return None
 
 
@@ -111,9 +102,8 @@ class BatchCore:
         self.traffic = int(config["vehicles_count"])
         self.density = config["vehicles_density"]
         self.ego_spacing = config["ego_spacing"]
-        self.spacing_factor = float(
-            np.exp(-5 / 40 * self.lanes)
-        )  # Vehicle.create_random's, computed by numpy
+        # Vehicle.create_random's spacing factor, computed by numpy as there.
+        self.spacing_factor = float(np.exp(-5 / 40 * self.lanes))
         self.continuous = config["action"]["type"] == "ContinuousAction"
         self.target_speeds = np.asarray(
             config["action"].get("target_speeds", default_target_speeds), dtype=float
