@@ -32,6 +32,11 @@ from results_file import append, heading  # noqa: E402
 from drive.envs import ScenarioConfig, make_env, make_vector_env, register_envs  # noqa: E402
 
 SIZES = (1, 64, 256, 1024)
+ROWS = {
+    "highway-fast": ScenarioConfig(name="highway-fast"),
+    "highway": ScenarioConfig(name="highway"),
+    "highway-fast-image": ScenarioConfig(name="highway-fast", observation="image"),
+}
 
 
 def single_env_rate(scenario: ScenarioConfig, seconds: float) -> float:
@@ -145,21 +150,24 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--seconds", type=float, default=20.0, help="CPU seconds per measurement")
+    parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS), help="which scenarios")
+    parser.add_argument("--no-profile", action="store_true", help="skip the time split and compile time")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     register_envs()
     lines = [
         heading("Batched core: env steps per CPU second beside stock and the exact core"),
         "",
-        f"`python tools/bench/batch.py --seconds {args.seconds:g}` (random meta-actions, observation built,",
+        f"`python tools/bench/batch.py --seconds {args.seconds:g} --rows {' '.join(args.rows)}"
+        f"{' --no-profile' if args.no_profile else ''}` (random meta-actions, observation built,",
         "one thread: per core; ratios are to stock measured in the same process)",
         "",
         "| scenario | stock | exact core | " + " | ".join(f"batch N={n}" for n in SIZES) + " |",
         "|---|---|---|" + "---|" * len(SIZES),
     ]
     profiles = {}
-    for name in ("highway-fast", "highway"):
-        scenario = ScenarioConfig(name=name)
+    for name in args.rows:
+        scenario = ROWS[name]
         stock = single_env_rate(scenario.replace(sim="stock"), args.seconds)
         exact = single_env_rate(scenario, args.seconds)
         cells = [f"{stock:.1f}", f"{exact:.1f} ({exact / stock:.1f}x)"]
@@ -167,8 +175,14 @@ def main() -> None:
             rate = vector_rate(scenario, n, args.seconds)
             cells.append(f"{rate:.0f} ({rate / stock:.0f}x)")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        profiles[name] = profile(scenario, 1024, 20 if name == "highway-fast" else 6)
+        if not args.no_profile and scenario.observation == "kinematics":
+            profiles[name] = profile(scenario, 1024, 20 if name == "highway-fast" else 6)
         print("\n".join(lines), flush=True)
+    if args.no_profile:
+        print("\n".join(lines))
+        if not args.no_write:
+            append(lines)
+        return
     lines += ["", "Where a step's time goes at N = 1,024 (microseconds per env step):", ""]
     lines += [
         "| scenario | total | dynamics | observation | reward | spawning | Python around | state per env |"
