@@ -49,6 +49,8 @@ def unsupported_reason(name: str, config: dict[str, Any]) -> str | None:
         unknown = set(observation) - {"type", *_IMAGE_KEYS}
         if unknown:
             return f"the batched core does not model the image observation's {', '.join(sorted(unknown))}"
+        if int(0.3 * float(observation.get("scaling") or config["scaling"])) > 1:  # LaneGraphics.STRIPE_WIDTH
+            return "the batched core draws 1-pixel lane lines: use an image scaling below 6.67"
         observation = {}
     elif observation.get("type") != "Kinematics":
         return f"the batched core builds the kinematics and grayscale observations, not {observation.get('type')}"
@@ -141,7 +143,8 @@ class BatchCore:
         if self.images:
             from drive.sim.batch.raster import Rasteriser
 
-            self.rasteriser = Rasteriser(observation, config["centering_position"], n, self.lanes)
+            settings = observation | {"scaling": observation.get("scaling") or config["scaling"]}
+            self.rasteriser = Rasteriser(settings, config["centering_position"], n, self.lanes)
 
     # -- reset -------------------------------------------------------------------------------------------
 

@@ -6,8 +6,8 @@ between lanes, placed from the window's origin as `LaneGraphics` places them), a
 in road order, centred on its pixel position. Positions follow `WorldSurface`: the window centres the
 ego at `centering_position`, and world metres map to pixels by truncating `(x - origin) * scaling`.
 
-Vehicle sprites are highway-env's own: each one is drawn once by `VehicleGraphics.display` on a
-transparent canvas and cached, keyed by the vehicle's class, its crashed flag and its rotation (and the
+Vehicle sprites are highway-env's own: each one is drawn once by `VehicleGraphics.display` on a black
+and on a white canvas (the pixels that differ are background) and cached, keyed by the vehicle's class, its crashed flag and its rotation (and the
 continuous ego's steering, which turns its drawn tyres), rotations to a hundredth of a degree: the one
 approximation, a pixel now and then at a rotated sprite's edge. A sprite at a screen edge is shifted as
 pygame's blit truncates its origin.
@@ -28,7 +28,7 @@ from drive.sim.batch.dynamics import LANE_LENGTH, LANE_WIDTH, jit
 
 STRIPE_SPACING = 4.33  # LaneGraphics
 STRIPE_LENGTH = 3.0
-STRIPE_WIDTH = 0.3
+STRIPE_WIDTH = 0.3  # drawn max(pix(0.3), 1) wide: 1 pixel below scaling 6.67 (core.py refuses more)
 VISIBLE_MARGIN_PX = 50  # WorldSurface.is_visible
 GREY, WHITE = (100, 100, 100), (255, 255, 255)  # WorldSurface
 # Rotated sprites are cached per hundredth of a degree: finer, and nearly every rotated vehicle of every
