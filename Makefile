@@ -50,6 +50,9 @@ bench: install
 	$(PY) tools/bench/engine.py
 	$(PY) tools/bench/sim.py
 	$(PY) tools/bench/threads.py
+	$(PY) tools/bench/batch.py
+	$(PY) tools/bench/batch_images.py
+	$(PY) tools/bench/batch_exact.py --driver rule --episodes 200
 
 clean:
 	rm -rf $(VENV) .pytest_cache
