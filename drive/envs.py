@@ -97,7 +97,7 @@ class ScenarioConfig:
     target_speeds_mps: tuple[float, ...] | None = None
     """Cruise set-points of the discrete meta-actions in m/s (default highway-env's 20, 25, 30)."""
     sim: SimCore = dataclasses.field(default="fast", compare=False)
-    """Simulation core: fast (drive's exact accelerated core), batch (drive's compiled core, highway scenarios with kinematics; bitwise identical results) or stock (highway-env's own)."""
+    """Simulation core: fast (drive's exact accelerated core), batch (drive's compiled core of the highway scenarios, many envs in lockstep; both bitwise identical to stock) or stock (highway-env's own)."""
 
     def __post_init__(self) -> None:
         if self.name not in SCENARIOS:
