@@ -302,7 +302,7 @@ def make_vector_env(scenario: ScenarioConfig, num_envs: int) -> gym.vector.Vecto
         from drive.sim.batch.vector import BatchVectorEnv
 
         config = scenario.resolved()
-        return BatchVectorEnv(_batch_core(scenario, num_envs), *spaces_of(config))
+        return BatchVectorEnv(make_batch_core(scenario, num_envs), *spaces_of(config))
     fields = scenario.to_dict()
     return gym.vector.SyncVectorEnv([lambda: gym.make(scenario.env_id, **fields) for _ in range(num_envs)])
 
@@ -314,10 +314,11 @@ def make_sb3_vec_env(scenario: ScenarioConfig, num_envs: int) -> Any:
     from drive.sim.batch.env import spaces_of
     from drive.sim.batch.vec_env import BatchVecEnv
 
-    return BatchVecEnv(_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()))
+    return BatchVecEnv(make_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()))
 
 
-def _batch_core(scenario: ScenarioConfig, num_envs: int) -> Any:
+def make_batch_core(scenario: ScenarioConfig, num_envs: int) -> Any:
+    """The batched core of `num_envs` envs of a scenario (`BatchCore`), for those who step it themselves."""
     from drive.sim.batch.core import BatchCore
 
     return BatchCore(scenario.name, scenario.resolved(), num_envs, _default_target_speeds())

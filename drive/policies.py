@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import gymnasium as gym
+import numpy as np
 
 from drive.envs import ActionKind, ObservationKind, ScenarioConfig
 from drive.rollout import ExpertSource
@@ -391,6 +392,41 @@ def load_model(path: Path, device: str = "cpu", *, env: Any = None) -> Any:
     raise PolicyError(f"{zip_path} could not be opened ({'; '.join(errors)})")
 
 
+PREDICT_BLOCK = 64
+"""Rows per forward pass of a saved policy when drive drives it. BLAS kernels sum in an order that depends
+on a matrix's shape, so one fixed shape makes each observation's action bitwise the same whatever
+observations share its batch: one env or hundreds in lockstep, as same seed, same result needs."""
+
+
+def predict_rows(model: Any, observations: np.ndarray) -> np.ndarray:
+    """The model's deterministic actions for a batch of observations, one forward pass per PREDICT_BLOCK
+    rows; the last block is padded with copies of its first row."""
+    out = []
+    for start in range(0, len(observations), PREDICT_BLOCK):
+        block = observations[start : start + PREDICT_BLOCK]
+        rows = len(block)
+        if rows < PREDICT_BLOCK:
+            block = np.concatenate([block, np.repeat(block[:1], PREDICT_BLOCK - rows, axis=0)])
+        actions, _ = model.policy.predict(block, deterministic=True)
+        out.append(actions[:rows])
+    return np.concatenate(out)
+
+
+class BlockPredictor:
+    """A saved policy driving one env: SB3's `predict`, through `predict_rows`, so an observation gets the
+    action it gets in a batched rollout."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
+        if not deterministic:
+            return self.model.predict(observation, state, episode_start, deterministic=False)
+        return predict_rows(self.model, np.asarray(observation)[None])[0], state
+
+
 def check_fits(
     model: Any,
     env: gym.Env,
@@ -473,10 +509,13 @@ class PolicySource:
     def build(self, scenario: ScenarioConfig, env: gym.Env, seed: int) -> Any:
         if self.is_expert:
             return ExpertSource(self.path).build(scenario, env, seed)
-        cached = _loaded.get(self.path)
-        if cached is None:
-            cached = _loaded[self.path] = load_model(Path(self.path))
-        return cached
+        model = _loaded.get(self.path)
+        if model is None:
+            model = _loaded[self.path] = load_model(Path(self.path))
+        lockstep = getattr(env.unwrapped, "lockstep", None)
+        if lockstep is not None:  # one env of a batched rollout: one forward pass per step for all
+            return lockstep.predictor(model, env.unwrapped)
+        return BlockPredictor(model)
 
 
 _loaded: dict[str, Any] = {}  # per process: a worker loads each model once

@@ -128,6 +128,108 @@ class Supervisor(Protocol):
         ...
 
 
+class _EpisodeRun:
+    """One episode while it is driven: who acts at each step (the policy, or a supervisor's fallback) and
+    what is recorded. Start it right after the env's reset; call `act` before each step and `record` after
+    it, then `episode`. `run_episode` drives one env with it; a batched rollout drives one per env."""
+
+    def __init__(
+        self,
+        env: Any,
+        policy: Any,
+        seed: int,
+        *,
+        deterministic: bool,
+        record_frames: bool,
+        supervisor: Supervisor | None,
+        render: bool,
+    ) -> None:
+        self.env, self.policy, self.seed = env, policy, seed
+        self.deterministic, self.record_frames, self.supervisor = deterministic, record_frames, supervisor
+        self.recorder = FrameRecorder(render=render)
+        if record_frames or supervisor is not None or render:
+            self.recorder.start(env)
+        self.observations: list[Any] = []
+        self.actions: list[Any] = []
+        self.rewards: list[float] = []
+        self.terminated: list[bool] = []
+        self.truncated: list[bool] = []
+        self.fallback_acted: list[bool] = []
+        self.ego: dict[str, list] = {name: [] for name in EGO_SIGNALS}
+        self.state, self.episode_start = None, np.ones((1,), dtype=bool)
+        self.fallback_state = None
+        self.hand_back_s, self.checked_frames = -math.inf, 0
+        self.policy_dt_s, self.frame_dt_s = step_periods(env)
+        self.use_fallback = False
+
+    def act(self, obs: Any) -> Any:
+        """The action for observation `obs` of the current step; records the ego's state before it."""
+        supervisor = self.supervisor
+        t_s = len(self.actions) * self.policy_dt_s
+        if supervisor is not None and t_s >= self.hand_back_s:
+            frames = self.recorder.arrays()
+            if supervisor.triggered(frames, self.recorder.dt_s, self.checked_frames):
+                self.hand_back_s = t_s + supervisor.hold_s
+            self.checked_frames = len(frames["t_s"])
+        self.use_fallback = t_s < self.hand_back_s
+        if self.use_fallback:
+            assert supervisor is not None
+            action, self.fallback_state = supervisor.fallback.predict(
+                obs, state=self.fallback_state, deterministic=True
+            )
+        else:
+            action, self.state = self.policy.predict(
+                obs, state=self.state, episode_start=self.episode_start, deterministic=self.deterministic
+            )
+            self.episode_start = np.zeros((1,), dtype=bool)
+        for name, value in ego_state(self.env).items():
+            self.ego[name].append(value)
+        return action
+
+    def record(
+        self, obs: Any, action: Any, reward: float, terminated: bool, truncated: bool, info: dict
+    ) -> None:
+        """What the step that `act` chose for `obs` returned."""
+        self.observations.append(obs)
+        self.actions.append(action)
+        self.rewards.append(float(reward))
+        self.terminated.append(terminated)
+        self.truncated.append(truncated)
+        self.fallback_acted.append(self.use_fallback)
+        self.ego["crashed"].append(bool(info["crashed"]))
+
+    def episode(self) -> Episode:
+        env = self.env
+        discrete = isinstance(env.action_space, gym.spaces.Discrete)
+        n = len(self.actions)
+        return Episode(
+            seed=self.seed,
+            observations=np.asarray(self.observations, dtype=env.observation_space.dtype),
+            actions=np.asarray(self.actions, dtype=np.int64 if discrete else np.float32).reshape(
+                (n,) if discrete else (n, -1)
+            ),
+            rewards=np.asarray(self.rewards, dtype=np.float32),
+            terminated=np.asarray(self.terminated, dtype=bool),
+            truncated=np.asarray(self.truncated, dtype=bool),
+            ego={
+                name: np.asarray(
+                    values,
+                    dtype=bool
+                    if name in ("crashed", "on_road")
+                    else np.int64
+                    if name == "lane"
+                    else np.float64,
+                )
+                for name, values in self.ego.items()
+            },
+            fallback_acted=np.asarray(self.fallback_acted, dtype=bool),
+            frames=self.recorder.arrays() if self.record_frames else {},
+            frame_dt_s=self.frame_dt_s,
+            extras=self.policy.episode_extras() if hasattr(self.policy, "episode_extras") else {},
+            images=tuple(self.recorder.images),
+        )
+
+
 def run_episode(
     env: gym.Env,
     policy: Any,
@@ -146,73 +248,137 @@ def run_episode(
     `Episode.images`; rendering changes nothing in the simulation.
     """
     obs, _ = env.reset(seed=seed)
-    recorder = FrameRecorder(render=render)
-    if record_frames or supervisor is not None or render:
-        recorder.start(env)
-    observations: list[Any] = []
-    actions: list[Any] = []
-    rewards: list[float] = []
-    terminated: list[bool] = []
-    truncated: list[bool] = []
-    fallback_acted: list[bool] = []
-    ego: dict[str, list] = {name: [] for name in EGO_SIGNALS}
-    state, episode_start = None, np.ones((1,), dtype=bool)
-    fallback_state = None
-    hand_back_s, checked_frames = -math.inf, 0
-    policy_dt_s, frame_dt_s = step_periods(env)
+    run = _EpisodeRun(
+        env,
+        policy,
+        seed,
+        deterministic=deterministic,
+        record_frames=record_frames,
+        supervisor=supervisor,
+        render=render,
+    )
     done = False
     while not done:
-        t_s = len(actions) * policy_dt_s
-        if supervisor is not None and t_s >= hand_back_s:
-            frames = recorder.arrays()
-            if supervisor.triggered(frames, recorder.dt_s, checked_frames):
-                hand_back_s = t_s + supervisor.hold_s
-            checked_frames = len(frames["t_s"])
-        use_fallback = t_s < hand_back_s
-        if use_fallback:
-            assert supervisor is not None
-            action, fallback_state = supervisor.fallback.predict(
-                obs, state=fallback_state, deterministic=True
-            )
+        action = run.act(obs)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        run.record(obs, action, float(reward), terminated, truncated, info)
+        obs, done = next_obs, terminated or truncated
+    return run.episode()
+
+
+class Lockstep:
+    """What the envs of one batched rollout share: each saved policy's forward pass, once per step for all
+    of them. A policy built for one of its envs (`PolicySource.build`) answers through `predictor`."""
+
+    def __init__(self, num_envs: int) -> None:
+        self._rows: list[Any] = [None] * num_envs
+        self._actions: dict[int, dict[int, np.ndarray]] = {}
+
+    def begin_step(self, rows: list[Any]) -> None:
+        """This step's observation of each env (None where no episode runs)."""
+        self._rows, self._actions = rows, {}
+
+    def predictor(self, model: Any, view: Any) -> LockstepPredictor:
+        """`model` driving the env that `view` (a `drive.sim.batch.env.EnvView`) shows."""
+        return LockstepPredictor(self, model, view.e)
+
+    def action(self, model: Any, e: int, observation: Any) -> np.ndarray:
+        if self._rows[e] is not observation:
+            raise ValueError("in a batched rollout a policy acts on its env's observation of the step only")
+        actions = self._actions.get(id(model))
+        if actions is None:
+            from drive.policies import predict_rows
+
+            active = [i for i, row in enumerate(self._rows) if row is not None]
+            rows = predict_rows(model, np.stack([self._rows[i] for i in active]))
+            actions = self._actions[id(model)] = dict(zip(active, rows, strict=True))
+        return actions[e]
+
+
+class LockstepPredictor:
+    """A saved policy driving env `e` of a batched rollout: SB3's `predict`, answered from the step's one
+    forward pass over every env (deterministic actions; drive evaluates and labels with those)."""
+
+    def __init__(self, lockstep: Lockstep, model: Any, e: int) -> None:
+        self.lockstep, self.model, self.e = lockstep, model, e
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
+        if not deterministic:
+            raise ValueError("a batched rollout drives saved policies deterministically")
+        return self.lockstep.action(self.model, self.e, observation), state
+
+
+def _run_lockstep(
+    scenario: ScenarioConfig, tasks: Sequence[tuple[Any, Any, bool, int]], num_envs: int
+) -> Iterator[Episode]:
+    """Run `tasks` on a batched core of `num_envs` envs in lockstep, each env taking the next task when its
+    episode ends; yield the episodes in task order. Each episode is the one `run_episode` records on an
+    exact core: it depends on its seed alone, not on the envs beside it."""
+    from drive.envs import make_batch_core
+    from drive.sim.batch.env import EnvView, straight_road
+
+    num_envs = max(1, min(num_envs, len(tasks)))
+    core = make_batch_core(scenario, num_envs)
+    config, network, lockstep = scenario.resolved(), straight_road(core.lanes), Lockstep(num_envs)
+    views = [EnvView(core, e, config, network) for e in range(num_envs)]
+    for view in views:
+        view.lockstep = lockstep
+    runs: list[_EpisodeRun | None] = [None] * num_envs
+    task_of = [-1] * num_envs
+    rows: list[Any] = [None] * num_envs
+    done: dict[int, Episode] = {}
+    next_task = next_out = 0
+    while next_out < len(tasks):
+        free = [e for e in range(num_envs) if runs[e] is None][: len(tasks) - next_task]
+        if free:
+            mask = np.zeros(num_envs, dtype=bool)
+            mask[free] = True
+            seeds: list[int | None] = [None] * num_envs
+            for e in free:
+                task_of[e], seeds[e] = next_task, tasks[next_task][3]
+                next_task += 1
+            observations = core.reset(mask, seeds)
+            for e in free:
+                source, supervisor, record_frames, seed = tasks[task_of[e]]
+                view = views[e]
+                view.begin()
+                rows[e] = observations[e]
+                runs[e] = _EpisodeRun(
+                    view,
+                    source.build(scenario, view, seed),
+                    seed,
+                    deterministic=True,
+                    record_frames=record_frames,
+                    supervisor=supervisor.build(scenario, view, seed) if supervisor is not None else None,
+                    render=False,
+                )
+        active = np.array([run is not None for run in runs])
+        lockstep.begin_step(rows)
+        chosen: list[Any] = [None] * num_envs
+        for e, run in enumerate(runs):
+            if run is not None:
+                chosen[e] = run.act(rows[e])
+        if core.continuous:
+            actions: Any = [np.zeros(2) if a is None else np.asarray(a) for a in chosen]
         else:
-            action, state = policy.predict(
-                obs, state=state, episode_start=episode_start, deterministic=deterministic
-            )
-            episode_start = np.zeros((1,), dtype=bool)
-        for name, value in ego_state(env).items():
-            ego[name].append(value)
-        next_obs, reward, term, trunc, info = env.step(action)
-        observations.append(obs)
-        actions.append(action)
-        rewards.append(float(reward))
-        terminated.append(term)
-        truncated.append(trunc)
-        fallback_acted.append(use_fallback)
-        ego["crashed"].append(bool(info["crashed"]))
-        obs, done = next_obs, term or trunc
-    discrete = isinstance(env.action_space, gym.spaces.Discrete)
-    return Episode(
-        seed=seed,
-        observations=np.asarray(observations, dtype=env.observation_space.dtype),
-        actions=np.asarray(actions, dtype=np.int64 if discrete else np.float32).reshape(
-            (len(actions),) if discrete else (len(actions), -1)
-        ),
-        rewards=np.asarray(rewards, dtype=np.float32),
-        terminated=np.asarray(terminated, dtype=bool),
-        truncated=np.asarray(truncated, dtype=bool),
-        ego={
-            name: np.asarray(
-                values,
-                dtype=bool if name in ("crashed", "on_road") else np.int64 if name == "lane" else np.float64,
-            )
-            for name, values in ego.items()
-        },
-        fallback_acted=np.asarray(fallback_acted, dtype=bool),
-        frames=recorder.arrays() if record_frames else {},
-        frame_dt_s=frame_dt_s,
-        extras=policy.episode_extras() if hasattr(policy, "episode_extras") else {},
-        images=tuple(recorder.images),
-    )
+            actions = np.array([0 if a is None else int(a) for a in chosen], dtype=np.int64)
+        result = core.step(actions, active, trace=any(view.wants_trace for view in views))
+        for e, run in enumerate(runs):
+            if run is None:
+                continue
+            views[e].after_step()
+            terminated, truncated = bool(result.terminated[e]), bool(result.truncated[e])
+            info = core.ego_info(e, chosen[e], result.reward_terms[e])
+            run.record(rows[e], chosen[e], float(result.rewards[e]), terminated, truncated, info)
+            rows[e] = result.observations[e]
+            if terminated or truncated:
+                done[task_of[e]] = run.episode()
+                runs[e], rows[e] = None, None
+        while next_out in done:
+            yield done.pop(next_out)
+            next_out += 1
 
 
 class LabellingPolicy:
@@ -288,6 +454,10 @@ class ExpertSource:
         return make_expert(self.name, scenario, env, rng=np.random.default_rng([seed, 0x5EED]))
 
 
+LOCKSTEP_ENVS = 64
+"""Envs a batched rollout steps at once by default: past a few dozen, the per-step cost of Python is
+spread thin and the policy's forward pass is a few blocks."""
+
 _worker_env: dict[str, Any] = {}
 
 
@@ -295,13 +465,25 @@ def _make_env(scenario: ScenarioConfig, render: bool) -> gym.Env:
     return make_env(scenario, render_mode="rgb_array" if render else None)
 
 
-def _init_worker(scenario: ScenarioConfig, render: bool) -> None:
+def _lockstep(scenario: ScenarioConfig, render: bool) -> bool:
+    """Whether episodes run batched: on the batched core, unless frames are rendered (the exact core
+    renders; its episodes are the same)."""
+    return scenario.sim == "batch" and not render
+
+
+def _renderable(scenario: ScenarioConfig, render: bool) -> ScenarioConfig:
+    return scenario.replace(sim="fast") if render and scenario.sim == "batch" else scenario
+
+
+def _init_worker(scenario: ScenarioConfig, render: bool, num_envs: int) -> None:
     # One thread per worker: N workers on N cores, and no oversubscription when a worker runs torch.
     os.environ["OMP_NUM_THREADS"] = "1"
     import drive  # noqa: F401  (registers the gymnasium ids in a spawned process)
 
     _worker_env["scenario"] = scenario
-    _worker_env["env"] = _make_env(scenario, render)
+    _worker_env["num_envs"] = num_envs
+    if not _lockstep(scenario, render):
+        _worker_env["env"] = _make_env(_renderable(scenario, render), render)
 
 
 def _run_one(env: gym.Env, scenario: ScenarioConfig, task: tuple[Any, Any, bool, int]) -> Episode:
@@ -316,23 +498,34 @@ def _run_one(env: gym.Env, scenario: ScenarioConfig, task: tuple[Any, Any, bool,
     )
 
 
-def _run_in_worker(task: tuple[Any, Any, bool, int]) -> Episode:
-    return _run_one(_worker_env["env"], _worker_env["scenario"], task)
+def _run_chunk(scenario: ScenarioConfig, env: gym.Env | None, num_envs: int, chunk: list) -> list[Episode]:
+    if env is None:
+        return list(_run_lockstep(scenario, chunk, num_envs))
+    return [_run_one(env, scenario, task) for task in chunk]
+
+
+def _run_in_worker(chunk: list) -> list[Episode]:
+    return _run_chunk(_worker_env["scenario"], _worker_env.get("env"), _worker_env["num_envs"], chunk)
 
 
 class _RayWorker:
-    """One Ray actor: an environment kept across episodes, like a local worker process."""
+    """One Ray actor: an environment (or a batch of them) kept across tasks, like a local worker process."""
 
-    def __init__(self, scenario: ScenarioConfig, render: bool) -> None:
-        _init_worker(scenario, render)
+    def __init__(self, scenario: ScenarioConfig, render: bool, num_envs: int) -> None:
+        _init_worker(scenario, render, num_envs)
 
-    def run(self, task: tuple[Any, Any, bool, int]) -> Episode:
-        return _run_in_worker(task)
+    def run(self, chunk: list) -> list[Episode]:
+        return _run_in_worker(chunk)
 
 
-def _ray_episodes(
-    scenario: ScenarioConfig, tasks: list, n_workers: int, address: str | None, render: bool
-) -> Iterator[Episode]:
+def _ray_chunks(
+    scenario: ScenarioConfig,
+    chunks: list[list],
+    n_workers: int,
+    address: str | None,
+    render: bool,
+    num_envs: int,
+) -> Iterator[list[Episode]]:
     try:
         import ray
         from ray.util import ActorPool
@@ -349,9 +542,9 @@ def _ray_episodes(
             log_to_driver=False,
             logging_level=logging.WARNING,
         )
-    actors = [ray.remote(num_cpus=1)(_RayWorker).remote(scenario, render) for _ in range(n_workers)]
+    actors = [ray.remote(num_cpus=1)(_RayWorker).remote(scenario, render, num_envs) for _ in range(n_workers)]
     try:
-        yield from ActorPool(actors).map(lambda actor, task: actor.run.remote(task), tasks)  # in task order
+        yield from ActorPool(actors).map(lambda actor, chunk: actor.run.remote(chunk), chunks)  # in order
     finally:
         for actor in actors:
             ray.kill(actor)  # type: ignore[arg-type]  # Ray's stubs miss remote classes
@@ -363,6 +556,7 @@ def run_episodes(
     seeds: Sequence[int],
     *,
     n_workers: int = 1,
+    num_envs: int = LOCKSTEP_ENVS,
     record_frames: bool = True,
     supervisor: Any = None,
     on_episode: Callable[[Episode], None] | None = None,
@@ -372,41 +566,67 @@ def run_episodes(
 ) -> Iterator[Episode]:
     """Run one episode per seed and yield them in seed order.
 
+    On the batched core (`sim="batch"`) each worker steps `num_envs` episodes in lockstep, with one policy
+    forward pass per step for all of them; experts decide per env, in a loop. Elsewhere each worker runs
+    one episode at a time. An episode depends on its seed alone: the same seeds give the same episodes
+    whatever the worker count, the env count and the backend.
+
     Args:
         scenario: the scenario every episode uses.
         source: picklable object whose `build(scenario, env, seed)` returns the predictor for one episode.
         seeds: scenario seeds, in the order episodes are yielded.
         n_workers: worker processes; 1 runs in this process.
+        num_envs: envs each worker steps in lockstep on the batched core.
         record_frames: keep the per-simulation-frame recording that the metrics read.
         supervisor: picklable object whose `build(scenario, env, seed)` returns a `Supervisor`, or None.
         on_episode: called with each episode as it is yielded (progress bars).
         backend: "local" (processes on this machine) or "ray" (Ray tasks, local or on a cluster).
         ray_address: Ray cluster to join (e.g. "ray://head:10001" or "auto"); None starts a local instance.
-        render: keep every simulation frame's image in `Episode.images` (for videos).
+        render: keep every simulation frame's image in `Episode.images` (for videos); the batched core
+            does not render, so these episodes run on the exact core, which gives the same ones.
     """
-    if n_workers < 1:
-        raise ValueError(f"n_workers is {n_workers}: use at least 1")
+    if n_workers < 1 or num_envs < 1:
+        raise ValueError(f"{n_workers} workers of {num_envs} envs: use at least 1 of each")
     tasks = [(source, supervisor, record_frames, seed) for seed in seeds]
+    lockstep = _lockstep(scenario, render)
+    scenario = _renderable(scenario, render)
+    # Workers take chunks of consecutive seeds: a batch worth of episodes each, one at a time otherwise.
+    size = 2 * num_envs if lockstep else 1
+    chunks = [tasks[i : i + size] for i in range(0, len(tasks), size)]
     if backend == "ray":
-        for episode in _ray_episodes(scenario, tasks, n_workers, ray_address, render):
+        results: Iterator[list[Episode]] = _ray_chunks(
+            scenario, chunks, n_workers, ray_address, render, num_envs
+        )
+    elif n_workers == 1 or len(chunks) <= 1:
+        results = _local_chunks(scenario, tasks, lockstep, render, num_envs)
+    else:
+        results = _pool_chunks(scenario, chunks, n_workers, render, num_envs)
+    for chunk in results:
+        for episode in chunk:
             if on_episode:
                 on_episode(episode)
             yield episode
+
+
+def _local_chunks(
+    scenario: ScenarioConfig, tasks: list, lockstep: bool, render: bool, num_envs: int
+) -> Iterator[list[Episode]]:
+    if lockstep:
+        for episode in _run_lockstep(scenario, tasks, num_envs):
+            yield [episode]
         return
-    if n_workers == 1 or len(seeds) <= 1:
-        env = _make_env(scenario, render)
-        try:
-            for task in tasks:
-                episode = _run_one(env, scenario, task)
-                if on_episode:
-                    on_episode(episode)
-                yield episode
-        finally:
-            env.close()
-        return
+    env = _make_env(scenario, render)
+    try:
+        for task in tasks:
+            yield [_run_one(env, scenario, task)]
+    finally:
+        env.close()
+
+
+def _pool_chunks(
+    scenario: ScenarioConfig, chunks: list[list], n_workers: int, render: bool, num_envs: int
+) -> Iterator[list[Episode]]:
     context = mp.get_context("spawn")  # no inherited torch/threads state; identical in every worker
-    with context.Pool(n_workers, initializer=_init_worker, initargs=(scenario, render)) as pool:
-        for episode in pool.imap(_run_in_worker, tasks, chunksize=1):
-            if on_episode:
-                on_episode(episode)
-            yield episode
+    initargs = (scenario, render, num_envs)
+    with context.Pool(n_workers, initializer=_init_worker, initargs=initargs) as pool:
+        yield from pool.imap(_run_in_worker, chunks, chunksize=1)

@@ -26,8 +26,10 @@ class KinematicsView:
         config = scenario.replace(observation="kinematics").to_highway_config()["observation"]
         config.pop("type")
         self.expert = expert
-        self._batch_core = getattr(env.unwrapped, "core", None)  # the batched core computes it itself
-        if self._batch_core is not None:
+        self._batch_kinematics = getattr(
+            env.unwrapped, "kinematics", None
+        )  # the batched core computes it itself
+        if self._batch_kinematics is not None:
             ranges = config["features_range"]
             self._rows = int(config["vehicles_count"])
             self._ranges = np.array([ranges[f] for f in ("x", "y", "vx", "vy")], dtype=float)
@@ -36,8 +38,8 @@ class KinematicsView:
         self.observation = observation_class(env.unwrapped, **config)
 
     def kinematics(self) -> np.ndarray:
-        if self._batch_core is not None:
-            return self._batch_core.kinematics(self._rows, self._ranges)[0]
+        if self._batch_kinematics is not None:
+            return self._batch_kinematics(self._rows, self._ranges)
         return self.observation.observe()
 
     def predict(

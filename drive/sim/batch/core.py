@@ -186,9 +186,17 @@ class BatchCore:
 
     # -- step --------------------------------------------------------------------------------------------
 
-    def commands(self, actions: np.ndarray) -> np.ndarray:
+    def commands(self, actions: np.ndarray | list[np.ndarray]) -> np.ndarray:
         """ContinuousAction.get_action for every env: [-1, 1]^2 to (acceleration m/s^2, steering rad), in
-        the actions' own float type as highway-env computes it, then as float64."""
+        the actions' own float type as highway-env computes it, then as float64. A list holds one action per
+        env, each computed in its own type (a policy's float32 beside an expert's float64)."""
+        if isinstance(actions, list):
+            rows = [np.asarray(action).reshape(2) for action in actions]
+            out = np.zeros((len(rows), 2))
+            for dtype in {row.dtype for row in rows}:
+                same = [e for e, row in enumerate(rows) if row.dtype == dtype]
+                out[same] = self.commands(np.stack([rows[e] for e in same]))
+            return out
         actions = np.asarray(actions)
         if not np.all(np.isfinite(actions)):
             raise ValueError("continuous actions must be finite: got NaN or infinity")
@@ -197,8 +205,11 @@ class BatchCore:
         steering = -np.pi / 4 + (actions[:, 1] - -1) * (np.pi / 4 - -np.pi / 4) / (1 - -1)
         return np.stack([acceleration, steering], axis=1).astype(np.float64)
 
-    def step(self, actions: np.ndarray, mask: np.ndarray | None = None, trace: bool = False) -> StepResult:
-        """One policy step of every env in `mask` (all by default) with `actions` (envs,) or (envs, 2).
+    def step(
+        self, actions: np.ndarray | list[np.ndarray], mask: np.ndarray | None = None, trace: bool = False
+    ) -> StepResult:
+        """One policy step of every env in `mask` (all by default) with `actions` (envs,) or (envs, 2), or
+        for continuous actions a list of one per env (see `commands`).
 
         With `trace`, `self.trace` holds each simulation frame's vehicle states afterwards (envs, frames,
         vehicles, 6: x, y, heading, speed, lane, crashed)."""

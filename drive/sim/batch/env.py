@@ -56,31 +56,31 @@ class VehicleView:
 
 
 class RoadView:
-    """The core's road for the frame source: highway-env's straight-road network and the vehicle views."""
+    """Env `e`'s road for the frame source: highway-env's straight-road network and the vehicle views."""
 
-    def __init__(self, network: Any, core: BatchCore) -> None:
-        self.network, self.core = network, core
-        self.vehicles = [VehicleView(self, i) for i in range(int(core.count[0]))]
+    def __init__(self, network: Any, core: BatchCore, e: int = 0) -> None:
+        self.network, self.core, self.e = network, core, e
+        self.vehicles = [VehicleView(self, i) for i in range(int(core.count[e]))]
         self._lanes = [network.get_lane(("0", "1", k)) for k in range(core.lanes)]
 
     def show(self, state: np.ndarray | None = None) -> None:
-        """Point the views at the core's current state, or at one traced frame (vehicles x 6)."""
-        core = self.core
-        for i, vehicle in enumerate(self.vehicles):
-            if state is None:
-                x, y, heading, speed = core.x[0, i], core.y[0, i], core.heading[0, i], core.speed[0, i]
-                lane, crashed = int(core.lane[0, i]), bool(core.crashed[0, i])
-            else:
-                x, y, heading, speed = state[i, 0], state[i, 1], state[i, 2], state[i, 3]
-                lane, crashed = int(state[i, 4]), bool(state[i, 5])
+        """Point the views at the env's current state, or at one traced frame (vehicles x 6)."""
+        core, e = self.core, self.e
+        if state is None:
+            state = np.stack(
+                [core.x[e], core.y[e], core.heading[e], core.speed[e], core.lane[e], core.crashed[e]], axis=1
+            )
+        for vehicle, (x, y, heading, speed, lane, crashed) in zip(
+            self.vehicles, state.tolist(), strict=False
+        ):
             vehicle.position = np.array([x, y])
-            vehicle.heading, vehicle.speed, vehicle.crashed = float(heading), float(speed), crashed
-            vehicle.lane_index, vehicle.lane = ("0", "1", lane), self._lanes[lane]
+            vehicle.heading, vehicle.speed, vehicle.crashed = heading, speed, bool(crashed)
+            vehicle.lane_index, vehicle.lane = ("0", "1", int(lane)), self._lanes[int(lane)]
         ego = self.vehicles[0]
-        ego.action = {"steering": float(core.steering[0, 0]), "acceleration": float(core.acceleration[0, 0])}
+        ego.action = {"steering": float(core.steering[e, 0]), "acceleration": float(core.acceleration[e, 0])}
         if not core.continuous:  # an MDPVehicle's set-points; the continuous ego has none
-            ego.target_lane_index = ("0", "1", int(core.target_lane[0, 0]))  # type: ignore[attr-defined]
-            ego.target_speed = float(core.target_speed[0, 0])  # type: ignore[attr-defined]
+            ego.target_lane_index = ("0", "1", int(core.target_lane[e, 0]))  # type: ignore[attr-defined]
+            ego.target_speed = float(core.target_speed[e, 0])  # type: ignore[attr-defined]
 
     def neighbour_vehicles(self, vehicle: VehicleView, lane_index: Any = None) -> tuple[Any, Any]:
         lane = (lane_index or vehicle.lane_index)[2]
@@ -99,19 +99,80 @@ class RoadView:
         return "step" in self.__dict__
 
 
+class EnvView:
+    """Env `e` of a core as the frame source and the experts read one highway-env env: the resolved
+    `config`, the spaces, and read-only `road` and `vehicle` views of its current episode.
+
+    It does not step: whoever steps the core calls `begin` after the env's reset and `after_step` after each
+    of its steps. While a recorder hooks `road.step`, `wants_trace` asks for the step's frames, and
+    `after_step` replays them through the views.
+    """
+
+    render_mode = None
+
+    def __init__(self, core: BatchCore, e: int, config: dict[str, Any], network: Any) -> None:
+        self.core, self.e, self.config, self._network = core, e, config, network
+        self.observation_space, self.action_space = spaces_of(config)
+        self.road: RoadView | None = None  # built at each reset, as highway-env builds its road
+        self.vehicle: VehicleView | None = None
+        self.lockstep: Any = None
+        """What a batched rollout shares between its envs (one policy forward pass per step); None alone."""
+
+    @property
+    def unwrapped(self) -> EnvView:
+        return self
+
+    def begin(self) -> None:
+        self.road = RoadView(self._network, self.core, self.e)
+        self.road.show()
+        self.vehicle = self.road.vehicles[0]
+
+    @property
+    def wants_trace(self) -> bool:
+        return self.road is not None and self.road.hooked
+
+    def after_step(self) -> None:
+        assert self.road is not None, "begin comes first"
+        if self.road.hooked:
+            for frame in self.core.trace[self.e]:
+                self.road.show(frame)
+                self.road.step(self.core.dt)
+        self.road.show()
+
+    def kinematics(self, rows: int, ranges: np.ndarray) -> np.ndarray:
+        """drive's kinematics observation of this env's ego (`rows` vehicles, `ranges` of x, y, vx, vy)."""
+        mask = np.zeros(self.core.num_envs, dtype=bool)
+        mask[self.e] = True
+        return self.core.kinematics(rows, ranges, mask)[self.e]
+
+
+def straight_road(lanes: int) -> Any:
+    """highway-env's road network of the straight-road scenarios."""
+    from highway_env.road.road import RoadNetwork
+
+    return RoadNetwork.straight_road_network(lanes, speed_limit=dynamics.SPEED_LIMIT)
+
+
 class BatchEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, name: str, config: dict[str, Any], default_target_speeds: np.ndarray):
-        from highway_env.road.road import RoadNetwork
-
         self.config = config
         self.core = BatchCore(name, config, 1, default_target_speeds)
-        self.observation_space, self.action_space = spaces_of(config)
+        self.view = EnvView(self.core, 0, config, straight_road(self.core.lanes))
+        self.observation_space, self.action_space = self.view.observation_space, self.view.action_space
         self.render_mode = None
-        self._network = RoadNetwork.straight_road_network(self.core.lanes, speed_limit=dynamics.SPEED_LIMIT)
-        self.road: RoadView | None = None  # built at each reset, as highway-env builds its road
-        self.vehicle: VehicleView | None = None
+
+    @property
+    def road(self) -> RoadView | None:
+        return self.view.road
+
+    @property
+    def vehicle(self) -> VehicleView | None:
+        return self.view.vehicle
+
+    def kinematics(self, rows: int, ranges: np.ndarray) -> np.ndarray:
+        return self.view.kinematics(rows, ranges)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -120,21 +181,14 @@ class BatchEnv(gym.Env):
         if options:
             raise ValueError(f"the batched core takes no reset options (got {sorted(options)})")
         observation = self.core.reset(seeds=[seed])[0]
-        self.road = RoadView(self._network, self.core)  # a new road each episode, as highway-env builds
-        self.road.show()
-        self.vehicle = self.road.vehicles[0]
+        self.view.begin()
         return observation, self.core.ego_info(0, None, self.core.rewards()[1][0])
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         actions = np.asarray(action)[None] if self.core.continuous else np.array([int(action)])
-        assert self.road is not None, "reset comes first"
-        recording = self.road.hooked
-        result = self.core.step(actions, trace=recording)
-        if recording:
-            for frame in self.core.trace[0]:
-                self.road.show(frame)
-                self.road.step(self.core.dt)
-        self.road.show()
+        assert self.view.road is not None, "reset comes first"
+        result = self.core.step(actions, trace=self.view.wants_trace)
+        self.view.after_step()
         info = self.core.ego_info(0, action, result.reward_terms[0])
         return (
             result.observations[0],
