@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from drive.envs import ScenarioConfig, make_env
-from drive.sim.frames import FrameRecorder, ego_state, step_periods
+from drive.sim.frames import ego_state, frame_recorder, step_periods
 
 logger = logging.getLogger(__name__)
 
@@ -146,7 +146,7 @@ class _EpisodeRun:
     ) -> None:
         self.env, self.policy, self.seed = env, policy, seed
         self.deterministic, self.record_frames, self.supervisor = deterministic, record_frames, supervisor
-        self.recorder = FrameRecorder(render=render)
+        self.recorder = frame_recorder(env, render)
         if record_frames or supervisor is not None or render:
             self.recorder.start(env)
         self.observations: list[Any] = []

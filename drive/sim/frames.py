@@ -88,6 +88,8 @@ def step_periods(env: Any) -> tuple[float, float]:
 def ego_state(env: Any) -> dict[str, float]:
     """The ego's signals at a policy step (see `drive.rollout.EGO_SIGNALS`), before its action."""
     base = env.unwrapped
+    if hasattr(base, "ego_state"):  # a core with its own frame source
+        return base.ego_state()
     vehicle = base.vehicle
     return {
         "speed_mps": float(vehicle.speed),
@@ -113,6 +115,15 @@ def hook_road_step(road: Any, after: Callable[[float], None]) -> None:
             after(dt)
 
     road.step = types.MethodType(step_then_call, road)
+
+
+def frame_recorder(env: Any, render: bool = False) -> Any:
+    """A recorder of `env`'s frames: the core's own where it has one (the batched core's envs in a batched
+    rollout, which records the same rows from arrays), else a `FrameRecorder`."""
+    base = env.unwrapped
+    if hasattr(base, "frame_recorder") and not render:
+        return base.frame_recorder()
+    return FrameRecorder(render=render)
 
 
 class FrameRecorder:

@@ -18,6 +18,7 @@ import numpy as np
 
 from drive.sim.batch import dynamics
 from drive.sim.batch.core import FEATURES, BatchCore
+from drive.sim.batch.frames import Lanes, TraceRecorder, ego_state
 
 
 def spaces_of(config: dict[str, Any]) -> tuple[gym.Space, gym.Space]:
@@ -104,8 +105,9 @@ class EnvView:
     `config`, the spaces, and read-only `road` and `vehicle` views of its current episode.
 
     It does not step: whoever steps the core calls `begin` after the env's reset and `after_step` after each
-    of its steps. While a recorder hooks `road.step`, `wants_trace` asks for the step's frames, and
-    `after_step` replays them through the views.
+    of its steps. `frame_recorder` and `ego_state` are the batched core's own frame source
+    (`drive.sim.batch.frames`); a `FrameRecorder` hooked to `road.step` works too, through the views:
+    `after_step` replays the step's frames through them.
     """
 
     render_mode = None
@@ -113,8 +115,10 @@ class EnvView:
     def __init__(self, core: BatchCore, e: int, config: dict[str, Any], network: Any) -> None:
         self.core, self.e, self.config, self._network = core, e, config, network
         self.observation_space, self.action_space = spaces_of(config)
-        self.road: RoadView | None = None  # built at each reset, as highway-env builds its road
-        self.vehicle: VehicleView | None = None
+        self._lanes = Lanes(network, core.lanes)
+        self._road: RoadView | None = None  # built when read, once per episode, as highway-env builds roads
+        self._stale = False
+        self.recorder: TraceRecorder | None = None
         self.lockstep: Any = None
         """What a batched rollout shares between its envs (one policy forward pass per step); None alone."""
 
@@ -122,22 +126,41 @@ class EnvView:
     def unwrapped(self) -> EnvView:
         return self
 
+    @property
+    def road(self) -> RoadView:
+        if self._road is None:
+            self._road, self._stale = RoadView(self._network, self.core, self.e), True
+        if self._stale:
+            self._road.show()
+            self._stale = False
+        return self._road
+
+    @property
+    def vehicle(self) -> VehicleView:
+        return self.road.vehicles[0]
+
     def begin(self) -> None:
-        self.road = RoadView(self._network, self.core, self.e)
-        self.road.show()
-        self.vehicle = self.road.vehicles[0]
+        self._road, self.recorder = None, None
+
+    def frame_recorder(self) -> TraceRecorder:
+        return TraceRecorder(self, self._lanes)
+
+    def ego_state(self) -> dict[str, float]:
+        return ego_state(self.core, self.e, self._lanes)
 
     @property
     def wants_trace(self) -> bool:
-        return self.road is not None and self.road.hooked
+        return self.recorder is not None or (self._road is not None and self._road.hooked)
 
     def after_step(self) -> None:
-        assert self.road is not None, "begin comes first"
-        if self.road.hooked:
+        if self.recorder is not None:
+            self.recorder.add_step()
+        road = self._road
+        if road is not None and road.hooked:
             for frame in self.core.trace[self.e]:
-                self.road.show(frame)
-                self.road.step(self.core.dt)
-        self.road.show()
+                road.show(frame)
+                road.step(self.core.dt)
+        self._stale = True
 
     def kinematics(self, rows: int, ranges: np.ndarray) -> np.ndarray:
         """drive's kinematics observation of this env's ego (`rows` vehicles, `ranges` of x, y, vx, vy)."""
@@ -164,11 +187,11 @@ class BatchEnv(gym.Env):
         self.render_mode = None
 
     @property
-    def road(self) -> RoadView | None:
+    def road(self) -> RoadView:
         return self.view.road
 
     @property
-    def vehicle(self) -> VehicleView | None:
+    def vehicle(self) -> VehicleView:
         return self.view.vehicle
 
     def kinematics(self, rows: int, ranges: np.ndarray) -> np.ndarray:
@@ -186,7 +209,6 @@ class BatchEnv(gym.Env):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         actions = np.asarray(action)[None] if self.core.continuous else np.array([int(action)])
-        assert self.view.road is not None, "reset comes first"
         result = self.core.step(actions, trace=self.view.wants_trace)
         self.view.after_step()
         info = self.core.ego_info(0, action, result.reward_terms[0])
