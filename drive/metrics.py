@@ -164,30 +164,52 @@ def time_to_collision(frames: Frames, config: MetricsConfig) -> np.ndarray:
     horizon; the first overlap. inf when none. Neighbours behind the ego (bearing >= 150 deg) are left out:
     the ego cannot avoid a car running into it from behind (nuPlan counts only ego-at-fault cases)."""
     taus = np.arange(0.0, config.ttc_horizon_s + 1e-9, config.ttc_step_s)
-    speed, heading = frames["speed_mps"][:, None], frames["heading_rad"][:, None]
-    ego_x = frames["x_m"][:, None] + speed * np.cos(heading) * taus  # (F, T)
-    ego_y = frames["y_m"][:, None] + speed * np.sin(heading) * taus
+    n_frames, n_neighbours = frames["nb_x_m"].shape
+    first = np.full((n_frames, n_neighbours), np.inf)
+    # Only pairs whose boxes can meet within the horizon are projected: centres further apart than their
+    # relative velocity closes in the horizon, plus both half-diagonals and a metre (far more than rounding),
+    # never overlap. The pairs left are computed exactly as all pairs would be.
+    with np.errstate(invalid="ignore"):
+        ego_heading, nb_heading = frames["heading_rad"][:, None], frames["nb_heading_rad"]
+        ego_speed, nb_speed = frames["speed_mps"][:, None], frames["nb_speed_mps"]
+        closing = np.hypot(
+            nb_speed * np.cos(nb_heading) - ego_speed * np.cos(ego_heading),
+            nb_speed * np.sin(nb_heading) - ego_speed * np.sin(ego_heading),
+        )
+        reach = (
+            config.ttc_horizon_s * closing
+            + np.hypot(frames["length_m"], frames["width_m"])[:, None] / 2
+            + np.hypot(frames["nb_length_m"], frames["nb_width_m"]) / 2
+            + 1.0
+        )
+        distance = np.hypot(
+            frames["nb_x_m"] - frames["x_m"][:, None], frames["nb_y_m"] - frames["y_m"][:, None]
+        )
+        candidate = (distance <= reach) & (bearing_deg(frames) < 150)  # NaN padding is never one
+    f, k = np.nonzero(candidate)
+    if len(f) == 0:
+        return first.min(axis=1) if n_neighbours else np.full(n_frames, np.inf)
+    speed, heading = frames["speed_mps"][f, None], frames["heading_rad"][f, None]
+    ego_x = frames["x_m"][f, None] + speed * np.cos(heading) * taus  # (C, T)
+    ego_y = frames["y_m"][f, None] + speed * np.sin(heading) * taus
     ego = _box_corners(
         ego_x,
         ego_y,
         np.broadcast_to(heading, ego_x.shape),
-        *(np.broadcast_to(frames[k][:, None], ego_x.shape) for k in ("length_m", "width_m")),
-    )  # (F, T, 4, 2)
-    nb_speed, nb_heading = frames["nb_speed_mps"][..., None], frames["nb_heading_rad"][..., None]
-    nb_x = frames["nb_x_m"][..., None] + nb_speed * np.cos(nb_heading) * taus  # (F, K, T)
-    nb_y = frames["nb_y_m"][..., None] + nb_speed * np.sin(nb_heading) * taus
-    shape = nb_x.shape
+        *(np.broadcast_to(frames[name][f, None], ego_x.shape) for name in ("length_m", "width_m")),
+    )  # (C, T, 4, 2)
+    nb_speed, nb_heading = frames["nb_speed_mps"][f, k, None], frames["nb_heading_rad"][f, k, None]
+    nb_x = frames["nb_x_m"][f, k, None] + nb_speed * np.cos(nb_heading) * taus  # (C, T)
+    nb_y = frames["nb_y_m"][f, k, None] + nb_speed * np.sin(nb_heading) * taus
     others = _box_corners(
         nb_x,
         nb_y,
-        np.broadcast_to(nb_heading, shape),
-        *(np.broadcast_to(frames[k][..., None], shape) for k in ("nb_length_m", "nb_width_m")),
-    )  # (F, K, T, 4, 2)
-    with np.errstate(invalid="ignore"):
-        hit = boxes_overlap(ego[:, None], others)  # (F, K, T); NaN padding never overlaps
-    hit &= (bearing_deg(frames) < 150)[..., None]
-    first = np.where(hit.any(-1), taus[np.argmax(hit, axis=-1)], np.inf)  # (F, K)
-    return first.min(axis=1) if first.shape[1] else np.full(len(frames["t_s"]), np.inf)
+        np.broadcast_to(nb_heading, nb_x.shape),
+        *(np.broadcast_to(frames[name][f, k, None], nb_x.shape) for name in ("nb_length_m", "nb_width_m")),
+    )  # (C, T, 4, 2)
+    hit = boxes_overlap(ego, others)  # (C, T)
+    first[f, k] = np.where(hit.any(-1), taus[np.argmax(hit, axis=-1)], np.inf)
+    return first.min(axis=1)
 
 
 def time_headway(frames: Frames) -> np.ndarray:
