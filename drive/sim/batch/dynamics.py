@@ -160,6 +160,17 @@ def neighbours(x: np.ndarray, members: np.ndarray, count: int, i: int, lane: int
 
 
 @jit
+def leaders(x: np.ndarray, y: np.ndarray, lane: np.ndarray, lanes: int, out: np.ndarray) -> None:
+    """out[f]: the leader of vehicle 0 on its lane `lane[f]` in frame f of (frames, vehicles) positions,
+    -1 for none: `neighbours` of each frame, as the frame source asks it."""
+    frames, count = x.shape
+    members = np.empty((lanes, count), dtype=np.bool_)
+    for f in range(frames):
+        lane_members(x[f], y[f], count, lanes, members)
+        out[f] = neighbours(x[f], members, count, 0, lane[f])[0]
+
+
+@jit
 def desired_gap(speed: np.ndarray, cos_h: np.ndarray, sin_h: np.ndarray, ego: int, front: int) -> float:
     """Stock `IDMVehicle.desired_gap`, projected: dv = (v_ego - v_front) . direction_ego. `cos_h`, `sin_h`
     are the vehicles' heading cosines and sines of the frame."""

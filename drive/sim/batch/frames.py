@@ -176,36 +176,46 @@ class TraceRecorder:
         self, states: np.ndarray, lane: np.ndarray, longitudinal: np.ndarray
     ) -> dict[str, np.ndarray]:
         """The leader in the ego's lane, the traffic speed and the nearest neighbours of every frame."""
-        n, count = states.shape[0], states.shape[1]
-        lanes = len(self.lanes.start_x)
-        gap, leader_speed = np.full(n, math.inf), np.full(n, math.nan)
-        traffic_speed = np.full(n, math.nan)
-        neighbours = {name: np.full((n, N_NEIGHBOURS), np.nan) for name in NEIGHBOUR_FRAME_SIGNALS}
-        neighbours["nb_id"] = np.full((n, N_NEIGHBOURS), -1, dtype=np.int64)
-        members = np.empty((lanes, count), dtype=bool)
+        n = len(states)
+        front = np.empty(n, dtype=np.int64)
+        dynamics.leaders(
+            np.ascontiguousarray(states[:, :, 0]), np.ascontiguousarray(states[:, :, 1]), lane,
+            len(self.lanes.start_x), front,
+        )  # fmt: skip
+        frames = np.arange(n)
+        leader = states[frames, np.maximum(front, 0)]
+        has_leader = front >= 0
+        ahead = leader[:, 0] - self.lanes.start_x[lane]
+        gap = np.where(has_leader, ahead - longitudinal - (dynamics.LENGTH + dynamics.LENGTH) / 2, math.inf)
+        leader_speed = np.where(has_leader, leader[:, 3], math.nan)
         others = states[:, 1:]
         distances = np.linalg.norm(others[..., :2] - states[:, :1, :2], axis=2)  # (frames, others)
         near = distances <= NEIGHBOUR_RADIUS_M
+        # The mean speed of the vehicles near: np.mean of each frame's own row, as FrameRecorder takes it
+        # (frames with as many near vehicles share one call, row by row; the same sums).
+        traffic_speed = np.full(n, math.nan)
+        counts = near.sum(axis=1)
+        for k in np.unique(counts[counts > 0]).tolist():
+            rows = np.flatnonzero(counts == k)
+            columns = np.nonzero(near[rows])[1].reshape(len(rows), k)
+            traffic_speed[rows] = others[rows[:, None], columns, 3].mean(axis=1)
         order = np.argsort(np.where(near, distances, np.inf), axis=1, kind="stable")[:, :N_NEIGHBOURS]
-        for f in range(n):
-            xs, ys = np.ascontiguousarray(states[f, :, 0]), np.ascontiguousarray(states[f, :, 1])
-            dynamics.lane_members(xs, ys, count, lanes, members)
-            front, _ = dynamics.neighbours(xs, members, count, 0, int(lane[f]))
-            if front >= 0:
-                leader = states[f, front]
-                ahead = float(leader[0] - self.lanes.start_x[lane[f]])
-                gap[f] = ahead - float(longitudinal[f]) - (dynamics.LENGTH + dynamics.LENGTH) / 2
-                leader_speed[f] = leader[3]
-            if near[f].any():
-                traffic_speed[f] = np.mean(others[f, near[f], 3])
-            nearest = order[f][near[f, order[f]]]
-            k = len(nearest)
-            neighbours["nb_id"][f, :k] = nearest + 1  # index on the road: the ego is vehicle 0
-            for name, column in (("nb_x_m", 0), ("nb_y_m", 1), ("nb_heading_rad", 2), ("nb_speed_mps", 3)):
-                neighbours[name][f, :k] = others[f, nearest, column]
-            neighbours["nb_length_m"][f, :k] = dynamics.LENGTH
-            neighbours["nb_width_m"][f, :k] = dynamics.WIDTH
-            neighbours["nb_crashed"][f, :k] = others[f, nearest, 5]
+        kept = np.take_along_axis(near, order, axis=1)  # the nearest first; far ones sort last
+        width = order.shape[1]
+        neighbours = {name: np.full((n, N_NEIGHBOURS), np.nan) for name in NEIGHBOUR_FRAME_SIGNALS}
+        neighbours["nb_id"] = np.full((n, N_NEIGHBOURS), -1, dtype=np.int64)
+        neighbours["nb_id"][:, :width] = np.where(kept, order + 1, -1)  # the ego is vehicle 0 on the road
+        chosen = others[frames[:, None], order]  # (frames, width, 6)
+        for name, column in (
+            ("nb_x_m", 0),
+            ("nb_y_m", 1),
+            ("nb_heading_rad", 2),
+            ("nb_speed_mps", 3),
+            ("nb_crashed", 5),
+        ):
+            neighbours[name][:, :width] = np.where(kept, chosen[..., column], np.nan)
+        neighbours["nb_length_m"][:, :width] = np.where(kept, dynamics.LENGTH, np.nan)
+        neighbours["nb_width_m"][:, :width] = np.where(kept, dynamics.WIDTH, np.nan)
         return {
             "leader_gap_m": gap,
             "leader_speed_mps": leader_speed,
