@@ -272,3 +272,91 @@ def test_gymnasiums_env_checker_passes_the_batched_env(observation, action):
     check_env(env, skip_render_check=True)
     exact = make_env(ScenarioConfig(observation=observation, action=action))
     assert env.observation_space == exact.observation_space and env.action_space == exact.action_space
+
+
+def _same_episodes(a: list, b: list) -> None:
+    """Every field of every episode equal, bit for bit (NaN padding of the frames equal to itself)."""
+    import dataclasses
+
+    assert [e.seed for e in a] == [e.seed for e in b]
+    for x, y in zip(a, b, strict=True):
+        for field in dataclasses.fields(x):
+            u, v = getattr(x, field.name), getattr(y, field.name)
+            if isinstance(u, dict):
+                assert u.keys() == v.keys(), field.name
+                for name in u:
+                    values = np.asarray(u[name])
+                    assert values.dtype == np.asarray(v[name]).dtype, name
+                    assert np.array_equal(values, v[name], equal_nan=values.dtype.kind == "f"), (x.seed, name)
+            elif isinstance(u, np.ndarray):
+                assert u.dtype == v.dtype and np.array_equal(u, v), (x.seed, field.name)
+            else:
+                assert len(u) == len(v) if isinstance(u, tuple) else u == v, (x.seed, field.name)
+
+
+REFERENCE_POLICY = "policies/highway-fast-dagger"
+
+
+@pytest.mark.parametrize(
+    "action, source, supervised",
+    [
+        ("discrete", "rule", False),
+        ("discrete", REFERENCE_POLICY, False),
+        ("discrete", REFERENCE_POLICY, True),
+        ("continuous", "pursuit", False),
+    ],
+)
+def test_batched_rollouts_record_the_exact_cores_episodes(action, source, supervised):
+    """Episodes driven in lockstep (one forward pass for every env, the core's own frame source, a takeover
+    supervisor per env) are those `run_episode` records one at a time on the exact core, bit for bit."""
+    from drive.evaluate import TakeoverSource
+    from drive.metrics import MetricsConfig
+    from drive.policies import PolicySource
+    from drive.rollout import run_episodes
+
+    scenario = ScenarioConfig(action=action)
+    seeds = list(range(9_000_000, 9_000_006))
+    supervisor = TakeoverSource("rule", MetricsConfig()) if supervised else None
+    policy = PolicySource(source)
+    exact = list(run_episodes(scenario.replace(sim="fast"), policy, seeds, supervisor=supervisor))
+    batched = list(
+        run_episodes(scenario.replace(sim="batch"), policy, seeds, num_envs=4, supervisor=supervisor)
+    )
+    _same_episodes(exact, batched)
+    assert len(exact[0].frames["t_s"]) > 30
+
+
+def test_batched_rollouts_do_not_depend_on_the_env_or_worker_count():
+    """Same seeds, same episodes: one env at a time, a batch of 3 or of 10, in one process or two workers."""
+    from drive.policies import PolicySource
+    from drive.rollout import run_episodes
+
+    scenario = ScenarioConfig(sim="batch")
+    seeds = list(range(500, 510))
+    runs = [
+        list(run_episodes(scenario, PolicySource(REFERENCE_POLICY), seeds, num_envs=envs, n_workers=workers))
+        for envs, workers in ((1, 1), (3, 1), (10, 1), (3, 2))
+    ]
+    for run in runs[1:]:
+        _same_episodes(runs[0], run)
+
+
+def test_a_policy_acts_alike_alone_and_in_a_batch():
+    """drive's forward pass gives an observation the same action bit for bit whatever shares its batch; a
+    plain forward pass of one row differs from a batch's in the last bits, which would make results depend
+    on the env count."""
+    from pathlib import Path
+
+    from drive.policies import BlockPredictor, load_model, predict_rows
+
+    model = load_model(Path(REFERENCE_POLICY))
+    venv = make_vector_env(ScenarioConfig(sim="batch"), 70)
+    observations = [venv.reset(seed=0)[0]]
+    for _ in range(2):
+        observations.append(venv.step(np.random.default_rng(0).integers(0, 5, 70))[0])
+    rows = np.concatenate(observations)  # 210 rows: three full blocks and a padded one
+    together = predict_rows(model, rows)
+    alone = np.array([BlockPredictor(model).predict(row)[0] for row in rows])
+    shuffled = np.random.default_rng(1).permutation(len(rows))
+    assert np.array_equal(together, alone)
+    assert np.array_equal(predict_rows(model, rows[shuffled]), together[shuffled])

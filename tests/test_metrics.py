@@ -221,3 +221,60 @@ def test_a_crash_without_warning_is_a_collision_trigger():
     triggers = autonomy_triggers(frames, DT, CONFIG)
     assert triggers == [(pytest.approx(1.5), "collision")]
     assert not math.isnan(triggers[0][0])
+
+
+def _ttc_of_every_pair(frames, config):
+    """Box TTC projecting every neighbour, as the metric is defined (no pruning)."""
+    from drive.metrics import _box_corners, bearing_deg, boxes_overlap
+
+    taus = np.arange(0.0, config.ttc_horizon_s + 1e-9, config.ttc_step_s)
+    speed, heading = frames["speed_mps"][:, None], frames["heading_rad"][:, None]
+    ego_x = frames["x_m"][:, None] + speed * np.cos(heading) * taus
+    ego_y = frames["y_m"][:, None] + speed * np.sin(heading) * taus
+    shape = ego_x.shape
+    ego = _box_corners(
+        ego_x, ego_y, np.broadcast_to(heading, shape),
+        np.broadcast_to(frames["length_m"][:, None], shape), np.broadcast_to(frames["width_m"][:, None], shape),
+    )  # fmt: skip
+    nb_speed, nb_heading = frames["nb_speed_mps"][..., None], frames["nb_heading_rad"][..., None]
+    nb_x = frames["nb_x_m"][..., None] + nb_speed * np.cos(nb_heading) * taus
+    nb_y = frames["nb_y_m"][..., None] + nb_speed * np.sin(nb_heading) * taus
+    shape = nb_x.shape
+    others = _box_corners(
+        nb_x, nb_y, np.broadcast_to(nb_heading, shape),
+        np.broadcast_to(frames["nb_length_m"][..., None], shape),
+        np.broadcast_to(frames["nb_width_m"][..., None], shape),
+    )  # fmt: skip
+    with np.errstate(invalid="ignore"):
+        hit = boxes_overlap(ego[:, None], others) & (bearing_deg(frames) < 150)[..., None]
+    return np.where(hit.any(-1), taus[np.argmax(hit, axis=-1)], np.inf).min(axis=1)
+
+
+def test_ttc_equals_projecting_every_pair():
+    """TTC projects only pairs that can meet within the horizon; on crowded random scenes (near misses,
+    head-on, crossing, NaN padding) it gives what projecting every pair gives."""
+    from drive.metrics import MetricsConfig, time_to_collision
+
+    rng = np.random.default_rng(0)
+    n, k = 4000, 8
+    frames = {
+        "x_m": rng.uniform(0, 50, n),
+        "y_m": rng.uniform(0, 12, n),
+        "heading_rad": rng.normal(0, 0.3, n),
+        "speed_mps": rng.uniform(0, 35, n),
+        "length_m": np.full(n, 5.0),
+        "width_m": np.full(n, 2.0),
+        "nb_x_m": rng.uniform(-40, 120, (n, k)),
+        "nb_y_m": rng.uniform(-4, 16, (n, k)),
+        "nb_heading_rad": rng.normal(0, 1.0, (n, k)),
+        "nb_speed_mps": rng.uniform(0, 35, (n, k)),
+        "nb_length_m": np.full((n, k), 5.0),
+        "nb_width_m": np.full((n, k), 2.0),
+    }
+    padding = rng.random((n, k)) < 0.2
+    for name in ("nb_x_m", "nb_y_m", "nb_heading_rad", "nb_speed_mps", "nb_length_m", "nb_width_m"):
+        frames[name][padding] = np.nan
+    config = MetricsConfig()
+    expected = _ttc_of_every_pair(frames, config)
+    assert 0.05 < np.isfinite(expected).mean() < 0.95  # both kinds of frame are well represented
+    assert np.array_equal(time_to_collision(frames, config), expected)
