@@ -165,7 +165,10 @@ def _scenario_from_args(
     args: argparse.Namespace,
     default_action: ActionKind = "discrete",
     default_observation: ObservationKind = "kinematics",
+    drivers: tuple[str, ...] = (),
 ) -> ScenarioConfig:
+    """The scenario the options name; `drivers` (experts or policy paths) who read highway-env's simulator
+    get the exact core when the user left the core to drive."""
     speeds = None
     if args.target_speeds_mps:
         try:
@@ -186,8 +189,14 @@ def _scenario_from_args(
         policy_frequency_hz=args.policy_frequency_hz,
         simulation_frequency_hz=args.simulation_frequency_hz,
         target_speeds_mps=speeds,
-        sim=args.sim,
+        sim="fast" if args.sim == "auto" and _reads_simulator(drivers) else args.sim,
     )
+
+
+def _reads_simulator(drivers: tuple[str, ...]) -> bool:
+    from drive.experts import EXPERTS
+
+    return any(EXPERTS[name].privileged for name in drivers if name in EXPERTS)
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
@@ -198,13 +207,14 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         EXPERTS[args.expert].actions if args.expert in EXPERTS else ("discrete",)
     )
     config = CollectConfig(
-        scenario=_scenario_from_args(args, default_action=expert_actions[0]),
+        scenario=_scenario_from_args(args, expert_actions[0], drivers=(args.expert,)),
         expert=args.expert,
         n_episodes=args.episodes,
         seed=args.seed,
         action_noise=args.action_noise,
         out=Path(args.out) if args.out else Path("datasets") / f"{args.scenario}-{args.expert}",
         n_workers=args.workers,
+        n_envs=args.envs,
         backend=args.backend,
         ray_address=args.ray_address,
         resume=args.resume,
@@ -327,7 +337,7 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
 
     action, observation = policy_kinds([args.init])
     config = DAggerConfig(
-        scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
+        scenario=_scenario_from_args(args, action, observation, drivers=(args.expert,)),
         expert=args.expert,
         init=Path(args.init),
         dataset=Path(args.dataset) if args.dataset else None,
@@ -339,6 +349,7 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
         n_eval_episodes=args.eval_episodes,
         fit=_fit_from_args(args),
         n_workers=args.workers,
+        n_envs=args.envs,
         backend=args.backend,
         ray_address=args.ray_address,
         overwrite=args.overwrite,
@@ -440,12 +451,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         raise ValueError(f"cannot gate on {', '.join(unknown)}: use one of {', '.join(sorted(GATE_METRICS))}")
     action, observation = policy_kinds(args.policy)
     config = EvalConfig(
-        scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
+        scenario=_scenario_from_args(args, action, observation, drivers=tuple(args.policy)),
         policies=tuple(args.policy),
         n_episodes=args.episodes,
         first_seed=args.first_seed,
         out=Path(args.out) if args.out else Path("reports") / args.scenario,
         n_workers=args.workers,
+        n_envs=args.envs,
         backend=args.backend,
         ray_address=args.ray_address,
         autonomy_mode=args.autonomy_mode,
@@ -499,6 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(collect, "--action-noise", CollectConfig, "action_noise")
     _option(collect, "--out", CollectConfig, "out", default_text="datasets/SCENARIO-EXPERT")
     _option(collect, "--workers", CollectConfig, "n_workers", dest="workers")
+    _option(collect, "--envs", CollectConfig, "n_envs", dest="envs")
     _option(collect, "--resume", CollectConfig, "resume")
     _option(collect, "--overwrite", CollectConfig, "overwrite")
     _option(collect, "--commit-every", CollectConfig, "commit_every")
@@ -537,6 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(dagger, "--beta-value", DAggerConfig, "beta_value")
     _option(dagger, "--eval-episodes", DAggerConfig, "n_eval_episodes", dest="eval_episodes")
     _option(dagger, "--workers", DAggerConfig, "n_workers", dest="workers")
+    _option(dagger, "--envs", DAggerConfig, "n_envs", dest="envs")
     _option(dagger, "--overwrite", DAggerConfig, "overwrite")
     dagger.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_fit_options(dagger, class_balance=CLASS_BALANCE)
@@ -599,6 +613,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(evaluation, "--first-seed", EvalConfig, "first_seed")
     _option(evaluation, "--out", EvalConfig, "out", default_text="reports/SCENARIO")
     _option(evaluation, "--workers", EvalConfig, "n_workers", dest="workers")
+    _option(evaluation, "--envs", EvalConfig, "n_envs", dest="envs")
     _option(evaluation, "--autonomy-mode", EvalConfig, "autonomy_mode")
     _option(evaluation, "--videos", EvalConfig, "n_videos", dest="videos")
     evaluation.add_argument(

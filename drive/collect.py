@@ -20,7 +20,15 @@ import drive
 from drive.dataset import DRIVE_META, DatasetError, DatasetSpec, read_metadata, recover, write_episodes
 from drive.envs import ScenarioConfig, make_env
 from drive.experts import check_expert_fits, expert_settings
-from drive.rollout import Backend, Episode, ExpertSource, LabellingPolicy, labelled, run_episodes
+from drive.rollout import (
+    LOCKSTEP_ENVS,
+    Backend,
+    Episode,
+    ExpertSource,
+    LabellingPolicy,
+    labelled,
+    run_episodes,
+)
 from drive.runs import Run, open_run
 from drive.seeding import scenario_seeds
 
@@ -45,6 +53,8 @@ class CollectConfig:
     """Dataset directory (a LeRobot v3 dataset)."""
     n_workers: int = 1
     """Worker processes running episodes; the dataset is the same for any count."""
+    n_envs: int = LOCKSTEP_ENVS
+    """Envs each worker steps in lockstep on the batched core; results do not depend on the count."""
     backend: Backend = "local"
     """Where episodes run: local (worker processes here) or ray (Ray tasks, local or on a cluster)."""
     ray_address: str | None = None
@@ -60,7 +70,7 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         check_expert_fits(self.expert, self.scenario)
-        for name in ("n_episodes", "n_workers", "commit_every"):
+        for name in ("n_episodes", "n_workers", "n_envs", "commit_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name.replace('n_', '')} is {getattr(self, name)}: use at least 1")
         if self.seed < 0:
@@ -213,6 +223,7 @@ def collect(config: CollectConfig) -> CollectResult:
         source,
         seeds,
         n_workers=config.n_workers,
+        num_envs=config.n_envs,
         record_frames=False,
         backend=config.backend,
         ray_address=config.ray_address,

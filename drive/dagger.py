@@ -42,7 +42,7 @@ from drive.policies import (
     read_card,
     save_policy,
 )
-from drive.rollout import Backend, ExpertSource, LabellingPolicy, labelled, run_episodes
+from drive.rollout import LOCKSTEP_ENVS, Backend, ExpertSource, LabellingPolicy, labelled, run_episodes
 from drive.runs import Run, copy_tree, identity, open_run, write_csv
 from drive.seeding import scenario_seeds
 
@@ -96,6 +96,8 @@ class DAggerConfig:
     fit: FitConfig = field(default_factory=lambda: FitConfig(class_balance=CLASS_BALANCE))
     n_workers: int = 1
     """Worker processes for rollouts and evaluation."""
+    n_envs: int = LOCKSTEP_ENVS
+    """Envs each worker steps in lockstep on the batched core; results do not depend on the count."""
     backend: Backend = "local"
     """Where episodes run: local (worker processes here) or ray (Ray tasks, local or on a cluster)."""
     ray_address: str | None = None
@@ -111,7 +113,7 @@ class DAggerConfig:
             raise ValueError(
                 f"{self.expert} is a reference policy, not an expert: label with rule, pursuit, planner or vi"
             )
-        for name in ("n_rounds", "n_episodes_per_round", "n_eval_episodes", "n_workers"):
+        for name in ("n_rounds", "n_episodes_per_round", "n_eval_episodes", "n_workers", "n_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(
                     f"{name.removeprefix('n_').replace('_', ' ')} is {getattr(self, name)}: use at least 1"
@@ -122,7 +124,7 @@ class DAggerConfig:
     def identity(self) -> dict[str, Any]:
         # The labeller's thresholds too: a resume must not mix labels from two versions of an expert.
         return {
-            **identity(self, ("n_workers", "overwrite", "progress", "backend", "ray_address")),
+            **identity(self, ("n_workers", "n_envs", "overwrite", "progress", "backend", "ray_address")),
             "expert_settings": expert_settings(self.expert, self.scenario),
         }
 
@@ -279,6 +281,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
                 source,
                 [s for s in seeds if s not in recorded],
                 n_workers=config.n_workers,
+                num_envs=config.n_envs,
                 record_frames=False,
                 backend=config.backend,
                 ray_address=config.ray_address,
@@ -327,6 +330,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             round_dir,
             n_episodes=config.n_eval_episodes,
             n_workers=config.n_workers,
+            n_envs=config.n_envs,
             backend=config.backend,
             ray_address=config.ray_address,
             reference_cache=out / "reference-distances.json",

@@ -8,6 +8,7 @@ every stage builds its environment with `make_env`. Each scenario is also regist
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
@@ -23,7 +24,7 @@ ScenarioName = Literal["highway", "highway-fast", "merge", "roundabout"]
 ObservationKind = Literal["kinematics", "image"]
 ActionKind = Literal["discrete", "continuous"]
 # The cores simulate the same world bit for bit, so configs that differ only in `sim` compare equal.
-SimCore = Literal["fast", "stock", "batch"]
+SimCore = Literal["auto", "fast", "stock", "batch"]
 
 SCENARIOS: tuple[str, ...] = get_args(ScenarioName)
 OBSERVATIONS: tuple[str, ...] = get_args(ObservationKind)
@@ -96,8 +97,8 @@ class ScenarioConfig:
     """Simulation frames per second (default 15 highway, 5 highway-fast)."""
     target_speeds_mps: tuple[float, ...] | None = None
     """Cruise set-points of the discrete meta-actions in m/s (default highway-env's 20, 25, 30)."""
-    sim: SimCore = dataclasses.field(default="fast", compare=False)
-    """Simulation core: fast (drive's exact accelerated core), batch (drive's compiled core of the highway scenarios, many envs in lockstep; both bitwise identical to stock) or stock (highway-env's own)."""
+    sim: SimCore = dataclasses.field(default="auto", compare=False)
+    """Simulation core: batch (drive's compiled core of the highway scenarios, many envs in lockstep), fast (drive's exact accelerated core of every scenario; both bitwise identical to stock), stock (highway-env's own), or auto: batch where it runs the scenario exactly (kinematics observations), else fast."""
 
     def __post_init__(self) -> None:
         if self.name not in SCENARIOS:
@@ -107,7 +108,7 @@ class ScenarioConfig:
                 f"unknown observation {self.observation!r}: choose one of {', '.join(OBSERVATIONS)}"
             )
         if self.sim not in get_args(SimCore):
-            raise ValueError(f"unknown simulation core {self.sim!r}: choose fast, stock or batch")
+            raise ValueError(f"unknown simulation core {self.sim!r}: choose auto, batch, fast or stock")
         if self.action not in ACTIONS:
             raise ValueError(f"unknown action {self.action!r}: choose one of {', '.join(ACTIONS)}")
         if self.observed_vehicles < 10:
@@ -138,16 +139,19 @@ class ScenarioConfig:
             raise ValueError(f"{self.name} supports discrete actions only: drop --action continuous")
         if self.target_speeds_mps is not None and self.action != "discrete":
             raise ValueError("target_speeds_mps applies to discrete meta-actions only")
-        if self.sim == "batch":
+        if self.sim in ("batch", "auto"):
             reason = self.batch_unsupported_reason()
-            if reason is not None:
+            if reason is not None and self.sim == "batch":
                 raise ValueError(f"--sim batch: {reason}; --sim fast runs it")
+            if self.sim == "auto":  # settled here, so every consumer sees the core that runs
+                # Where the batched core is bitwise exact: its image observation is a close approximation,
+                # which --sim batch asks for.
+                exact = reason is None and self.observation == "kinematics"
+                object.__setattr__(self, "sim", "batch" if exact else "fast")
 
     def batch_unsupported_reason(self) -> str | None:
         """Why the batched core cannot run this scenario, or None when it can."""
-        from drive.sim.batch.core import unsupported_reason
-
-        return unsupported_reason(self.name, self.resolved())
+        return _batch_unsupported_reason(self.name, tuple(sorted(self.to_dict().items())))
 
     @property
     def env_id(self) -> str:
@@ -257,6 +261,14 @@ class ScenarioConfig:
 _ACTING_KEYS = ("action", "policy_frequency")
 
 
+@functools.lru_cache(maxsize=256)
+def _batch_unsupported_reason(name: str, fields: tuple[tuple[str, Any], ...]) -> str | None:
+    from drive.sim.batch.core import unsupported_reason
+
+    settings = dict(fields) | {"sim": "fast"}
+    return unsupported_reason(name, ScenarioConfig.from_dict(settings).resolved())
+
+
 def traffic_settings(highway_config: dict[str, Any]) -> dict[str, Any]:
     """A resolved highway-env config without the settings of how the ego acts."""
     return {k: v for k, v in highway_config.items() if k not in _ACTING_KEYS}
@@ -347,9 +359,6 @@ def _make_highway_env(render_mode: str | None = None, **scenario_fields: Any) ->
 def _make_vector_env(num_envs: int = 1, **scenario_fields: Any) -> gym.vector.VectorEnv:
     """gymnasium vector entry point of the `drive/...` ids: the batched core unless `sim` names another
     (merge and roundabout run on the exact core, in a SyncVectorEnv)."""
-    if "sim" not in scenario_fields:
-        default = ScenarioConfig.from_dict(scenario_fields)
-        scenario_fields["sim"] = "batch" if default.batch_unsupported_reason() is None else "fast"
     return make_vector_env(ScenarioConfig.from_dict(scenario_fields), num_envs)
 
 

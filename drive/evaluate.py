@@ -36,7 +36,7 @@ from drive.metrics import (
 )
 from drive.policies import PolicySource
 from drive.report import write_report
-from drive.rollout import Backend, Episode, ExpertSource, run_episodes
+from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
 from drive.runs import open_run, provenance, write_atomically, write_json
 from drive.seeding import SeedUse, scenario_seeds
 
@@ -65,6 +65,8 @@ class EvalConfig:
     """Report folder."""
     n_workers: int = 1
     """Worker processes running episodes; results do not depend on the count."""
+    n_envs: int = LOCKSTEP_ENVS
+    """Envs each worker steps in lockstep on the batched core; results do not depend on the count."""
     backend: Backend = "local"
     """Where episodes run: local (worker processes here) or ray (Ray tasks, local or on a cluster)."""
     ray_address: str | None = None
@@ -92,7 +94,7 @@ class EvalConfig:
             raise ValueError(
                 f"two policies are labelled {', '.join(twice)}: name each with its own LABEL=PATH in --policy"
             )
-        for name in ("n_episodes", "n_workers"):
+        for name in ("n_episodes", "n_workers", "n_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name.removeprefix('n_')} is {getattr(self, name)}: use at least 1")
         if self.n_videos < 0 or self.first_seed < 0:
@@ -168,6 +170,7 @@ def _episodes(
             source,
             seeds,
             n_workers=config.n_workers,
+            num_envs=config.n_envs,
             supervisor=supervisor,
             on_episode=lambda _: bar.update(1),
             backend=config.backend,
@@ -338,6 +341,7 @@ def validation_row(
     n_episodes: int,
     n_workers: int,
     reference_cache: Path,
+    n_envs: int = LOCKSTEP_ENVS,
     backend: Backend = "local",
     ray_address: str | None = None,
 ) -> dict[str, float]:
@@ -350,6 +354,7 @@ def validation_row(
             n_episodes=n_episodes,
             out=Path(policy) / "eval",
             n_workers=n_workers,
+            n_envs=n_envs,
             autonomy_mode="counting",
             n_videos=0,
             seed_range="validation",

@@ -156,7 +156,7 @@ def test_pursuit_is_smooth_and_stays_on_the_road():
 
 @pytest.mark.parametrize("name", ["planner", "vi", "random"])
 def test_other_experts_produce_valid_actions(name):
-    scenario = ScenarioConfig(name="highway-fast", duration_s=3)
+    scenario = ScenarioConfig(name="highway-fast", duration_s=3, sim="fast")  # planner and vi read it
     env = make_env(scenario)
     episode = run_episode(env, make_expert(name, scenario, env, rng=np.random.default_rng(0)), seed=11)
     assert all(env.action_space.contains(int(a)) for a in episode.actions)
@@ -214,7 +214,7 @@ def test_an_observation_expert_drives_images_as_it_drives_kinematics(name, actio
 
 
 def test_planner_skips_meta_actions_that_would_change_nothing():
-    scenario = ScenarioConfig(name="highway-fast", duration_s=3)
+    scenario = ScenarioConfig(name="highway-fast", duration_s=3, sim="fast")
     env = make_env(scenario)
     env.reset(seed=2)
     planner = make_expert("planner", scenario, env, rng=np.random.default_rng(0))
@@ -231,7 +231,7 @@ def test_planner_sees_a_dead_end_at_the_floor_in_time():
     # to the 20 m/s floor is too late; the horizon for floored set-points sees it while it can still act.
     from drive.experts.planner import PlannerConfig, PlannerExpert
 
-    scenario = ScenarioConfig(name="highway-fast")
+    scenario = ScenarioConfig(name="highway-fast", sim="fast")
     env = make_env(scenario)
     crashed = {}
     for horizon in (6, PlannerConfig.for_set_points(scenario.target_speeds).horizon_steps):

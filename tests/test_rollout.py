@@ -50,7 +50,7 @@ def test_recording_frames_does_not_change_a_look_ahead_expert():
     from drive.experts import make_expert
     from drive.rollout import run_episode
 
-    scenario = ScenarioConfig(name="highway-fast", duration_s=4)
+    scenario = ScenarioConfig(name="highway-fast", duration_s=4, sim="fast")
     env = make_env(scenario)
     bare = run_episode(
         env, make_expert("planner", scenario, env, rng=np.random.default_rng(0)), 5, record_frames=False

@@ -70,7 +70,8 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
         )
     if spec.privileged and scenario.sim == "batch":
         raise ValueError(
-            f"expert {name!r} reads highway-env's simulator, which --sim batch replaces: use --sim fast"
+            f"expert {name!r} reads highway-env's simulator, which the batched core replaces: use --sim fast"
+            ' (sim = "fast" in a pipeline config)'
         )
 
 
