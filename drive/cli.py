@@ -458,6 +458,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         out=Path(args.out) if args.out else Path("reports") / args.scenario,
         n_workers=args.workers,
         n_envs=args.envs,
+        bucket_by=tuple(args.bucket_by or ()),
         backend=args.backend,
         ray_address=args.ray_address,
         autonomy_mode=args.autonomy_mode,
@@ -484,7 +485,9 @@ def _cmd_report_compare(args: argparse.Namespace) -> int:
     from drive.report import compare_reports
 
     out = Path(args.out)
-    summary = compare_reports([Path(p) for p in args.reports], out, overwrite=args.overwrite)
+    summary = compare_reports(
+        [Path(p) for p in args.reports], out, overwrite=args.overwrite, bucket_by=tuple(args.bucket_by or ())
+    )
     print(
         f"{out / 'report.html'}: {len(summary['policies'])} policies on seeds {summary['seeds'][0]}-{summary['seeds'][1]}"
     )
@@ -614,6 +617,12 @@ def build_parser() -> argparse.ArgumentParser:
     _option(evaluation, "--out", EvalConfig, "out", default_text="reports/SCENARIO")
     _option(evaluation, "--workers", EvalConfig, "n_workers", dest="workers")
     _option(evaluation, "--envs", EvalConfig, "n_envs", dest="envs")
+    evaluation.add_argument(
+        "--bucket-by",
+        action="append",
+        metavar="LABEL",
+        help="a policy whose crashes make a difficulty bucket (repeat; default: the first policy)",
+    )
     _option(evaluation, "--autonomy-mode", EvalConfig, "autonomy_mode")
     _option(evaluation, "--videos", EvalConfig, "n_videos", dest="videos")
     evaluation.add_argument(
@@ -652,6 +661,12 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("reports", nargs="+", help="report folders written by drive eval")
     compare.add_argument("--out", required=True, help="folder for the merged report")
     compare.add_argument("--overwrite", action="store_true", help="replace an existing report at --out")
+    compare.add_argument(
+        "--bucket-by",
+        action="append",
+        metavar="LABEL",
+        help="a policy whose crashes make a difficulty bucket (repeat; default: the first policy)",
+    )
     compare.set_defaults(func=_cmd_report_compare)
 
     dataset = commands.add_parser("dataset", help="inspect datasets")

@@ -71,6 +71,8 @@ class EvalConfig:
     """Where episodes run: local (worker processes here) or ray (Ray tasks, local or on a cluster)."""
     ray_address: str | None = None
     """Ray cluster to join with --backend ray (e.g. auto or ray://HEAD:10001); unset starts a local Ray."""
+    bucket_by: tuple[str, ...] = ()
+    """Policies (labels) whose crashes group the seeds into the report's difficulty buckets; default the first."""
     autonomy_mode: AutonomyMode = "both"
     """Autonomy: counting (policy keeps driving), takeover (a fallback drives 6 s after each trigger), or both."""
     n_videos: int = 2
@@ -93,6 +95,11 @@ class EvalConfig:
         if twice:
             raise ValueError(
                 f"two policies are labelled {', '.join(twice)}: name each with its own LABEL=PATH in --policy"
+            )
+        unknown = sorted(set(self.bucket_by) - set(labels))
+        if unknown:
+            raise ValueError(
+                f"--bucket-by {', '.join(unknown)} names no policy of this evaluation: use one of {', '.join(labels)}"
             )
         for name in ("n_episodes", "n_workers", "n_envs"):
             if getattr(self, name) < 1:
@@ -313,7 +320,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         **provenance(),
         "elapsed_s": elapsed_before + time.monotonic() - start,
     }
-    summary = summarize_report(meta, parts, config.metrics)
+    summary = summarize_report(meta, parts, config.metrics, bucket_by=config.bucket_by or None)
     rows = [row for modes_rows in parts.values() for mode_rows in modes_rows.values() for row in mode_rows]
     videos = _render_worst(config, labels, parts, work)
     write_report(work, summary, rows, videos)

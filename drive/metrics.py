@@ -9,12 +9,13 @@ policy with Wilson intervals for rates and bootstrap intervals over episodes for
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
-from drive.stats import bootstrap_interval, wilson_interval
+from drive.stats import bootstrap_interval, mcnemar_p, paired_bootstrap, wilson_interval
 
 Frames = dict[str, np.ndarray]
 
@@ -596,27 +597,64 @@ def summarize_policy(
     return out
 
 
+# Per-episode metrics compared seed by seed in reports; the yes/no ones get McNemar's test.
+PAIRED_METRICS = (
+    "score",
+    "return",
+    "collision",
+    "at_fault_collision",
+    "mean_speed_mps",
+    "min_ttc_s",
+    "comfort_pct",
+)
+BINARY_METRICS = ("collision", "at_fault_collision")
+
+
 def paired_differences(
     rows: list[dict[str, Any]], baseline: list[dict[str, Any]], rng: np.random.Generator
 ) -> dict[str, Any]:
-    """Per-seed differences to a baseline policy on the same seeds, with bootstrap intervals over seeds."""
+    """Per-seed differences to a baseline policy on the same seeds: the mean, a bootstrap interval over
+    seeds and a p-value for "no difference" (McNemar's exact test for the yes/no metrics, with the counts of
+    seeds where only one of the two crashed; the paired bootstrap for the others)."""
     base = {r["seed"]: r for r in baseline}
-    out: dict[str, Any] = {}
-    for metric in (
-        "score",
-        "return",
-        "collision",
-        "at_fault_collision",
-        "mean_speed_mps",
-        "min_ttc_s",
-        "comfort_pct",
-    ):
-        diffs = np.array(
-            [float(r[metric]) - float(base[r["seed"]][metric]) for r in rows if r["seed"] in base]
-        )
+    shared = [r for r in rows if r["seed"] in base]
+    out: dict[str, Any] = {"seeds": len(shared)}
+    for metric in PAIRED_METRICS:
+        diffs = np.array([float(r[metric]) - float(base[r["seed"]][metric]) for r in shared])
+        low, high, p = paired_bootstrap(diffs, rng=rng)
         out[f"{metric}_diff"] = float(diffs.mean()) if len(diffs) else math.nan
-        out[f"{metric}_diff_ci"] = list(bootstrap_interval(diffs, rng=rng))
+        out[f"{metric}_diff_ci"] = [low, high]
+        if metric in BINARY_METRICS:
+            only_this = int(sum(bool(r[metric]) and not bool(base[r["seed"]][metric]) for r in shared))
+            only_base = int(sum(bool(base[r["seed"]][metric]) and not bool(r[metric]) for r in shared))
+            out[f"{metric}_only_this"], out[f"{metric}_only_base"] = only_this, only_base
+            p = mcnemar_p(only_this, only_base)
+        out[f"{metric}_diff_p"] = p
     return out
+
+
+def difficulty_buckets(parts: dict[str, list[dict[str, Any]]], by: Sequence[str]) -> list[dict[str, Any]]:
+    """Every policy's collision rate on seeds grouped by who crashes there, as the driving literature reports
+    by difficulty: one bucket per policy in `by` (the shared seeds where it crashes; buckets may overlap),
+    then the rest (the seeds where none of them does). Rates come with Wilson intervals."""
+    crashed = {label: {r["seed"]: bool(r["collision"]) for r in rows} for label, rows in parts.items()}
+    seeds = sorted(set.intersection(*(set(c) for c in crashed.values()))) if crashed else []
+    groups = [(f"seeds where {b} crashes", [s for s in seeds if crashed[b][s]]) for b in by]
+    groups.append(
+        ("the rest" if by else "all seeds", [s for s in seeds if not any(crashed[b][s] for b in by)])
+    )
+    buckets = []
+    for name, group in groups:
+        hits = {label: sum(crashed[label][s] for s in group) for label in parts}
+        buckets.append(
+            {
+                "bucket": name,
+                "seeds": len(group),
+                "collision_rate": {k: (v / len(group) if group else None) for k, v in hits.items()},
+                "collision_ci": {k: list(wilson_interval(v, len(group))) for k, v in hits.items()},
+            }
+        )
+    return buckets
 
 
 def summarize_report(
@@ -624,11 +662,14 @@ def summarize_report(
     parts: dict[str, dict[str, list[dict[str, Any]]]],
     config: MetricsConfig,
     seed: int = 0,
+    bucket_by: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """summary.json's content: `meta`, then per policy its pooled metrics and paired differences to the first.
+    """summary.json's content: `meta`, then per policy its pooled metrics and paired differences to the first,
+    and the collision rates by difficulty bucket.
 
     Args:
         parts: policy label -> mode ("counting" / "takeover") -> episode rows.
+        bucket_by: the policies whose crashes define the difficulty buckets (default: the first policy).
     """
     rng = np.random.default_rng(seed)
     labels = list(parts)
@@ -646,4 +687,11 @@ def summarize_report(
             summary["paired_vs"] = labels[0]
             summary.update({f"paired_{k}": v for k, v in paired_differences(main, base, rng).items()})
         policies[label] = summary
-    return {**meta, "policies": policies}
+    main_rows = {label: parts[label].get("counting") or parts[label]["takeover"] for label in labels}
+    by = list(labels[:1] if bucket_by is None else bucket_by)
+    unknown = [b for b in by if b not in parts]
+    if unknown:
+        raise ValueError(
+            f"no policy labelled {', '.join(unknown)} to bucket by: choose from {', '.join(labels)}"
+        )
+    return {**meta, "policies": policies, "buckets": difficulty_buckets(main_rows, by)}

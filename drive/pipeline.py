@@ -492,7 +492,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             out=runner.folder(name) / "report",
             n_workers=workers,
             progress=progress,
-            **config.eval,
+            **{"bucket_by": (specs[0], specs[1].split("=", 1)[0]), **config.eval},  # the expert's and BC's
         )
         inputs = [stage for stage in runner.keys if stage not in ("collect", "collect-continuous")]
         report = runner.stage(

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from drive.envs import traffic_settings
-from drive.metrics import HIGHER_IS_BETTER, MetricsConfig, summarize_report
+from drive.metrics import HIGHER_IS_BETTER, PAIRED_METRICS, MetricsConfig, summarize_report
 from drive.runs import open_run, read_json, write_json
 
 logger = logging.getLogger(__name__)
@@ -106,13 +106,36 @@ def _separation(values: dict[str, Any], base: dict[str, Any], key: str) -> str:
     return ""
 
 
-# Paired differences to the first policy shown in the reports.
-PAIRED = ("score", "return", "collision", "at_fault_collision", "mean_speed_mps", "min_ttc_s", "comfort_pct")
-
-
 def _paired_cell(values: dict[str, Any], metric: str) -> str:
     diff, ci = values.get(f"paired_{metric}_diff"), values.get(f"paired_{metric}_diff_ci") or [None, None]
-    return f"{_fmt(diff)} [{_fmt(ci[0])}, {_fmt(ci[1])}]"
+    p = values.get(f"paired_{metric}_diff_p")
+    return f"{_fmt(diff)} [{_fmt(ci[0])}, {_fmt(ci[1])}]" + (f" p={_fmt_p(p)}" if p is not None else "")
+
+
+def _fmt_p(p: float) -> str:
+    return "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
+PAIRED_NOTE = (
+    "mean difference [95% bootstrap interval over seeds] and the p-value of no difference: McNemar's exact "
+    "test for collisions (on the seeds where exactly one of the two crashed), the paired bootstrap otherwise"
+)
+
+
+def _bucket_rows(summary: dict[str, Any]) -> list[list[str]]:
+    """[bucket, seeds, one collision rate per policy] for each difficulty bucket."""
+    labels = list(summary["policies"])
+    rows = []
+    for bucket in summary.get("buckets", []):
+        cells = []
+        for label in labels:
+            rate, ci = bucket["collision_rate"][label], bucket["collision_ci"][label]
+            cells.append("–" if rate is None else f"{100 * rate:.1f}% [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]")
+        rows.append([bucket["bucket"], str(bucket["seeds"]), *cells])
+    return rows
+
+
+BUCKETS_NOTE = "Collision rate on the seeds grouped by who crashes there [95% Wilson interval]"
 
 
 def markdown_summary(summary: dict[str, Any]) -> str:
@@ -142,17 +165,26 @@ def markdown_summary(summary: dict[str, Any]) -> str:
     ]
     if len(labels) > 1:
         lines += [
-            f"Paired on the shared seeds, each policy minus {labels[0]} (mean difference [95% bootstrap interval]):",
+            f"Paired on the shared seeds, each policy minus {labels[0]}: {PAIRED_NOTE}.",
             "",
-            "| policy | " + " | ".join(PAIRED) + " |",
-            "|---|" + "---|" * len(PAIRED),
+            "| policy | " + " | ".join(PAIRED_METRICS) + " |",
+            "|---|" + "---|" * len(PAIRED_METRICS),
         ]
         for name in labels[1:]:
             values = summary["policies"][name]
             lines.append(
-                f"| {name} | " + " | ".join(_paired_cell(values, metric) for metric in PAIRED) + " |"
+                f"| {name} | " + " | ".join(_paired_cell(values, metric) for metric in PAIRED_METRICS) + " |"
             )
         lines.append("")
+    if summary.get("buckets"):
+        lines += [
+            f"{BUCKETS_NOTE}:",
+            "",
+            "| bucket | seeds | " + " | ".join(labels) + " |",
+            "|---|---|" + "---|" * len(labels),
+            *("| " + " | ".join(row) + " |" for row in _bucket_rows(summary)),
+            "",
+        ]
     lines += [f"Comfort: {COMFORT_NOTE}", ""]
     return "\n".join(lines)
 
@@ -286,6 +318,7 @@ on the same seed; takeover mode hands control to {esc(str(summary.get("fallback"
 <table id="comparison"><thead><tr><th>metric</th>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>
 <p>{esc(COMFORT_NOTE)}</p>
 {_paired_html(summary)}
+{_buckets_html(summary)}
 <h2>Metrics with intervals</h2><img alt="bar charts" src="data:image/png;base64,{_bar_charts(summary)}">
 <h2>Distributions over episodes</h2><img alt="distributions" src="data:image/png;base64,{_distributions(rows, labels)}">
 <h2>Time series</h2><p>The first seed of every policy (the same traffic), and each policy's worst episodes.</p>
@@ -308,16 +341,28 @@ def _paired_html(summary: dict[str, Any]) -> str:
     labels = list(summary["policies"])
     if len(labels) < 2:
         return ""
-    head = "".join(f"<th>{html.escape(m)}</th>" for m in PAIRED)
+    head = "".join(f"<th>{html.escape(m)}</th>" for m in PAIRED_METRICS)
     rows = "".join(
         f"<tr><th>{html.escape(n)}</th>"
-        + "".join(f"<td>{html.escape(_paired_cell(summary['policies'][n], m))}</td>" for m in PAIRED)
+        + "".join(f"<td>{html.escape(_paired_cell(summary['policies'][n], m))}</td>" for m in PAIRED_METRICS)
         + "</tr>"
         for n in labels[1:]
     )
     return (
-        f"<h2>Paired differences</h2><p>Each policy minus {html.escape(labels[0])} on the same seeds: mean "
-        f"[95% bootstrap interval].</p><table id='paired'><thead><tr><th>policy</th>{head}</tr></thead><tbody>{rows}</tbody></table>"
+        f"<h2>Paired differences</h2><p>Each policy minus {html.escape(labels[0])} on the same seeds: "
+        f"{html.escape(PAIRED_NOTE)}.</p><table id='paired'><thead><tr><th>policy</th>{head}</tr></thead><tbody>{rows}</tbody></table>"
+    )
+
+
+def _buckets_html(summary: dict[str, Any]) -> str:
+    rows = _bucket_rows(summary)
+    if not rows:
+        return ""
+    head = "".join(f"<th>{html.escape(n)}</th>" for n in ("bucket", "seeds", *summary["policies"]))
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
+    return (
+        f"<h2>By difficulty</h2><p>{html.escape(BUCKETS_NOTE)}.</p>"
+        f"<table id='buckets'><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
     )
 
 
@@ -341,9 +386,15 @@ class ReportError(ValueError):
 
 
 def compare_reports(
-    folders: list[Path], out: Path, *, overwrite: bool = False, across_action_kinds: bool = False
+    folders: list[Path],
+    out: Path,
+    *,
+    overwrite: bool = False,
+    across_action_kinds: bool = False,
+    bucket_by: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-    """Merge earlier evaluations on the same scenario and seeds into one report at `out`.
+    """Merge earlier evaluations on the same scenario and seeds into one report at `out`; `bucket_by` names
+    the policies whose crashes make the difficulty buckets (default: the first policy).
 
     With `across_action_kinds`, reports whose policies act differently (meta-actions and continuous control)
     merge too, as long as the traffic, the seeds and the thresholds are the same.
@@ -423,7 +474,10 @@ def compare_reports(
         k: tuple(v) if isinstance(v, list) else v for k, v in first["metrics_config"].items()
     }
     metrics = MetricsConfig(**thresholds)
-    summary = summarize_report(meta, parts, metrics)
+    try:
+        summary = summarize_report(meta, parts, metrics, bucket_by=bucket_by or None)
+    except ValueError as error:
+        raise ReportError(f"--bucket-by: {error}") from None
     rows = [r for modes in parts.values() for mode_rows in modes.values() for r in mode_rows]
     write_report(work, summary, rows, videos)
     run.finish()

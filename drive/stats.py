@@ -28,3 +28,29 @@ def bootstrap_interval(
     means = values[rng.integers(0, len(values), size=(n_resamples, len(values)))].mean(axis=1)
     alpha = (1 - confidence) / 2
     return float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha))
+
+
+def paired_bootstrap(
+    differences: np.ndarray, *, rng: np.random.Generator, n_resamples: int = 2000, confidence: float = 0.95
+) -> tuple[float, float, float]:
+    """Percentile bootstrap interval of a mean paired difference (per-seed differences between two policies
+    on the same seeds) and its two-sided p-value for "no difference": twice the share of resampled means on
+    the far side of zero, at most 1."""
+    differences = np.asarray(differences, dtype=float)
+    if len(differences) == 0:
+        return math.nan, math.nan, math.nan
+    means = differences[rng.integers(0, len(differences), size=(n_resamples, len(differences)))].mean(axis=1)
+    alpha = (1 - confidence) / 2
+    p = min(1.0, 2 * min(float(np.mean(means <= 0)), float(np.mean(means >= 0))))
+    return float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha)), p
+
+
+def mcnemar_p(only_first: int, only_second: int) -> float:
+    """Exact two-sided McNemar test of paired yes/no outcomes (did the policy crash on this seed): the
+    binomial test of `only_first` (seeds where only the first policy's outcome is yes) out of the discordant
+    seeds at 1/2, as statsmodels' `mcnemar(exact=True)` computes it. 1 when no seed is discordant."""
+    n = only_first + only_second
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(only_first, only_second) + 1))
+    return min(1.0, 2 * tail / 2**n)

@@ -278,3 +278,73 @@ def test_ttc_equals_projecting_every_pair():
     expected = _ttc_of_every_pair(frames, config)
     assert 0.05 < np.isfinite(expected).mean() < 0.95  # both kinds of frame are well represented
     assert np.array_equal(time_to_collision(frames, config), expected)
+
+
+@pytest.mark.parametrize(
+    "only_first, only_second, p",
+    [
+        (1, 9, 22 / 1024),  # statsmodels mcnemar(exact=True): 2 * binom.cdf(1, 10, 0.5)
+        (5, 5, 1.0),
+        (0, 0, 1.0),
+        (0, 12, 2 / 4096),
+        (
+            30,
+            45,
+            2
+            * sum(math.exp(math.lgamma(76) - math.lgamma(k + 1) - math.lgamma(76 - k)) for k in range(31))
+            / 2**75,
+        ),
+    ],
+)
+def test_mcnemars_exact_test_matches_the_binomial_tail(only_first, only_second, p):
+    from drive.stats import mcnemar_p
+
+    assert mcnemar_p(only_first, only_second) == pytest.approx(p, rel=1e-12)
+    assert mcnemar_p(only_second, only_first) == pytest.approx(p, rel=1e-12)
+
+
+def test_the_paired_bootstrap_tells_a_real_difference_from_noise():
+    from drive.stats import paired_bootstrap
+
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0.0, 1.0, 2000)
+    low, high, p_shifted = paired_bootstrap(noise + 0.2, rng=rng)
+    assert 0.1 < low < 0.2 < high < 0.3 and p_shifted < 0.001
+    low, high, p_none = paired_bootstrap(noise - noise.mean(), rng=rng)
+    assert low < 0 < high and p_none > 0.5
+
+
+def test_paired_differences_count_the_seeds_where_only_one_crashed():
+    from drive.metrics import paired_differences
+
+    def rows(crashes):
+        return [
+            {"seed": s, "collision": c, "at_fault_collision": c, "score": 1.0 - c, "return": 10.0 - c,
+             "mean_speed_mps": 25.0, "min_ttc_s": 3.0, "comfort_pct": 100.0}
+            for s, c in enumerate(crashes)
+        ]  # fmt: skip
+
+    base = rows([0] * 40 + [1] * 2 + [0] * 8)
+    this = rows([0] * 40 + [0] * 2 + [1] * 8)
+    out = paired_differences(this, base, np.random.default_rng(0))
+    assert (out["collision_only_this"], out["collision_only_base"]) == (8, 2)
+    assert out["collision_diff"] == pytest.approx(6 / 50)
+    assert out["collision_diff_p"] == pytest.approx(2 * (1 + 10 + 45) / 1024)
+    assert out["seeds"] == 50
+
+
+def test_difficulty_buckets_give_each_policys_rate_where_the_expert_or_bc_crashes():
+    from drive.metrics import difficulty_buckets
+
+    crashes = {
+        "rule": [1, 0, 0, 0, 0, 0, 0, 0],
+        "bc": [1, 1, 1, 0, 0, 0, 0, 0],
+        "ppo": [0, 1, 0, 0, 0, 0, 0, 1],
+    }
+    parts = {k: [{"seed": s, "collision": c} for s, c in enumerate(v)] for k, v in crashes.items()}
+    buckets = {b["bucket"]: b for b in difficulty_buckets(parts, ["rule", "bc"])}
+    assert buckets["seeds where rule crashes"]["seeds"] == 1
+    assert buckets["seeds where bc crashes"]["collision_rate"] == {"rule": 1 / 3, "bc": 1.0, "ppo": 1 / 3}
+    rest = buckets["the rest"]
+    assert rest["seeds"] == 5 and rest["collision_rate"]["ppo"] == pytest.approx(1 / 5)
+    assert rest["collision_rate"]["rule"] == 0.0
