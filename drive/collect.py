@@ -63,7 +63,7 @@ class CollectConfig:
     """Add the missing episodes to an existing dataset, skipping seeds already recorded."""
     overwrite: bool = False
     """Delete an existing dataset at `out` first."""
-    commit_every: int = 25
+    commit_every: int = 100
     """Episodes per crash-safe commit: a killed run loses at most the episodes since the last one."""
     progress: bool = True
     """Show a progress bar."""

@@ -299,8 +299,32 @@ def write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task:
     """Append `episodes` to the dataset at `path` (created if missing) as one crash-safe commit."""
     if not episodes:
         return
-    with _no_progress_bars():
+    with _no_progress_bars(), _lean_writes(spec):
         _write_episodes(path, spec, episodes, task)
+
+
+@contextlib.contextmanager
+def _lean_writes(spec: DatasetSpec):
+    """Two steps LeRobot's writer takes for every episode that change nothing in the files written, skipped:
+    it embeds image bytes row by row whether or not the episode has images (two fifths of a kinematics
+    dataset's writing time), and `datasets` hashes each episode's whole table with dill for a fingerprint,
+    which names cache files that writing never reuses (a random fingerprint names them as well)."""
+    import importlib
+
+    from lerobot.datasets import dataset_writer
+
+    # By module name: a type checker run from the project's root takes its datasets/ folder for the library.
+    arrow_dataset: Any = importlib.import_module("datasets.arrow_dataset")
+    generate_random_fingerprint = importlib.import_module("datasets.fingerprint").generate_random_fingerprint
+
+    embed, fingerprint = dataset_writer.embed_images, arrow_dataset.generate_fingerprint
+    if spec.image_shape is None:
+        dataset_writer.embed_images = lambda dataset: dataset
+    arrow_dataset.generate_fingerprint = lambda dataset: generate_random_fingerprint()
+    try:
+        yield
+    finally:
+        dataset_writer.embed_images, arrow_dataset.generate_fingerprint = embed, fingerprint
 
 
 def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task: str) -> None:
