@@ -25,6 +25,7 @@ from drive.envs import ActionKind, ObservationKind, ScenarioConfig
 from drive.rollout import ExpertSource
 from drive.runs import install, provenance, read_json, write_atomically, write_json
 from drive.seeding import global_generators_kept
+from drive.sim.frames import lockstep_of
 
 logger = logging.getLogger(__name__)
 
@@ -512,9 +513,9 @@ class PolicySource:
         model = _loaded.get(self.path)
         if model is None:
             model = _loaded[self.path] = load_model(Path(self.path))
-        lockstep = getattr(env.unwrapped, "lockstep", None)
+        lockstep = lockstep_of(env)
         if lockstep is not None:  # one env of a batched rollout: one forward pass per step for all
-            return lockstep.predictor(model, env.unwrapped)
+            return lockstep.predictor(model, env, predict_rows)
         return BlockPredictor(model)
 
 

@@ -1,8 +1,10 @@
-"""The one episode loop, and the engine that runs whole episodes in worker processes.
+"""The one episode loop, batched rollouts, and the engine that runs whole episodes in worker processes.
 
 `run_episode` drives any SB3-style predictor (expert or learned policy) through one seeded episode and
-returns a validated `Episode`. `run_episodes` runs many seeds on N processes, one whole episode per task
-(no per-step messaging), and yields them in seed order, so results do not depend on the worker count.
+returns a validated `Episode`. On the batched core, `run_episodes` steps many episodes in lockstep (the same
+loop, one per env, and one policy forward pass per step for all); elsewhere one at a time. It runs many seeds
+on N processes, whole episodes per task (no per-step messaging), and yields them in seed order, so results
+do not depend on the worker or env count.
 """
 
 from __future__ import annotations
@@ -278,17 +280,16 @@ class Lockstep:
         """This step's observation of each env (None where no episode runs)."""
         self._rows, self._actions = rows, {}
 
-    def predictor(self, model: Any, view: Any) -> LockstepPredictor:
-        """`model` driving the env that `view` (a `drive.sim.batch.env.EnvView`) shows."""
-        return LockstepPredictor(self, model, view.e)
+    def predictor(self, model: Any, env: Any, predict_rows: Callable) -> LockstepPredictor:
+        """`model` driving `env` (one of the rollout's `EnvView`s); `predict_rows(model, observations)` gives
+        the actions of a batch of observations."""
+        return LockstepPredictor(self, model, env.e, predict_rows)
 
-    def action(self, model: Any, e: int, observation: Any) -> np.ndarray:
+    def action(self, model: Any, e: int, observation: Any, predict_rows: Callable) -> np.ndarray:
         if self._rows[e] is not observation:
             raise ValueError("in a batched rollout a policy acts on its env's observation of the step only")
         actions = self._actions.get(id(model))
         if actions is None:
-            from drive.policies import predict_rows
-
             active = [i for i, row in enumerate(self._rows) if row is not None]
             rows = predict_rows(model, np.stack([self._rows[i] for i in active]))
             actions = self._actions[id(model)] = dict(zip(active, rows, strict=True))
@@ -299,15 +300,15 @@ class LockstepPredictor:
     """A saved policy driving env `e` of a batched rollout: SB3's `predict`, answered from the step's one
     forward pass over every env (deterministic actions; drive evaluates and labels with those)."""
 
-    def __init__(self, lockstep: Lockstep, model: Any, e: int) -> None:
-        self.lockstep, self.model, self.e = lockstep, model, e
+    def __init__(self, lockstep: Lockstep, model: Any, e: int, predict_rows: Callable) -> None:
+        self.lockstep, self.model, self.e, self.predict_rows = lockstep, model, e, predict_rows
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ) -> tuple[np.ndarray, Any]:
         if not deterministic:
             raise ValueError("a batched rollout drives saved policies deterministically")
-        return self.lockstep.action(self.model, self.e, observation), state
+        return self.lockstep.action(self.model, self.e, observation, self.predict_rows), state
 
 
 def _run_lockstep(

@@ -431,3 +431,11 @@ def test_what_the_batched_core_does_not_run_says_that_the_exact_core_does(tmp_pa
         result = drive(*command, "--out", tmp_path / "d")
         assert result.returncode == 2 and message in one_line(result), (command, result.stderr)
         assert not (tmp_path / "d").exists()
+
+
+def test_a_bucket_naming_no_policy_is_one_line(tmp_path):
+    result = drive(
+        "eval", *TINY, "--policy", "rule", "--bucket-by", "bc", "--episodes", "1", "--out", tmp_path / "r"
+    )
+    assert result.returncode == 2 and "--bucket-by bc names no policy" in one_line(result), result.stderr
+    assert not (tmp_path / "r").exists()

@@ -93,6 +93,29 @@ def test_same_command_twice_gives_identical_frames_and_workers_do_not_matter(tmp
     assert frames_digest(a) == frames_digest(b)
 
 
+def test_the_default_core_gives_the_exact_cores_datasets_and_the_planner_its_simulator(tmp_path):
+    """Left to choose, collect runs on the batched core and writes the exact core's dataset; an expert that
+    reads highway-env's simulator gets the exact core without being asked."""
+    default, exact = tmp_path / "default", tmp_path / "exact"
+    run("collect", "--episodes", "3", "--out", str(default), *TINY)
+    run("collect", "--episodes", "3", "--out", str(exact), "--sim", "fast", *TINY)
+    assert frames_digest(default) == frames_digest(exact)
+    planner = tmp_path / "planner"
+    run(
+        "collect",
+        "--expert",
+        "planner",
+        "--episodes",
+        "1",
+        "--out",
+        str(planner),
+        *TINY[:2],
+        "--duration",
+        "2",
+    )
+    assert "episodes    1" in run("dataset", "info", str(planner)).stdout
+
+
 def test_resumed_dataset_equals_one_collected_in_one_go(tmp_path):
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     run("collect", "--episodes", "3", "--out", str(whole), *TINY)

@@ -95,3 +95,15 @@ def test_image_observation_shows_the_road(driver, monkeypatch):
     obs, *_ = env.step(1)
     env.close()
     assert obs.dtype == np.uint8 and obs.std() > 10, "image observation is blank"
+
+
+def test_the_default_core_is_the_batched_one_where_it_is_exact():
+    """`sim="auto"` settles on the batched core for the highway scenarios' kinematics observation and on
+    the exact core elsewhere (merge, images, which the batched core approximates); asking names either."""
+    assert ScenarioConfig().sim == "batch"
+    assert ScenarioConfig(name="highway", action="continuous").sim == "batch"
+    assert ScenarioConfig(name="merge").sim == "fast"
+    assert ScenarioConfig(observation="image").sim == "fast"
+    assert ScenarioConfig(observation="image", sim="batch").sim == "batch"
+    assert ScenarioConfig(sim="fast").sim == "fast"
+    assert ScenarioConfig() == ScenarioConfig(sim="fast")  # the cores simulate the same world

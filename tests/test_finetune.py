@@ -146,7 +146,10 @@ def test_rl_episodes_come_from_the_rl_seeds_and_a_resumed_run_takes_new_ones(pol
 
     monkeypatch.setattr(module, "make_env", recording_make_env)
     monkeypatch.setattr(module, "_evaluate_now", killed_after_step_64)
-    config = _small(algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo")
+    # On the exact core, whose envs SB3 builds and reseeds one by one (the batched core trains alike, tested).
+    config = _small(
+        algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo", scenario=TINY.replace(sim="fast")
+    )
     with pytest.raises(RuntimeError, match="killed"):
         finetune(config)
     before = list(seeds)

@@ -35,6 +35,11 @@ CHANGED_BY_DESIGN: dict[str, str] = {
         "dataset, DAgger figure and evaluation is unchanged"
     ),
     "ego.on_road of every dataset": "unchanged: the corner test agrees with highway-env's flag on these episodes",
+    "eval/summary/*/paired_*_diff_p, paired_*_only_this, paired_*_only_base, paired_seeds": (
+        "added: p-values of the paired differences (McNemar's exact test for collisions, the paired bootstrap "
+        "otherwise) and the counts behind them; every figure of the chain is unchanged, with every stage now "
+        "on the batched core by default"
+    ),
 }
 
 

@@ -93,7 +93,7 @@ def test_the_fast_classes_are_the_ones_simulating():
     from drive.sim.road import FastRoad
     from drive.sim.vehicles import FastIDMVehicle, FastMDPVehicle
 
-    fast = make_env(ScenarioConfig(name="highway-fast")).unwrapped
+    fast = make_env(ScenarioConfig(name="highway-fast", sim="fast")).unwrapped
     assert type(fast.road) is FastRoad and type(fast.vehicle) is FastMDPVehicle
     assert {type(v) for v in fast.road.vehicles if v is not fast.vehicle} == {FastIDMVehicle}
     stock = make_env(ScenarioConfig(name="highway-fast", sim="stock")).unwrapped
@@ -103,7 +103,7 @@ def test_the_fast_classes_are_the_ones_simulating():
 def test_neighbour_search_breaks_ties_as_stock_does():
     from highway_env.road.road import Road
 
-    env = make_env(ScenarioConfig(name="highway-fast")).unwrapped
+    env = make_env(ScenarioConfig(name="highway-fast", sim="fast")).unwrapped
     road = env.road
     # Line vehicles up in threes at identical positions: every search meets ties ahead and behind.
     for k, vehicle in enumerate(road.vehicles):
@@ -123,7 +123,7 @@ def test_collision_pruning_discards_only_pairs_stock_leaves_alone():
 
     from drive.sim.road import surely_apart
 
-    road = make_env(ScenarioConfig(name="highway-fast")).unwrapped.road
+    road = make_env(ScenarioConfig(name="highway-fast", sim="fast")).unwrapped.road
     rng = np.random.default_rng(0)
     dt = 1 / 5
     # Pairs a few metres apart, at any heading and speed: many touch, many nearly do, many are apart.

@@ -117,6 +117,12 @@ def hook_road_step(road: Any, after: Callable[[float], None]) -> None:
     road.step = types.MethodType(step_then_call, road)
 
 
+def lockstep_of(env: Any) -> Any:
+    """What the batched rollout stepping `env` shares between its envs (`drive.rollout.Lockstep`: one policy
+    forward pass per step for all), or None for an env stepped on its own."""
+    return getattr(env.unwrapped, "lockstep", None)
+
+
 def frame_recorder(env: Any, render: bool = False) -> Any:
     """A recorder of `env`'s frames: the core's own where it has one (the batched core's envs in a batched
     rollout, which records the same rows from arrays), else a `FrameRecorder`."""
