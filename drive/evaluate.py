@@ -169,6 +169,7 @@ def _episodes(
     desc: str,
     scenario: ScenarioConfig | None = None,
     supervisor: Any = None,
+    summarize: Any = None,
 ) -> Iterator[Episode]:
     bar = tqdm(total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True)
     try:
@@ -182,6 +183,7 @@ def _episodes(
             on_episode=lambda _: bar.update(1),
             backend=config.backend,
             ray_address=config.ray_address,
+            summarize=summarize,
         )
     finally:
         bar.close()
@@ -230,23 +232,24 @@ def _evaluate_part(
     supervisor = TakeoverSource(config.fallback, config.metrics) if mode == "takeover" else None
     rows: list[dict[str, Any]] = []
     worst: list[tuple[float, int, Episode]] = []  # max-heap on badness via negative score
-    duration_s = config.scenario.episode_duration_s
-    for episode in _episodes(config, PolicySource(spec), seeds, f"{label} ({mode})", supervisor=supervisor):
-        row = episode_metrics(
-            episode.frames,
-            episode.frame_dt_s,
-            episode_duration_s=duration_s,
-            episode_return=episode.episode_return,
-            reference_distance_m=references.get(episode.seed),
-            config=config.metrics,
-        )
+    # The metrics are computed where each episode ran, beside the simulation (in the workers).
+    summarize = functools.partial(
+        _metrics_row,
+        duration_s=config.scenario.episode_duration_s,
+        references=references,
+        config=config.metrics,
+    )
+    episodes = _episodes(
+        config, PolicySource(spec), seeds, f"{label} ({mode})", supervisor=supervisor, summarize=summarize
+    )
+    for episode in episodes:
         row = {
             "policy": label,
             "mode": mode,
             "seed": episode.seed,
             "steps": len(episode),
             "fallback_share": float(episode.fallback_acted.mean()),
-            **row,
+            **episode.summary,
         }
         rows.append(row)
         if mode == "counting":
@@ -259,6 +262,19 @@ def _evaluate_part(
         _save_frames(work / "frames" / f"{label}-{episode.seed}.npz", episode, config.metrics)
     write_json(part, rows)
     return rows
+
+
+def _metrics_row(
+    episode: Episode, *, duration_s: float | None, references: dict[int, float], config: MetricsConfig
+) -> dict[str, Any]:
+    return episode_metrics(
+        episode.frames,
+        episode.frame_dt_s,
+        episode_duration_s=duration_s,
+        episode_return=episode.episode_return,
+        reference_distance_m=references.get(episode.seed),
+        config=config,
+    )
 
 
 def _save_frames(path: Path, episode: Episode, metrics: MetricsConfig) -> None:

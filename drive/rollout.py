@@ -14,7 +14,7 @@ import math
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal, Protocol, TypedDict
 
 import gymnasium as gym
@@ -26,6 +26,7 @@ from drive.sim.frames import ego_state, frame_recorder, step_periods
 logger = logging.getLogger(__name__)
 
 Backend = Literal["local", "ray"]
+Summarize = Callable[["Episode"], dict[str, Any]]
 
 # Ego signals recorded at every policy step, with their units.
 EGO_SIGNALS: dict[str, str] = {
@@ -72,6 +73,7 @@ class Episode:
         frame_dt_s: seconds between recorded frames.
         images: (H, W, 3) uint8 rendered image of every simulation frame, when the episode was rendered.
         extras: per-step arrays a predictor reported through `episode_extras()` (DAgger's labels), plus scalars.
+        summary: what `run_episodes`' `summarize` made of the episode, in the process that ran it.
     """
 
     seed: int
@@ -86,6 +88,7 @@ class Episode:
     frame_dt_s: float
     extras: StepExtras = field(default_factory=dict)  # type: ignore[assignment]
     images: tuple[np.ndarray, ...] = ()
+    summary: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.actions)
@@ -476,13 +479,14 @@ def _renderable(scenario: ScenarioConfig, render: bool) -> ScenarioConfig:
     return scenario.replace(sim="fast") if render and scenario.sim == "batch" else scenario
 
 
-def _init_worker(scenario: ScenarioConfig, render: bool, num_envs: int) -> None:
+def _init_worker(scenario: ScenarioConfig, render: bool, num_envs: int, summarize: Summarize | None) -> None:
     # One thread per worker: N workers on N cores, and no oversubscription when a worker runs torch.
     os.environ["OMP_NUM_THREADS"] = "1"
     import drive  # noqa: F401  (registers the gymnasium ids in a spawned process)
 
     _worker_env["scenario"] = scenario
     _worker_env["num_envs"] = num_envs
+    _worker_env["summarize"] = summarize
     if not _lockstep(scenario, render):
         _worker_env["env"] = _make_env(_renderable(scenario, render), render)
 
@@ -499,21 +503,33 @@ def _run_one(env: gym.Env, scenario: ScenarioConfig, task: tuple[Any, Any, bool,
     )
 
 
-def _run_chunk(scenario: ScenarioConfig, env: gym.Env | None, num_envs: int, chunk: list) -> list[Episode]:
-    if env is None:
-        return list(_run_lockstep(scenario, chunk, num_envs))
-    return [_run_one(env, scenario, task) for task in chunk]
+def _summarized(episode: Episode, summarize: Summarize | None) -> Episode:
+    return replace(episode, summary=summarize(episode)) if summarize else episode
+
+
+def _run_chunk(
+    scenario: ScenarioConfig, env: gym.Env | None, num_envs: int, chunk: list, summarize: Summarize | None
+) -> list[Episode]:
+    episodes = (
+        list(_run_lockstep(scenario, chunk, num_envs))
+        if env is None
+        else [_run_one(env, scenario, task) for task in chunk]
+    )
+    return [_summarized(episode, summarize) for episode in episodes]
 
 
 def _run_in_worker(chunk: list) -> list[Episode]:
-    return _run_chunk(_worker_env["scenario"], _worker_env.get("env"), _worker_env["num_envs"], chunk)
+    w = _worker_env
+    return _run_chunk(w["scenario"], w.get("env"), w["num_envs"], chunk, w["summarize"])
 
 
 class _RayWorker:
     """One Ray actor: an environment (or a batch of them) kept across tasks, like a local worker process."""
 
-    def __init__(self, scenario: ScenarioConfig, render: bool, num_envs: int) -> None:
-        _init_worker(scenario, render, num_envs)
+    def __init__(
+        self, scenario: ScenarioConfig, render: bool, num_envs: int, summarize: Summarize | None
+    ) -> None:
+        _init_worker(scenario, render, num_envs, summarize)
 
     def run(self, chunk: list) -> list[Episode]:
         return _run_in_worker(chunk)
@@ -526,6 +542,7 @@ def _ray_chunks(
     address: str | None,
     render: bool,
     num_envs: int,
+    summarize: Summarize | None,
 ) -> Iterator[list[Episode]]:
     try:
         import ray
@@ -543,7 +560,10 @@ def _ray_chunks(
             log_to_driver=False,
             logging_level=logging.WARNING,
         )
-    actors = [ray.remote(num_cpus=1)(_RayWorker).remote(scenario, render, num_envs) for _ in range(n_workers)]
+    actors = [
+        ray.remote(num_cpus=1)(_RayWorker).remote(scenario, render, num_envs, summarize)
+        for _ in range(n_workers)
+    ]
     try:
         yield from ActorPool(actors).map(lambda actor, chunk: actor.run.remote(chunk), chunks)  # in order
     finally:
@@ -564,6 +584,7 @@ def run_episodes(
     backend: Backend = "local",
     ray_address: str | None = None,
     render: bool = False,
+    summarize: Summarize | None = None,
 ) -> Iterator[Episode]:
     """Run one episode per seed and yield them in seed order.
 
@@ -585,6 +606,8 @@ def run_episodes(
         ray_address: Ray cluster to join (e.g. "ray://head:10001" or "auto"); None starts a local instance.
         render: keep every simulation frame's image in `Episode.images` (for videos); the batched core
             does not render, so these episodes run on the exact core, which gives the same ones.
+        summarize: picklable function of an episode, run where the episode ran (in the workers, beside
+            the simulation); its result lands in `Episode.summary`.
     """
     if n_workers < 1 or num_envs < 1:
         raise ValueError(f"{n_workers} workers of {num_envs} envs: use at least 1 of each")
@@ -596,12 +619,12 @@ def run_episodes(
     chunks = [tasks[i : i + size] for i in range(0, len(tasks), size)]
     if backend == "ray":
         results: Iterator[list[Episode]] = _ray_chunks(
-            scenario, chunks, n_workers, ray_address, render, num_envs
+            scenario, chunks, n_workers, ray_address, render, num_envs, summarize
         )
     elif n_workers == 1 or len(chunks) <= 1:
-        results = _local_chunks(scenario, tasks, lockstep, render, num_envs)
+        results = _local_chunks(scenario, tasks, lockstep, render, num_envs, summarize)
     else:
-        results = _pool_chunks(scenario, chunks, n_workers, render, num_envs)
+        results = _pool_chunks(scenario, chunks, n_workers, render, num_envs, summarize)
     for chunk in results:
         for episode in chunk:
             if on_episode:
@@ -610,24 +633,34 @@ def run_episodes(
 
 
 def _local_chunks(
-    scenario: ScenarioConfig, tasks: list, lockstep: bool, render: bool, num_envs: int
+    scenario: ScenarioConfig,
+    tasks: list,
+    lockstep: bool,
+    render: bool,
+    num_envs: int,
+    summarize: Summarize | None,
 ) -> Iterator[list[Episode]]:
     if lockstep:
         for episode in _run_lockstep(scenario, tasks, num_envs):
-            yield [episode]
+            yield [_summarized(episode, summarize)]
         return
     env = _make_env(scenario, render)
     try:
         for task in tasks:
-            yield [_run_one(env, scenario, task)]
+            yield [_summarized(_run_one(env, scenario, task), summarize)]
     finally:
         env.close()
 
 
 def _pool_chunks(
-    scenario: ScenarioConfig, chunks: list[list], n_workers: int, render: bool, num_envs: int
+    scenario: ScenarioConfig,
+    chunks: list[list],
+    n_workers: int,
+    render: bool,
+    num_envs: int,
+    summarize: Summarize | None,
 ) -> Iterator[list[Episode]]:
     context = mp.get_context("spawn")  # no inherited torch/threads state; identical in every worker
-    initargs = (scenario, render, num_envs)
+    initargs = (scenario, render, num_envs, summarize)
     with context.Pool(n_workers, initializer=_init_worker, initargs=initargs) as pool:
         yield from pool.imap(_run_in_worker, chunks, chunksize=1)
