@@ -360,3 +360,23 @@ def test_a_policy_acts_alike_alone_and_in_a_batch():
     shuffled = np.random.default_rng(1).permutation(len(rows))
     assert np.array_equal(together, alone)
     assert np.array_equal(predict_rows(model, rows[shuffled]), together[shuffled])
+
+
+def test_a_hooked_recorder_sees_every_frame_even_when_nothing_reads_the_env_between_steps():
+    """A `FrameRecorder` on the batched env records each replayed frame, not the step's last one, however
+    the driver reads (here: not at all) between steps."""
+    from drive.sim.frames import FrameRecorder
+
+    records = []
+    for sim in ("fast", "batch"):
+        env = make_env(ScenarioConfig(sim=sim))
+        env.reset(seed=4)
+        recorder = FrameRecorder()
+        recorder.start(env)
+        for action in (3, 3, 0, 1, 2, 4):
+            env.step(action)
+        records.append(recorder.arrays())
+    exact, batched = records
+    assert len(exact["t_s"]) == 31
+    for name in exact:
+        assert np.array_equal(exact[name], batched[name], equal_nan=True), name

@@ -157,6 +157,7 @@ class EnvView:
             self.recorder.add_step()
         road = self._road
         if road is not None and road.hooked:
+            self._stale = False  # the replay points the views at each frame in turn; reads must not refresh
             for frame in self.core.trace[self.e]:
                 road.show(frame)
                 road.step(self.core.dt)
