@@ -393,7 +393,7 @@ def load_model(path: Path, device: str = "cpu", *, env: Any = None) -> Any:
     raise PolicyError(f"{zip_path} could not be opened ({'; '.join(errors)})")
 
 
-PREDICT_BLOCK = 64
+PREDICT_BLOCK = 16
 """Rows per forward pass of a saved policy when drive drives it. BLAS kernels sum in an order that depends
 on a matrix's shape, so one fixed shape makes each observation's action bitwise the same whatever
 observations share its batch: one env or hundreds in lockstep, as same seed, same result needs."""

@@ -354,7 +354,7 @@ def test_a_policy_acts_alike_alone_and_in_a_batch():
     observations = [venv.reset(seed=0)[0]]
     for _ in range(2):
         observations.append(venv.step(np.random.default_rng(0).integers(0, 5, 70))[0])
-    rows = np.concatenate(observations)  # 210 rows: three full blocks and a padded one
+    rows = np.concatenate(observations)  # 210 rows: full blocks and a padded one
     together = predict_rows(model, rows)
     alone = np.array([BlockPredictor(model).predict(row)[0] for row in rows])
     shuffled = np.random.default_rng(1).permutation(len(rows))
