@@ -18,7 +18,7 @@ import numpy as np
 
 from drive.sim.batch import dynamics
 from drive.sim.batch.core import FEATURES, BatchCore
-from drive.sim.batch.frames import Lanes, TraceRecorder, ego_state
+from drive.sim.batch.frames import Lanes, TraceRecorder, ego_state, env_state
 
 
 def spaces_of(config: dict[str, Any]) -> tuple[gym.Space, gym.Space]:
@@ -68,9 +68,7 @@ class RoadView:
         """Point the views at the env's current state, or at one traced frame (vehicles x 6)."""
         core, e = self.core, self.e
         if state is None:
-            state = np.stack(
-                [core.x[e], core.y[e], core.heading[e], core.speed[e], core.lane[e], core.crashed[e]], axis=1
-            )
+            state = env_state(core, e)
         for vehicle, (x, y, heading, speed, lane, crashed) in zip(
             self.vehicles, state.tolist(), strict=False
         ):

@@ -76,7 +76,7 @@ def ego_state(core: Any, e: int, lanes: Lanes) -> dict[str, float]:
     }
 
 
-def _state(core: Any, e: int) -> np.ndarray:
+def env_state(core: Any, e: int) -> np.ndarray:
     """Env e's vehicles now, as one traced frame (vehicles, 6: x, y, heading, speed, lane, crashed)."""
     columns = (core.x, core.y, core.heading, core.speed, core.lane, core.crashed)
     return np.stack([column[e] for column in columns], axis=1).astype(float)
@@ -95,7 +95,7 @@ class TraceRecorder:
     def start(self, env: Any = None) -> None:
         """Begin the episode's recording (`env`, for FrameRecorder's signature, is the view it records)."""
         self.view.recorder = self
-        self._pending = [_state(self.core, self.e)[None]]
+        self._pending = [env_state(self.core, self.e)[None]]
         self._targets = [self._target(1)]
         self._blocks: list[dict[str, np.ndarray]] = []
         self._last: tuple[float, float] | None = None  # (t, longitudinal) of the last computed frame
