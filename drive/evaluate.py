@@ -132,23 +132,30 @@ class EvalResult:
     summary: dict[str, Any]
 
 
-@dataclass(frozen=True)
 class TakeoverSupervisor:
-    """The safety driver of takeover mode: on a trigger, `fallback` drives for `hold_s`."""
+    """The safety driver of takeover mode: on a trigger, `fallback` drives for `hold_s`. One per episode."""
 
-    fallback: Any
-    hold_s: float
-    config: MetricsConfig
     # Triggers look back at most this far (stall needs 5 s, lane keeping 3 s, erratic lateral 10 s).
-    lookback_s: float = 12.0
+    lookback_s = 12.0
+
+    def __init__(self, fallback: Any, hold_s: float, config: MetricsConfig) -> None:
+        self.fallback, self.hold_s, self.config = fallback, hold_s, config
+        # A frame's time to collision depends on that frame alone and recorded frames do not change, so each
+        # is computed once, not again at every step whose look-back window holds it.
+        self._ttc = np.empty(0)
 
     def triggered(self, frames: dict[str, np.ndarray], dt_s: float, since_frame: int) -> bool:
-        if since_frame >= len(frames["t_s"]):
+        n_frames = len(frames["t_s"])
+        if since_frame >= n_frames:
             return False
         start = max(0, since_frame - int(self.lookback_s / dt_s))
+        if len(self._ttc) < n_frames:
+            new = {name: values[len(self._ttc) :] for name, values in frames.items()}
+            self._ttc = np.concatenate([self._ttc, time_to_collision(new, self.config)])
         window = {name: values[start:] for name, values in frames.items()}
         since_t = frames["t_s"][since_frame]
-        return any(t >= since_t for t, _ in autonomy_triggers(window, dt_s, self.config))
+        triggers = autonomy_triggers(window, dt_s, self.config, ttc=self._ttc[start:n_frames])
+        return any(t >= since_t for t, _ in triggers)
 
 
 @dataclass(frozen=True)
