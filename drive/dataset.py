@@ -1,7 +1,9 @@
 """Demonstration datasets in LeRobot's v3 format; the only module that talks to LeRobot's API.
 
-Writes go through `LeRobotDataset.create` / `.resume` / `.finalize`. LeRobot only writes episode
-metadata at `finalize()`, so a writer killed mid-way leaves a dataset that does not load. drive commits
+Image datasets are written through `LeRobotDataset.create` / `.resume` / `.finalize`, frame by frame;
+image-free ones by `_append_arrays`, which writes the files LeRobot's writer would (the tests compare them
+bit for bit) a commit at a time, with LeRobot's own functions for its metadata and statistics. LeRobot only
+writes episode metadata at `finalize()`, so a writer killed mid-way leaves a dataset that does not load. drive commits
 in batches instead: each batch is written into a staging copy of the dataset (immutable data files are
 hard links, the small mutable metadata files are copied), finalized there, then swapped in by two
 renames. A killed run therefore leaves the last committed dataset, which loads and can be resumed;
@@ -11,9 +13,13 @@ renames. A killed run therefore leaves the last committed dataset, which loads a
 from __future__ import annotations
 
 import contextlib
+import functools
+import importlib
 import io
+import itertools
 import json
 import logging
+import math
 import os
 import shutil
 import warnings
@@ -117,34 +123,43 @@ class DatasetSpec:
         return features
 
 
-def _frames(episode: Episode, spec: DatasetSpec, task: str) -> Iterable[dict]:
-    done = episode.terminated | episode.truncated
+def _columns(episode: Episode, spec: DatasetSpec) -> dict[str, np.ndarray]:
+    """The episode's frames as one (N, *shape) array per feature, images aside."""
+    n = len(episode)
     action_dtype = np.int64 if spec.action_kind == "discrete" else np.float32
     extras = episode.extras
+    executed = extras.get("executed_action", episode.actions)
+    columns: dict[str, np.ndarray] = {
+        "action": np.asarray(episode.actions).astype(action_dtype).reshape(n, -1),
+        "dagger.round": np.full((n, 1), extras.get("round", 0), dtype=np.int64),
+        "dagger.learner_acted": np.asarray(extras.get("learner_acted", np.zeros(n)), dtype=bool).reshape(
+            n, 1
+        ),
+        "dagger.executed_action": np.asarray(executed).astype(action_dtype).reshape(n, -1),
+        "next.reward": np.asarray(episode.rewards, dtype=np.float32).reshape(n, 1),
+        "next.done": (episode.terminated | episode.truncated).reshape(n, 1),
+        "next.crashed": np.asarray(episode.ego["crashed"], dtype=bool).reshape(n, 1),
+        "episode.seed": np.full((n, 1), episode.seed, dtype=np.int64),
+    }
+    for name in _STATE_SIGNALS:
+        dtype = bool if name == "on_road" else np.int64 if name == "lane" else np.float32
+        columns[f"ego.{name}"] = np.asarray(episode.ego[name]).astype(dtype).reshape(n, 1)
+    if spec.image_shape is None:
+        columns["observation.state"] = np.asarray(episode.observations).reshape(n, -1).astype(np.float32)
+    else:
+        columns["observation.state"] = np.concatenate(
+            [columns[f"ego.{n}"] for n in _STATE_SIGNALS], axis=1
+        ).astype(np.float32)
+    return columns
+
+
+def _frames(episode: Episode, spec: DatasetSpec, task: str) -> Iterable[dict]:
+    """The episode frame by frame, as LeRobot's `add_frame` takes it."""
+    columns = _columns(episode, spec)
     for t in range(len(episode)):
-        executed = extras["executed_action"][t] if "executed_action" in extras else episode.actions[t]
-        frame: dict[str, Any] = {
-            "action": np.atleast_1d(episode.actions[t]).astype(action_dtype),
-            "dagger.round": np.array([extras.get("round", 0)], dtype=np.int64).reshape(1),
-            "dagger.learner_acted": np.array(
-                [extras["learner_acted"][t] if "learner_acted" in extras else False], dtype=bool
-            ),
-            "dagger.executed_action": np.atleast_1d(executed).astype(action_dtype),
-            "next.reward": np.array([episode.rewards[t]], dtype=np.float32),
-            "next.done": np.array([done[t]], dtype=bool),
-            "next.crashed": np.array([episode.ego["crashed"][t]], dtype=bool),
-            "episode.seed": np.array([episode.seed], dtype=np.int64),
-            "task": task,
-        }
-        for name in _STATE_SIGNALS:
-            dtype = bool if name == "on_road" else np.int64 if name == "lane" else np.float32
-            frame[f"ego.{name}"] = np.array([episode.ego[name][t]], dtype=dtype)
-        if spec.image_shape is None:
-            frame["observation.state"] = episode.observations[t].reshape(-1).astype(np.float32)
-        else:
-            frame["observation.state"] = np.array(
-                [episode.ego[n][t] for n in _STATE_SIGNALS], dtype=np.float32
-            )
+        frame: dict[str, Any] = {key: values[t] for key, values in columns.items()}
+        frame["task"] = task
+        if spec.image_shape is not None:
             # The newest frame of highway-env's (stack, W, H) grayscale stack, stored as an RGB image.
             newest = episode.observations[t][-1].T  # (H, W)
             frame["observation.image"] = np.repeat(newest[:, :, None], 3, axis=2).astype(np.uint8)
@@ -328,16 +343,12 @@ def _lean_writes(spec: DatasetSpec):
 
 
 def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task: str) -> None:
-    LeRobotDataset = _lerobot()
     path = Path(path)
     recover(path)
     stage = _staging(path)
     repo_id = REPO_PREFIX + path.name
-    if path.exists():
-        meta = read_metadata(path)
-        _copy_for_update(path, stage)
-        dataset = LeRobotDataset.resume(repo_id, root=stage)
-    else:
+    new = not path.exists()
+    if new:
         meta = dict(
             spec.metadata,
             seeds=[],
@@ -349,19 +360,11 @@ def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task
             fps=spec.fps,
         )
         stage.parent.mkdir(parents=True, exist_ok=True)
-        dataset = LeRobotDataset.create(
-            repo_id,
-            fps=spec.fps,
-            features=spec.lerobot_features(),
-            root=stage,
-            robot_type="highway-env",
-            use_videos=False,
-        )
-    for episode in episodes:
-        for frame in _frames(episode, spec, task):
-            dataset.add_frame(frame)
-        dataset.save_episode()
-    dataset.finalize()
+    else:
+        meta = read_metadata(path)
+        _copy_for_update(path, stage)
+    append = _append_with_lerobot if spec.image_shape is not None or not _ARRAY_WRITER else _append_arrays
+    append(stage, repo_id, spec, episodes, task, new)
     meta["seeds"] = list(meta["seeds"]) + [int(e.seed) for e in episodes]
     meta["files"] = _file_sizes(stage)  # what every later open checks the files against
     (stage / DRIVE_META).write_text(json.dumps(meta, indent=2))
@@ -370,6 +373,275 @@ def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task
         path.rename(_retired(path))
     stage.rename(path)
     recover(path)
+
+
+def _append_with_lerobot(
+    stage: Path, repo_id: str, spec: DatasetSpec, episodes: list[Episode], task: str, new: bool
+) -> None:
+    """Append through LeRobot's own writer, frame by frame (image datasets: it encodes the images)."""
+    LeRobotDataset = _lerobot()
+    if new:
+        dataset = LeRobotDataset.create(
+            repo_id,
+            fps=spec.fps,
+            features=spec.lerobot_features(),
+            root=stage,
+            robot_type="highway-env",
+            use_videos=False,
+        )
+    else:
+        dataset = LeRobotDataset.resume(repo_id, root=stage)
+    for episode in episodes:
+        for frame in _frames(episode, spec, task):
+            dataset.add_frame(frame)
+        dataset.save_episode()
+    dataset.finalize()
+
+
+# ----------------------------------------------------------------------- image-free commits
+
+# Image-free datasets are written by `_append_arrays`; False writes them through LeRobot's writer too (the
+# tests compare the two).
+_ARRAY_WRITER = True
+
+
+def _append_arrays(
+    stage: Path, repo_id: str, spec: DatasetSpec, episodes: list[Episode], task: str, new: bool
+) -> None:
+    """Append episodes as LeRobot's writer does, with the same files, values and statistics, but a commit
+    at a time instead of a frame and an episode at a time: one table for all frames, one for all episode
+    records, and LeRobot's metadata files written once (its writer spends about 0.25 s per episode, most
+    of it rewriting info.json and stats.json and on per-dimension loops of its statistics)."""
+    import pandas as pd
+    import pyarrow as pa
+    from lerobot.datasets import compute_stats, io_utils
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.feature_utils import get_hf_features_from_features
+    from lerobot.datasets.utils import DEFAULT_EPISODES_PATH, update_chunk_file_indices
+    from lerobot.utils.utils import flatten_dict
+
+    hf_datasets: Any = importlib.import_module("datasets")  # by name: the project has a datasets/ folder
+    if new:
+        info = LeRobotDatasetMetadata.create(
+            repo_id,
+            fps=spec.fps,
+            features=spec.lerobot_features(),
+            robot_type="highway-env",
+            root=stage,
+            use_videos=False,
+        ).info
+        stats, tasks = None, None
+        data_file = episodes_file = (0, 0)
+    else:
+        info, stats, tasks = io_utils.load_info(stage), io_utils.load_stats(stage), io_utils.load_tasks(stage)
+        last = _last_episode_files(stage)
+        data_file = update_chunk_file_indices(*last[:2], info.chunks_size)
+        episodes_file = update_chunk_file_indices(*last[2:], info.chunks_size)
+    if tasks is None:
+        tasks = pd.DataFrame({"task_index": range(1)}, index=pd.Index([task], name="task"))
+        io_utils.write_tasks(tasks, stage)
+    elif task not in tasks.index:
+        tasks.loc[task] = len(tasks)
+        io_utils.write_tasks(tasks, stage)
+    buffers = _episode_buffers(
+        episodes,
+        spec,
+        info.features,
+        info.total_episodes,
+        info.total_frames,
+        int(tasks.loc[task, "task_index"]),
+    )
+    lerobot_stats_class = compute_stats.RunningQuantileStats
+    compute_stats.RunningQuantileStats = _fast_quantile_stats_class()
+    try:
+        episode_stats = [compute_stats.compute_episode_stats(b, info.features) for b in buffers]
+    finally:
+        compute_stats.RunningQuantileStats = lerobot_stats_class
+
+    hf_features = get_hf_features_from_features(info.features)
+    frames = hf_datasets.Dataset.from_dict(
+        {key: np.concatenate([b[key] for b in buffers]) for key in hf_features},
+        features=hf_features,
+        split="train",
+    ).with_format("arrow")[:]
+    lengths = [len(b["index"]) for b in buffers]
+    data_files = _place(_group_bytes(frames, lengths), data_file, info)
+    _write_groups(
+        frames, lengths, data_files, lambda c, f: stage / info.data_path.format(chunk_index=c, file_index=f)
+    )
+    records = []
+    start = info.total_frames
+    for k, (length, ep_stats, (chunk, file)) in enumerate(
+        zip(lengths, episode_stats, data_files, strict=True)
+    ):
+        record = {
+            "episode_index": info.total_episodes + k,
+            "tasks": [task],
+            "length": length,
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": start,
+            "dataset_to_index": start + length,
+            **flatten_dict({"stats": ep_stats}),
+        }
+        records.append({k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in record.items()})
+        start += length
+    # LeRobot writes episode records in row groups of 10, each record naming the file that holds it.
+    groups = [min(10, len(records) - i) for i in range(0, len(records), 10)]
+    record_files = _place(_group_bytes(pa.Table.from_pylist(records), groups), episodes_file, info)
+    for (chunk, file), first in zip(record_files, range(0, len(records), 10), strict=True):
+        for record in records[first : first + 10]:
+            record["meta/episodes/chunk_index"], record["meta/episodes/file_index"] = chunk, file
+    _write_groups(
+        pa.Table.from_pylist(records),
+        groups,
+        record_files,
+        lambda c, f: stage / DEFAULT_EPISODES_PATH.format(chunk_index=c, file_index=f),
+    )
+    info.total_episodes += len(episodes)
+    info.total_frames += sum(lengths)
+    info.total_tasks = len(tasks)
+    info.splits = {"train": f"0:{info.total_episodes}"}
+    io_utils.write_info(info, stage)
+    for ep_stats in episode_stats:  # folded one episode at a time, as LeRobot's writer folds them
+        stats = compute_stats.aggregate_stats([stats, ep_stats]) if stats is not None else ep_stats
+    io_utils.write_stats(stats, stage)
+
+
+def _last_episode_files(path: Path) -> tuple[int, int, int, int]:
+    """(data chunk, data file, record chunk, record file) of a dataset's last episode."""
+    import pyarrow.parquet as pq
+
+    columns = ["data/chunk_index", "data/file_index", "meta/episodes/chunk_index", "meta/episodes/file_index"]
+    last = pq.read_table(sorted((path / "meta" / "episodes").rglob("*.parquet"))[-1], columns=columns)
+    return tuple(int(last[name][-1].as_py()) for name in columns)  # type: ignore[return-value]
+
+
+def _group_bytes(table: Any, lengths: list[int]) -> list[int]:
+    starts = np.cumsum([0, *lengths[:-1]])
+    return [table.slice(int(s), n).nbytes for s, n in zip(starts, lengths, strict=True)]
+
+
+def _place(sizes: list[int], first: tuple[int, int], info: Any) -> list[tuple[int, int]]:
+    """The (chunk, file) of each group of rows: the next file once a group would take the current one to
+    LeRobot's file size limit (measured on the uncompressed rows, so files stay below it)."""
+    from lerobot.datasets.utils import update_chunk_file_indices
+
+    limit = info.data_files_size_in_mb * 1024**2
+    placed, current, used = [], first, 0
+    for size in sizes:
+        if used and used + size >= limit:
+            current, used = update_chunk_file_indices(*current, info.chunks_size), 0
+        placed.append(current)
+        used += size
+    return placed
+
+
+def _write_groups(table: Any, lengths: list[int], placed: list[tuple[int, int]], path_of: Any) -> None:
+    """Write consecutive groups of `table`'s rows, one row group each, into the files `placed` names."""
+    import pyarrow.parquet as pq
+
+    offset = 0
+    groups = list(zip(placed, lengths, strict=True))
+    for target, in_file in itertools.groupby(groups, key=lambda group: group[0]):
+        path = Path(path_of(*target))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with pq.ParquetWriter(path, schema=table.schema, compression="snappy", use_dictionary=True) as writer:
+            for _, length in in_file:
+                writer.write_table(table.slice(offset, length))
+                offset += length
+
+
+@functools.cache
+def _fast_quantile_stats_class() -> type:
+    """LeRobot's `RunningQuantileStats` for statistics of one batch (an episode), with its quantiles read
+    off the sorted values instead of 5,000-bin histograms built and summed per dimension and quantile. The
+    same numbers: the histogram's cumulative count at a bin edge is the number of values below it, so its
+    search for a quantile's bin is a search of the sorted values (the tests compare them bit for bit). A
+    second batch, or values outside the bins, go back to LeRobot's own histograms."""
+    from lerobot.datasets.compute_stats import RunningQuantileStats
+
+    class FastQuantileStats(RunningQuantileStats):
+        _sorted: np.ndarray | None = None
+
+        def _update_histograms(self, batch: np.ndarray) -> None:
+            inside = all(
+                edges[0] <= low and high <= edges[-1]
+                for edges, low, high in zip(
+                    self._bin_edges, batch.min(axis=0), batch.max(axis=0), strict=True
+                )
+            )
+            if self._sorted is not None or self._count != len(batch) or not inside:
+                if self._sorted is not None:  # a second batch: the first one's histograms after all
+                    super()._update_histograms(self._sorted)
+                    self._sorted = None
+                return super()._update_histograms(batch)
+            self._sorted = np.sort(batch, axis=0)
+
+        def _compute_quantiles(self) -> list[np.ndarray]:
+            if self._sorted is None:
+                return super()._compute_quantiles()
+            bins, n = self._num_quantile_bins, self._count
+            targets = [q * n for q in self._quantile_list]
+            needed = np.array([max(math.ceil(t), 1) for t in targets])  # values at or below each target
+            columns = []
+            for values, edges in zip(self._sorted.T, self._bin_edges, strict=True):
+                # The first bin whose cumulative count reaches the target: the edge above its target-th value.
+                index = np.minimum(np.searchsorted(edges, values[needed - 1], side="right") - 1, bins - 1)
+                index[np.array(targets) <= 0] = 0
+                before = np.searchsorted(values, edges[index], side="left")
+                through = np.where(
+                    index < bins - 1, np.searchsorted(values, edges[index + 1], side="left"), n
+                )
+                column = []
+                for t, i, b, c in zip(targets, index, before, through - before, strict=True):
+                    if i == 0:
+                        column.append(edges[0])
+                    elif c == 0:
+                        column.append(edges[i])
+                    else:
+                        column.append(edges[i] + (t - b) / c * (edges[i + 1] - edges[i]))
+                columns.append(column)
+            # LeRobot gathers numpy scalars: float32 edges stay float32 unless one is interpolated.
+            return [np.array([column[k] for column in columns]) for k in range(len(targets))]
+
+    return FastQuantileStats
+
+
+def _episode_buffers(
+    episodes: list[Episode],
+    spec: DatasetSpec,
+    features: dict,
+    first_episode: int,
+    first_frame: int,
+    task_index: int,
+) -> list[dict[str, np.ndarray]]:
+    """Each episode's columns as LeRobot's writer holds them when it saves an episode: every feature in
+    `features`' order, (N,) for shape (1,), and LeRobot's index, time and task columns as it builds them."""
+    buffers = []
+    frame = first_frame
+    for k, episode in enumerate(episodes):
+        n = len(episode)
+        columns = _columns(episode, spec)
+        own = {
+            "timestamp": np.stack([i / spec.fps for i in range(n)]),  # add_frame's Python floats
+            "frame_index": np.arange(n),
+            "episode_index": np.full((n,), first_episode + k),
+            "index": np.arange(frame, frame + n),
+            "task_index": np.full((n,), task_index),
+        }
+        buffers.append(
+            {
+                key: own[key]
+                if key in own
+                else columns[key].reshape(n)
+                if tuple(feature["shape"]) == (1,)
+                else columns[key]
+                for key, feature in features.items()
+            }
+        )
+        frame += n
+    return buffers
 
 
 @dataclass(frozen=True)

@@ -160,3 +160,106 @@ def test_disturbed_discrete_collection_takes_random_meta_actions_and_keeps_the_r
         _disturbed(tmp_path, "discrete", 1.5, "bad")
     with pytest.raises(ValueError, match="action noise is 0.9: use a std"):
         _disturbed(tmp_path, "continuous", 0.9, "bad")
+
+
+def _stats_alike(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64, bool])
+def test_one_batch_quantile_stats_are_lerobots_bit_for_bit(dtype):
+    from lerobot.datasets.compute_stats import RunningQuantileStats
+
+    from drive.dataset import _fast_quantile_stats_class
+
+    rng = np.random.default_rng(0)
+    for n in (2, 3, 7, 30, 101):
+        batch = np.concatenate(
+            [
+                rng.normal(3.0, 10.0, (n, 3)),
+                np.full((n, 1), 0.25),  # constant: all bins share one edge
+                np.zeros((n, 1)),  # constant at zero: its bins span +-1e-10
+                rng.integers(-2, 3, (n, 2)),  # ties
+                rng.normal(0.0, 1e-7, (n, 1)),  # a range of a few float32 steps
+            ],
+            axis=1,
+        )
+        batch = (batch > 0) if dtype is bool else batch.astype(dtype)
+        lerobot, fast = RunningQuantileStats(), _fast_quantile_stats_class()()
+        lerobot.update(batch)
+        fast.update(batch)
+        _stats_alike(lerobot.get_statistics(), fast.get_statistics())
+
+
+def test_a_second_batch_falls_back_to_lerobots_histograms():
+    from lerobot.datasets.compute_stats import RunningQuantileStats
+
+    from drive.dataset import _fast_quantile_stats_class
+
+    rng = np.random.default_rng(1)
+    first, second = rng.normal(size=(20, 4)), rng.normal(2.0, 3.0, size=(15, 4))
+    lerobot, fast = RunningQuantileStats(), _fast_quantile_stats_class()()
+    for batch in (first, second):
+        lerobot.update(batch)
+        fast.update(batch)
+    _stats_alike(lerobot.get_statistics(), fast.get_statistics())
+
+
+def _parquet_rows(path: Path, folder: str) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    return [
+        row for file in sorted((path / folder).rglob("*.parquet")) for row in pq.read_table(file).to_pylist()
+    ]
+
+
+def test_the_commit_writer_writes_what_lerobots_writer_writes(tmp_path, monkeypatch):
+    """drive writes image-free datasets a commit at a time; LeRobot's writer, frame by frame, must have
+    written the same files: rows, schemas, episode records with their statistics, info, stats and tasks."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from drive import dataset
+    from drive.collect import _dataset_spec
+    from drive.rollout import ExpertSource, run_episodes
+
+    for action in ("discrete", "continuous"):
+        config = CollectConfig(
+            scenario=ScenarioConfig(duration_s=6, action=action),
+            expert="rule" if action == "discrete" else "pursuit",
+            n_episodes=5,
+        )
+        spec = _dataset_spec(config)
+        episodes = list(run_episodes(config.scenario, ExpertSource(config.expert), range(5)))
+        written = {}
+        for array_writer in (False, True):
+            monkeypatch.setattr(dataset, "_ARRAY_WRITER", array_writer)
+            out = tmp_path / f"{action}-{array_writer}"
+            dataset.write_episodes(out, spec, episodes[:3], "drive")
+            dataset.write_episodes(out, spec, episodes[3:], "drive")  # an append: new files after the first
+            written[array_writer] = out
+        lerobot, drive_writer = written[False], written[True]
+        for name in ("meta/info.json", "meta/stats.json"):
+            assert json.loads((lerobot / name).read_text()) == json.loads(
+                (drive_writer / name).read_text()
+            ), name
+        for folder in ("data", "meta/episodes"):
+            files = sorted(f.relative_to(lerobot) for f in (lerobot / folder).rglob("*.parquet"))
+            assert files == sorted(
+                f.relative_to(drive_writer) for f in (drive_writer / folder).rglob("*.parquet")
+            )
+            assert all(
+                pq.read_schema(lerobot / f).equals(pq.read_schema(drive_writer / f), check_metadata=True)
+                for f in files
+            )
+            assert _parquet_rows(lerobot, folder) == _parquet_rows(drive_writer, folder), folder
+        assert _parquet_rows(lerobot, "meta") == _parquet_rows(drive_writer, "meta")  # tasks
+        a, b = load_demonstrations(lerobot), load_demonstrations(drive_writer)
+        assert np.array_equal(a.observations, b.observations) and np.array_equal(a.actions, b.actions)
+        item_a, item_b = open_lerobot(lerobot)[20], open_lerobot(drive_writer)[20]
+        assert all(
+            np.array_equal(np.asarray(item_a[k]), np.asarray(item_b[k])) for k in item_a if k != "task"
+        )
