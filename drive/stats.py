@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 
@@ -54,3 +55,13 @@ def mcnemar_p(only_first: int, only_second: int) -> float:
         return 1.0
     tail = sum(math.comb(n, k) for k in range(min(only_first, only_second) + 1))
     return min(1.0, 2 * tail / 2**n)
+
+
+def episodes_to_separate(rate_a: float, rate_b: float, *, power: float = 0.8, alpha: float = 0.05) -> int:
+    """Episodes per policy for a two-sided test at level `alpha` to tell binomial rates `rate_a` and `rate_b`
+    apart with probability `power`: the normal approximation for two independent samples, unpooled variance,
+    no continuity correction. Paired seeds (McNemar) need at most about as many."""
+    normal = NormalDist()
+    z = normal.inv_cdf(1 - alpha / 2) + normal.inv_cdf(power)
+    variance = rate_a * (1 - rate_a) + rate_b * (1 - rate_b)
+    return math.ceil(z * z * variance / (rate_a - rate_b) ** 2)

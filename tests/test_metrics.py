@@ -303,6 +303,19 @@ def test_mcnemars_exact_test_matches_the_binomial_tail(only_first, only_second, 
     assert mcnemar_p(only_second, only_first) == pytest.approx(p, rel=1e-12)
 
 
+def test_episodes_to_separate_two_rates_gives_the_power_asked_for():
+    from drive.stats import episodes_to_separate
+
+    # The textbook case: 10% against 20% at 80% power needs 197 per group without continuity correction.
+    assert episodes_to_separate(0.1, 0.2) == 197
+    # Simulated: two-proportion z-tests on that many episodes per policy reject about 80% of the time.
+    n = episodes_to_separate(0.006, 0.014)
+    rng = np.random.default_rng(0)
+    a, b = rng.binomial(n, 0.006, 20_000) / n, rng.binomial(n, 0.014, 20_000) / n
+    z = (b - a) / np.sqrt((a * (1 - a) + b * (1 - b)) / n)
+    assert abs(np.mean(np.abs(z) > 1.959964) - 0.8) < 0.02
+
+
 def test_the_paired_bootstrap_tells_a_real_difference_from_noise():
     from drive.stats import paired_bootstrap
 
