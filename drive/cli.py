@@ -390,6 +390,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         demo_ratio=args.demo_ratio,
         n_steps=args.n_steps,
         batch_size=args.batch_size,
+        utd_ratio=args.utd_ratio,
         eval_every=args.eval_every,
         n_eval_episodes=args.eval_episodes,
         n_eval_workers=args.eval_workers,
@@ -589,6 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--demo-ratio", FinetuneConfig, "demo_ratio")
     _option(ft, "--n-steps", FinetuneConfig, "n_steps")
     _option(ft, "--batch-size", FinetuneConfig, "batch_size")
+    _option(ft, "--utd-ratio", FinetuneConfig, "utd_ratio")
     _option(ft, "--eval-every", FinetuneConfig, "eval_every")
     _option(ft, "--eval-episodes", FinetuneConfig, "n_eval_episodes", dest="eval_episodes")
     _option(ft, "--eval-workers", FinetuneConfig, "n_eval_workers", dest="eval_workers")

@@ -60,6 +60,18 @@ CURVE_FILE = "curve.csv"
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 BestBy = Literal["return", "score"]
 
+# Rollout sizes per (algorithm, core) where the config leaves them unset. On the batched core PPO steps 256
+# envs for 32 steps (rollouts of 8,192 steps, minibatches of 1,024: docs/RESULTS.md times it), SAC 16 envs
+# with a gradient step for every SAC_BATCH_UTD env steps. On the exact cores each env is a process: 2 of
+# them, PPO rollouts of 512 steps, and SAC one gradient step per step of both (the settings measured before
+# the batched core).
+ROLLOUT_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
+    ("ppo", "batch"): {"n_envs": 256, "n_steps": 32, "batch_size": 1024},
+    ("ppo", "exact"): {"n_envs": 2, "n_steps": 256, "batch_size": 64},
+    ("sac", "batch"): {"n_envs": 16, "batch_size": 256, "utd_ratio": 0.25},
+    ("sac", "exact"): {"n_envs": 2, "batch_size": 64, "utd_ratio": 0.5},
+}
+
 
 @dataclass(frozen=True)
 class FinetuneConfig:
@@ -74,8 +86,9 @@ class FinetuneConfig:
     """Output folder: model.zip (the best evaluated model), model_card.json, curve.csv, checkpoints/, logs/."""
     total_timesteps: int = 100_000
     """Environment steps (policy decisions, summed over parallel envs), warm-up included."""
-    n_envs: int = 2
-    """Parallel environments, each in its own process (with --sim batch: all in one, in lockstep)."""
+    n_envs: int | None = None
+    """Parallel environments, in lockstep in one process on the batched core, a process each on the exact
+    cores; default 256 (PPO) or 16 (SAC) on the batched core, 2 on the exact cores."""
     seed: int = 0
     """Training seed: network initialisation, sampling, and the RL traffic seeds (2,000,000 + 1,000 x seed)."""
     network: Network = "attention"
@@ -96,10 +109,14 @@ class FinetuneConfig:
     """SAC: demonstrations (LeRobot dataset) that seed the replay buffer (None: the init policy's dataset)."""
     demo_ratio: float = 0.5
     """SAC: share of each batch drawn from the demonstrations (RLPD's symmetric sampling; 0: off)."""
-    n_steps: int = 256
-    """PPO: steps per env per rollout."""
-    batch_size: int = 64
-    """Minibatch size (PPO) or batch size (SAC)."""
+    n_steps: int | None = None
+    """PPO: steps per env per rollout; default 32 on the batched core, 256 on the exact cores."""
+    batch_size: int | None = None
+    """Minibatch size (PPO) or batch size (SAC); default 1,024 (PPO) or 256 (SAC) on the batched core, 64 on
+    the exact cores."""
+    utd_ratio: float | None = None
+    """SAC: gradient steps per environment step (the update-to-data ratio); default 0.25 on the batched
+    core, 0.5 on the exact cores."""
     eval_every: int = 10_000
     """Evaluate (and checkpoint) every this many environment steps."""
     n_eval_episodes: int = 50
@@ -117,6 +134,10 @@ class FinetuneConfig:
 
     def __post_init__(self) -> None:
         check_algorithm_fits(self.algorithm, self.scenario)
+        core = "batch" if self.scenario.sim == "batch" else "exact"
+        for name, value in ROLLOUT_DEFAULTS[self.algorithm, core].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma is {self.gamma}: use a discount factor in (0, 1], e.g. 0.8")
         if not self.learning_rate > 0:
@@ -125,9 +146,13 @@ class FinetuneConfig:
             raise ValueError("the KL weight must be >= 0 and its decay at least 1 step")
         if not ALGORITHMS[self.algorithm].off_policy:
             object.__setattr__(self, "demo_ratio", 0.0)  # only a replay buffer replays demonstrations
+            object.__setattr__(self, "utd_ratio", None)  # nor has gradient steps per env step
         for name in ("total_timesteps", "n_envs", "eval_every", "n_eval_episodes", "n_steps", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} is {getattr(self, name)}: use at least 1")
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} is {value}: use at least 1")
+        if self.utd_ratio is not None and not self.utd_ratio > 0:
+            raise ValueError(f"update-to-data ratio is {self.utd_ratio}: use a positive value, e.g. 0.25")
         if self.critic_warmup_steps < 0 or self.critic_warmup_steps >= self.total_timesteps:
             raise ValueError(
                 f"critic warm-up of {self.critic_warmup_steps} steps must be >= 0 and below the {self.total_timesteps}-step budget"
@@ -140,6 +165,14 @@ class FinetuneConfig:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
         if self.best_by not in get_args(BestBy):
             raise ValueError(f"best_by {self.best_by!r}: use return or score")
+
+    @property
+    def train_schedule(self) -> tuple[int, int]:
+        """SAC: (steps of all envs between updates, gradient steps per update) for `utd_ratio`."""
+        per_env_step = self.utd_ratio * self.n_envs  # type: ignore[operator]
+        if per_env_step >= 1:
+            return 1, round(per_env_step)
+        return round(1 / per_env_step), 1
 
     def identity(self) -> dict[str, Any]:
         return identity(self, ("overwrite", "progress", "n_eval_workers"))
@@ -264,7 +297,11 @@ def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> An
         def _on_step(self) -> bool:
             bar.update(self.num_timesteps - bar.n)
             if pull == "action_distance" and reference is not None:
-                self._pull_actor_actions()
+                # As many pull steps as the update after this env step makes gradient steps.
+                train_every, gradient_steps = config.train_schedule
+                if self.n_calls % train_every == 0:
+                    for _ in range(gradient_steps):
+                        self._pull_actor_actions()
             if self.num_timesteps >= run.state["next_eval"]:
                 _evaluate_now(config, self.model, run)
             return True
@@ -307,8 +344,10 @@ def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> An
             flat = torch.as_tensor(states.reshape(-1, *states.shape[2:]))
             order = torch.randperm(len(flat))
             losses = []
-            for begin in range(0, len(flat), config.batch_size):
-                batch = flat[order[begin : begin + config.batch_size]]
+            size = config.batch_size
+            assert size is not None  # settled by the config
+            for begin in range(0, len(flat), size):
+                batch = flat[order[begin : begin + size]]
                 with torch.no_grad():
                     target = reference.policy.get_distribution(batch).distribution
                 current = policy.get_distribution(batch).distribution
@@ -392,13 +431,15 @@ def _vec_env(config: FinetuneConfig) -> Any:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
+    n_envs = config.n_envs
+    assert n_envs is not None  # settled by the config
     if config.scenario.sim == "batch":  # all envs in lockstep in this process; the same episodes
-        return VecMonitor(make_sb3_vec_env(config.scenario, config.n_envs))
+        return VecMonitor(make_sb3_vec_env(config.scenario, n_envs))
     return make_vec_env(
         functools.partial(make_env, config.scenario),
-        n_envs=config.n_envs,
-        vec_env_cls=SubprocVecEnv if config.n_envs > 1 else DummyVecEnv,
-        vec_env_kwargs={"start_method": "spawn"} if config.n_envs > 1 else None,
+        n_envs=n_envs,
+        vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
+        vec_env_kwargs={"start_method": "spawn"} if n_envs > 1 else None,
     )
 
 
@@ -409,8 +450,9 @@ def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
     start RL on the demonstrations' seeds. A resume takes the next seeds of its block (by the step it
     resumes at) rather than replaying the run's first episodes."""
     checkpoints_behind = int(model.num_timesteps) // max(config.eval_every, 1)
+    n_envs = model.env.num_envs
     # n_envs seeds per checkpoint, wrapping within the block so no run reaches into the next seed's.
-    offset = (config.n_envs * checkpoints_behind) % (1_000 - config.n_envs + 1)
+    offset = (n_envs * checkpoints_behind) % (1_000 - n_envs + 1)
     model.env.seed(SEED_RANGES["rl"].start + 1_000 * config.seed + offset)
 
 
@@ -430,6 +472,8 @@ def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
         "learning_rate": config.learning_rate,
         "gamma": config.gamma,
         "batch_size": config.batch_size,
+        "train_freq": (config.train_schedule[0], "step"),
+        "gradient_steps": config.train_schedule[1],
         "buffer_size": max(config.total_timesteps, 1_000),
         # From scratch SAC explores with 1,000 random steps; a pretrained actor drives from the first step
         # and the critic warm-up takes the place of those random steps.
