@@ -311,3 +311,44 @@ def _policy_weights(run: Path) -> Path:
     with zipfile.ZipFile(run / "model.zip") as archive:
         (run / "policy.pth").write_bytes(archive.read("policy.pth"))
     return run / "policy.pth"
+
+
+def test_rollout_sizes_follow_the_core_unless_given():
+    batched = FinetuneConfig(scenario=TINY.replace(sim="batch"))
+    assert (batched.n_envs, batched.n_steps, batched.batch_size, batched.utd_ratio) == (256, 32, 1024, None)
+    exact = FinetuneConfig(scenario=TINY.replace(sim="fast"))
+    assert (exact.n_envs, exact.n_steps, exact.batch_size) == (2, 256, 64)
+    sac = FinetuneConfig(algorithm="sac", scenario=TINY.replace(sim="batch", action="continuous"))
+    assert (sac.n_envs, sac.batch_size, sac.utd_ratio, sac.train_schedule) == (16, 256, 0.25, (1, 4))
+    given = FinetuneConfig(scenario=TINY.replace(sim="batch"), n_envs=8, n_steps=16, batch_size=32)
+    assert (given.n_envs, given.n_steps, given.batch_size) == (8, 16, 32)
+    # Below one gradient step per step of all envs, updates come every few steps instead.
+    slow = FinetuneConfig(
+        algorithm="sac", scenario=TINY.replace(action="continuous"), n_envs=2, utd_ratio=0.125
+    )
+    assert slow.train_schedule == (4, 1)
+    with pytest.raises(ValueError, match="update-to-data ratio is 0"):
+        FinetuneConfig(algorithm="sac", scenario=TINY.replace(action="continuous"), utd_ratio=0.0)
+
+
+def test_sac_takes_as_many_gradient_steps_as_the_update_to_data_ratio_asks(policies, tmp_path):
+    from stable_baselines3 import SAC
+
+    out = tmp_path / "sac"
+    config = _small(
+        algorithm="sac",
+        scenario=TINY.replace(action="continuous", sim="batch"),
+        init=policies["sac-bc"],
+        out=out,
+        demo_dataset=policies["pursuit"],
+        n_envs=4,
+        utd_ratio=0.5,
+        total_timesteps=64,
+        critic_warmup_steps=16,
+        eval_every=64,
+    )
+    assert config.train_schedule == (1, 2)
+    finetune(config)
+    model = SAC.load(out / "checkpoints" / "step-64" / "model.zip")
+    # 16 steps of 4 envs, 2 gradient steps after each; the checkpoint comes before the last step's update.
+    assert model.num_timesteps == 64 and model._n_updates == 15 * 2
