@@ -6,8 +6,10 @@ lockstep), side by side in one run.
     python tools/bench/stack.py --baseline 200        # the exact core on the first 200 of them
 
 The exact core runs the first `--baseline` episodes of each job (all of them take it about 20 minutes for
-eval alone), the batched core those and the whole job; the ratio is on the shared episodes. Every command
-is the CLI's, run as a user runs it, with 2 workers. Appends a dated section to docs/RESULTS.md.
+eval alone), the batched core those and the whole job; the ratio is on the shared episodes. Collection also
+runs with its datasets written through LeRobot's own writer, frame by frame, instead of drive's commit
+writer. Every command is the CLI's, run as a user runs it, with 2 workers. Appends a dated section to
+docs/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -26,9 +28,17 @@ import drive
 POLICY = "policies/highway-fast-dagger"
 
 
-def _timed(command: list[str]) -> float:
+# `python -m drive`, with image-free datasets written through LeRobot's own writer, frame by frame, as
+# drive wrote them before its commit writer.
+_LEROBOT_WRITER = (
+    "import sys, drive.dataset, drive.cli; drive.dataset._ARRAY_WRITER = False; sys.exit(drive.cli.main())"
+)
+
+
+def _timed(command: list[str], lerobot_writer: bool = False) -> float:
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "drive", *command], check=True, stdout=subprocess.DEVNULL)
+    python = [sys.executable, "-c", _LEROBOT_WRITER] if lerobot_writer else [sys.executable, "-m", "drive"]
+    subprocess.run([*python, *command], check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - start
 
 
@@ -39,11 +49,11 @@ def _eval(sim: str, episodes: int, out: Path, workers: int) -> float:
     ])  # fmt: skip
 
 
-def _collect(sim: str, episodes: int, out: Path, workers: int) -> float:
+def _collect(sim: str, episodes: int, out: Path, workers: int, lerobot_writer: bool = False) -> float:
     return _timed([
         "collect", "--expert", "rule", "--episodes", str(episodes), "--sim", sim, "--workers", str(workers),
         "--out", str(out), "--no-progress",
-    ])  # fmt: skip
+    ], lerobot_writer)  # fmt: skip
 
 
 def _dagger_round(sim: str, episodes: int, workers: int) -> float:
@@ -98,6 +108,21 @@ def main() -> None:
                 f"| {whole:.1f} s | {target} |"
             )
             print(lines[-1], flush=True)
+        # The same collection through LeRobot's own writer: what the commit writer saves.
+        base = min(args.baseline, args.collect_episodes)
+        lerobot = _collect("batch", base, folder / "collect-lerobot", args.workers, lerobot_writer=True)
+        lerobot_whole = _collect(
+            "batch",
+            args.collect_episodes,
+            folder / "collect-lerobot-whole",
+            args.workers,
+            lerobot_writer=True,
+        )
+        lines.append(
+            f"| drive collect, rule, batched core, written through LeRobot's writer frame by frame "
+            f"| {base} / {args.collect_episodes} | | {lerobot:.1f} s | | {lerobot_whole:.1f} s | |"
+        )
+        print(lines[-1], flush=True)
         base = min(args.baseline, args.dagger_episodes)
         exact = _dagger_round("fast", base, args.workers)
         batched = _dagger_round("batch", base, args.workers)
