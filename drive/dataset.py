@@ -484,7 +484,7 @@ def _append_arrays(
             "dataset_to_index": start + length,
             **flatten_dict({"stats": ep_stats}),
         }
-        records.append({k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in record.items()})
+        records.append({name: v.tolist() if isinstance(v, np.ndarray) else v for name, v in record.items()})
         start += length
     # LeRobot writes episode records in row groups of 10, each record naming the file that holds it.
     groups = [min(10, len(records) - i) for i in range(0, len(records), 10)]
