@@ -71,6 +71,32 @@ def _dagger_round(sim: str, episodes: int, workers: int) -> float:
     return time.perf_counter() - start
 
 
+def _time_lerobot_writer(args: argparse.Namespace, folder: Path, lines: list[str]) -> None:
+    """The batched core's collection again, its dataset written through LeRobot's own writer."""
+    base = min(args.baseline, args.collect_episodes)
+    lerobot = _collect("batch", base, folder / "collect-lerobot", args.workers, lerobot_writer=True)
+    whole = _collect(
+        "batch", args.collect_episodes, folder / "collect-lerobot-whole", args.workers, lerobot_writer=True
+    )
+    lines.append(
+        f"| drive collect, rule, batched core, written through LeRobot's writer frame by frame "
+        f"| {base} / {args.collect_episodes} | | {lerobot:.1f} s | | {whole:.1f} s | |"
+    )
+    print(lines[-1], flush=True)
+
+
+def _time_dagger_rounds(args: argparse.Namespace, lines: list[str]) -> None:
+    base = min(args.baseline, args.dagger_episodes)
+    exact = _dagger_round("fast", base, args.workers)
+    batched = _dagger_round("batch", base, args.workers)
+    whole = _dagger_round("batch", args.dagger_episodes, args.workers)
+    lines.append(
+        f"| DAgger round's rollouts (learner acts, rule labels) | {base} / {args.dagger_episodes} "
+        f"| {exact:.1f} s | {batched:.1f} s | {exact / batched:.1f}x | {whole:.1f} s | <= 1 min + training |"
+    )
+    print(lines[-1], flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -80,13 +106,19 @@ def main() -> None:
     parser.add_argument("--dagger-episodes", type=int, default=200)
     parser.add_argument("--baseline", type=int, default=200, help="episodes of each job on the exact core")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--jobs",
+        default="eval,collect,dagger",
+        help="which of eval, collect and dagger to time (default: all)",
+    )
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     lines = [
         heading("The stack on the batched core"),
         "",
         f"`python tools/bench/stack.py --eval-episodes {args.eval_episodes} --collect-episodes "
-        f"{args.collect_episodes} --dagger-episodes {args.dagger_episodes} --baseline {args.baseline}` "
+        f"{args.collect_episodes} --dagger-episodes {args.dagger_episodes} --baseline {args.baseline} "
+        f"--jobs {args.jobs}` "
         f"(drive {drive.__version__}, {args.workers} workers, wall clock)",
         "",
         "| job | episodes | exact core (`--sim fast`) | batched core | speed-up | batched, whole job | target |",
@@ -94,11 +126,14 @@ def main() -> None:
     ]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        chosen = set(args.jobs.split(","))
         jobs = [
             ("drive eval, DAgger policy, counting", args.eval_episodes, _eval, "<= 3 min (aim 1)"),
             ("drive collect, rule", args.collect_episodes, _collect, "<= 1 min"),
         ]
         for name, total, run, target in jobs:
+            if run.__name__.removeprefix("_") not in chosen:
+                continue
             base = min(args.baseline, total)
             exact = run("fast", base, folder / f"{run.__name__}-fast", args.workers)
             batched = run("batch", base, folder / f"{run.__name__}-batch", args.workers)
@@ -108,30 +143,10 @@ def main() -> None:
                 f"| {whole:.1f} s | {target} |"
             )
             print(lines[-1], flush=True)
-        # The same collection through LeRobot's own writer: what the commit writer saves.
-        base = min(args.baseline, args.collect_episodes)
-        lerobot = _collect("batch", base, folder / "collect-lerobot", args.workers, lerobot_writer=True)
-        lerobot_whole = _collect(
-            "batch",
-            args.collect_episodes,
-            folder / "collect-lerobot-whole",
-            args.workers,
-            lerobot_writer=True,
-        )
-        lines.append(
-            f"| drive collect, rule, batched core, written through LeRobot's writer frame by frame "
-            f"| {base} / {args.collect_episodes} | | {lerobot:.1f} s | | {lerobot_whole:.1f} s | |"
-        )
-        print(lines[-1], flush=True)
-        base = min(args.baseline, args.dagger_episodes)
-        exact = _dagger_round("fast", base, args.workers)
-        batched = _dagger_round("batch", base, args.workers)
-        whole = _dagger_round("batch", args.dagger_episodes, args.workers)
-        lines.append(
-            f"| DAgger round's rollouts (learner acts, rule labels) | {base} / {args.dagger_episodes} "
-            f"| {exact:.1f} s | {batched:.1f} s | {exact / batched:.1f}x | {whole:.1f} s | <= 1 min + training |"
-        )
-        print(lines[-1], flush=True)
+        if "collect" in chosen:  # the same collection through LeRobot's writer: what drive's own saves
+            _time_lerobot_writer(args, folder, lines)
+        if "dagger" in chosen:
+            _time_dagger_rounds(args, lines)
     lines += [
         "",
         "Wall clock includes each command's start (imports, loading the policy, compiling from the cache), "
