@@ -61,14 +61,14 @@ REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 BestBy = Literal["return", "score"]
 
 # Rollout sizes per (algorithm, core) where the config leaves them unset. On the batched core PPO steps 256
-# envs for 32 steps (rollouts of 8,192 steps, minibatches of 1,024: docs/RESULTS.md times it), SAC 16 envs
-# with a gradient step for every SAC_BATCH_UTD env steps. On the exact cores each env is a process: 2 of
-# them, PPO rollouts of 512 steps, and SAC one gradient step per step of both (the settings measured before
-# the batched core).
+# envs for 32 steps (rollouts of 8,192 steps, minibatches of 1,024: docs/RESULTS.md times it). SAC takes
+# SB3's own rhythm, one gradient step per step of all envs: a gradient step on a batch of 256 costs about
+# 130 ms here and an env step, the actor's forward pass included, under 1 ms, so fresh data is cheap and
+# updates are not (docs/RESULTS.md). On the exact cores each env is a process: 2 of them, PPO rollouts of 512 steps.
 ROLLOUT_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("ppo", "batch"): {"n_envs": 256, "n_steps": 32, "batch_size": 1024},
     ("ppo", "exact"): {"n_envs": 2, "n_steps": 256, "batch_size": 64},
-    ("sac", "batch"): {"n_envs": 16, "batch_size": 256, "utd_ratio": 0.25},
+    ("sac", "batch"): {"n_envs": 16, "batch_size": 256, "utd_ratio": 1 / 16},
     ("sac", "exact"): {"n_envs": 2, "batch_size": 64, "utd_ratio": 0.5},
 }
 
@@ -115,8 +115,8 @@ class FinetuneConfig:
     """Minibatch size (PPO) or batch size (SAC); default 1,024 (PPO) or 256 (SAC) on the batched core, 64 on
     the exact cores."""
     utd_ratio: float | None = None
-    """SAC: gradient steps per environment step (the update-to-data ratio); default 0.25 on the batched
-    core, 0.5 on the exact cores."""
+    """SAC: gradient steps per environment step (the update-to-data ratio); default one per step of all
+    envs, as SB3 does: 1/16 on the batched core, 1/2 on the exact cores."""
     eval_every: int = 10_000
     """Evaluate (and checkpoint) every this many environment steps."""
     n_eval_episodes: int = 50

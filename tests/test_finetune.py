@@ -319,7 +319,7 @@ def test_rollout_sizes_follow_the_core_unless_given():
     exact = FinetuneConfig(scenario=TINY.replace(sim="fast"))
     assert (exact.n_envs, exact.n_steps, exact.batch_size) == (2, 256, 64)
     sac = FinetuneConfig(algorithm="sac", scenario=TINY.replace(sim="batch", action="continuous"))
-    assert (sac.n_envs, sac.batch_size, sac.utd_ratio, sac.train_schedule) == (16, 256, 0.25, (1, 4))
+    assert (sac.n_envs, sac.batch_size, sac.utd_ratio, sac.train_schedule) == (16, 256, 1 / 16, (1, 1))
     given = FinetuneConfig(scenario=TINY.replace(sim="batch"), n_envs=8, n_steps=16, batch_size=32)
     assert (given.n_envs, given.n_steps, given.batch_size) == (8, 16, 32)
     # Below one gradient step per step of all envs, updates come every few steps instead.

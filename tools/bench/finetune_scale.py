@@ -1,7 +1,7 @@
 """Fine-tuning on many batched envs: environment steps per second, and where the time goes.
 
-    python tools/bench/finetune_scale.py --timesteps 1000000                   # PPO from the DAgger policy
-    python tools/bench/finetune_scale.py --algorithm sac --init DIR --timesteps 50000 --utd-ratio 0.25
+    python tools/bench/finetune_scale.py --timesteps 1000000  # PPO from the DAgger policy
+    python tools/bench/finetune_scale.py --algorithm sac --init DIR --timesteps 50000  # SAC from a BC actor
 
 Runs `drive finetune` on the batched core as it runs for a user, with its defaults unless overridden
 (pull toward the pretrained policy, value warm-up, validation evaluations at the start and the end), and
