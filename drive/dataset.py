@@ -19,7 +19,6 @@ import io
 import itertools
 import json
 import logging
-import math
 import os
 import shutil
 import warnings
@@ -552,6 +551,28 @@ def _write_groups(table: Any, lengths: list[int], placed: list[tuple[int, int]],
                 offset += length
 
 
+def _first_above(edges: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """`np.searchsorted(edges[d], values[d, j], side="right")` for (D, K) sorted rows of edges and (D, J)
+    values at once: a guess from each row's uniform spacing, corrected by comparisons; values it cannot
+    settle (a row not sorted, or the guess too far off) get numpy's own search."""
+    rows, width = np.arange(len(edges))[:, None], edges.shape[1]
+    low, high = edges[:, :1], edges[:, -1:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        guess = np.floor((values - low) / (high - low) * (width - 1)) + 1
+    k = np.clip(np.nan_to_num(guess, nan=0.0, posinf=width, neginf=0.0), 0, width).astype(np.int64)
+    for _ in range(3):
+        down = (k > 0) & (edges[rows, np.maximum(k - 1, 0)] > values)
+        up = (k < width) & (edges[rows, np.minimum(k, width - 1)] <= values)
+        k = k - down + up
+    settled = ((k == 0) | (edges[rows, np.maximum(k - 1, 0)] <= values)) & (
+        (k == width) | (edges[rows, np.minimum(k, width - 1)] > values)
+    )
+    settled &= np.all(edges[:, 1:] >= edges[:, :-1], axis=1)[:, None]
+    for d, j in zip(*np.nonzero(~settled), strict=True):
+        k[d, j] = np.searchsorted(edges[d], values[d, j], side="right")
+    return k
+
+
 @functools.cache
 def _fast_quantile_stats_class() -> type:
     """LeRobot's `RunningQuantileStats` for statistics of one batch (an episode), with its quantiles read
@@ -565,45 +586,41 @@ def _fast_quantile_stats_class() -> type:
         _sorted: np.ndarray | None = None
 
         def _update_histograms(self, batch: np.ndarray) -> None:
-            inside = all(
-                edges[0] <= low and high <= edges[-1]
-                for edges, low, high in zip(
-                    self._bin_edges, batch.min(axis=0), batch.max(axis=0), strict=True
-                )
-            )
+            edges = np.stack(self._bin_edges)  # (D, bins + 1)
+            ordered = np.sort(batch, axis=0)
+            inside = bool(np.all((edges[:, 0] <= ordered[0]) & (ordered[-1] <= edges[:, -1])))
             if self._sorted is not None or self._count != len(batch) or not inside:
                 if self._sorted is not None:  # a second batch: the first one's histograms after all
                     super()._update_histograms(self._sorted)
                     self._sorted = None
                 return super()._update_histograms(batch)
-            self._sorted = np.sort(batch, axis=0)
+            self._sorted, self._edges = ordered, edges
 
         def _compute_quantiles(self) -> list[np.ndarray]:
             if self._sorted is None:
                 return super()._compute_quantiles()
-            bins, n = self._num_quantile_bins, self._count
-            targets = [q * n for q in self._quantile_list]
-            needed = np.array([max(math.ceil(t), 1) for t in targets])  # values at or below each target
-            columns = []
-            for values, edges in zip(self._sorted.T, self._bin_edges, strict=True):
-                # The first bin whose cumulative count reaches the target: the edge above its target-th value.
-                index = np.minimum(np.searchsorted(edges, values[needed - 1], side="right") - 1, bins - 1)
-                index[np.array(targets) <= 0] = 0
-                before = np.searchsorted(values, edges[index], side="left")
-                through = np.where(
-                    index < bins - 1, np.searchsorted(values, edges[index + 1], side="left"), n
-                )
-                column = []
-                for t, i, b, c in zip(targets, index, before, through - before, strict=True):
-                    if i == 0:
-                        column.append(edges[0])
-                    elif c == 0:
-                        column.append(edges[i])
-                    else:
-                        column.append(edges[i] + (t - b) / c * (edges[i + 1] - edges[i]))
-                columns.append(column)
+            values, edges, n, bins = self._sorted, self._edges, self._count, self._num_quantile_bins
+            rows = np.arange(len(edges))[:, None]
+            targets = np.array([q * n for q in self._quantile_list])  # (Q,)
+            # The first bin whose cumulative count reaches a target: the bin below the first edge above the
+            # target-th smallest value (what LeRobot's search of the histogram's cumulative sum finds).
+            kth = values[np.maximum(np.ceil(targets).astype(np.int64), 1) - 1].T  # (D, Q)
+            index = np.minimum(_first_above(edges, kth) - 1, bins - 1)
+            index[:, targets <= 0] = 0
+            low, upper = edges[rows, index], edges[rows, np.minimum(index + 1, bins)]
+            # Cumulative counts below the bin and through it: values below its lower and upper edges.
+            before = (values.T[:, None, :] < low[:, :, None]).sum(axis=2)
+            through = np.where(index < bins - 1, (values.T[:, None, :] < upper[:, :, None]).sum(axis=2), n)
+            in_bin = through - before
+            interpolate = (index > 0) & (in_bin > 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                between = low + (targets - before) / in_bin * (upper - low)
+            value = np.where(index == 0, edges[:, :1], np.where(interpolate, between, low))
             # LeRobot gathers numpy scalars: float32 edges stay float32 unless one is interpolated.
-            return [np.array([column[k] for column in columns]) for k in range(len(targets))]
+            return [
+                value[:, j] if interpolate[:, j].any() else value[:, j].astype(edges.dtype)
+                for j in range(len(targets))
+            ]
 
     return FastQuantileStats
 
