@@ -64,7 +64,8 @@ BestBy = Literal["return", "score"]
 # envs for 32 steps (rollouts of 8,192 steps, minibatches of 1,024: docs/RESULTS.md times it). SAC takes
 # SB3's own rhythm, one gradient step per step of all envs: a gradient step on a batch of 256 costs about
 # 130 ms here and an env step, the actor's forward pass included, under 1 ms, so fresh data is cheap and
-# updates are not (docs/RESULTS.md). On the exact cores each env is a process: 2 of them, PPO rollouts of 512 steps.
+# updates are not (docs/RESULTS.md). On the exact cores each env is a process: 2 of them, PPO rollouts of
+# 512 steps.
 ROLLOUT_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("ppo", "batch"): {"n_envs": 256, "n_steps": 32, "batch_size": 1024},
     ("ppo", "exact"): {"n_envs": 2, "n_steps": 256, "batch_size": 64},
@@ -151,6 +152,8 @@ class FinetuneConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name} is {value}: use at least 1")
+        if self.n_envs is not None and self.n_envs > 1_000:  # each training seed's block has 1,000 RL seeds
+            raise ValueError(f"{self.n_envs} envs: use at most 1,000")
         if self.utd_ratio is not None and not self.utd_ratio > 0:
             raise ValueError(f"update-to-data ratio is {self.utd_ratio}: use a positive value, e.g. 0.25")
         if self.critic_warmup_steps < 0 or self.critic_warmup_steps >= self.total_timesteps:
