@@ -147,7 +147,7 @@ def _columns(episode: Episode, spec: DatasetSpec) -> dict[str, np.ndarray]:
         columns["observation.state"] = np.asarray(episode.observations).reshape(n, -1).astype(np.float32)
     else:
         columns["observation.state"] = np.concatenate(
-            [columns[f"ego.{n}"] for n in _STATE_SIGNALS], axis=1
+            [columns[f"ego.{name}"] for name in _STATE_SIGNALS], axis=1
         ).astype(np.float32)
     return columns
 
