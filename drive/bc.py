@@ -383,8 +383,9 @@ def fit_policy(
             sb3_logger.record(f"{log_prefix}/{key}", value)
         sb3_logger.record(f"{log_prefix}/samples_per_s", samples / max(time.perf_counter() - start, 1e-9))
         sb3_logger.dump(step=epoch + 1)
+        quality = f"accuracy {val['accuracy']:.3f}" if discrete else f"action MSE {val['action_mse']:.4f}"
         bar.set_postfix_str(
-            f"val loss {val['loss']:.3f}, {samples / max(time.perf_counter() - start, 1e-9):.0f} samples/s"
+            f"val loss {val['loss']:.3f}, {quality}, {samples / max(time.perf_counter() - start, 1e-9):.0f} samples/s"
         )
         bar.update(1)
         if checkpoint is not None:

@@ -102,7 +102,12 @@ def _option(
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors that point at --help instead of dumping the usage."""
+    """argparse with one-line errors that point at --help instead of dumping the usage, and no prefix
+    matching: `--episode 1` is an error, not `--episodes 1`."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
@@ -475,7 +480,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             f"return {values['return_mean']:.2f}, score {values['score']:.3f}, speed {values['mean_speed_mps']:.1f} m/s, "
             f"autonomy {values['autonomy_pct']:.1f}%"
         )
-    print(f"report: {result.out / 'report.html'} (summary.json, summary.md, episodes.csv/.parquet, videos/)")
+    videos = ", videos/" if config.n_videos else ""
+    print(f"report: {result.out / 'report.html'} (summary.json, summary.md, episodes.csv/.parquet{videos})")
     failures = check_gates(result.summary, below, above)
     for failure in failures:
         print(f"gate failed: {failure}", file=sys.stderr)
@@ -687,10 +693,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     from drive.dataset import DatasetError
 
     try:
-        return int(args.func(args) or 0)
+        with logging_redirect_tqdm():  # log lines above the progress bar, not through it
+            return int(args.func(args) or 0)
     except (ValueError, DatasetError, FloatingPointError) as error:
         print(f"drive {args.command}: error: {error}", file=sys.stderr)
         return 2

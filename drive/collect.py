@@ -131,7 +131,9 @@ def _dataset_identity(config: CollectConfig) -> dict[str, Any]:
 def _recorded_identity(config: CollectConfig) -> Any:
     """The identity a dataset's metadata records, for `open_run`."""
 
-    def read(path: Path) -> dict[str, Any]:
+    def read(path: Path) -> dict[str, Any] | None:
+        if not (path / "meta" / "info.json").exists() and not (path / DRIVE_META).exists():
+            return None  # files, but no dataset: open_run names them
         meta = read_metadata(path)
         current = _dataset_identity(config)
         scenario = {

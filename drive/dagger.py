@@ -359,7 +359,8 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         run.save()
         bar.set_postfix_str(f"collisions {100 * row['collision_rate']:.1f}%, return {row['return_mean']:.2f}")
         bar.update(1)
-        logger.info(
+        logger.log(
+            logging.DEBUG if config.progress else logging.INFO,  # the bar shows it
             "round %d: beta %.2f, collisions %.1f%%, return %.2f, %.0f s",
             round_number,
             beta,

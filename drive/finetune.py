@@ -74,6 +74,9 @@ ROLLOUT_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
 }
 
 
+DEFAULT_CRITIC_WARMUP = 5_000
+
+
 @dataclass(frozen=True)
 class FinetuneConfig:
     """What to fine-tune, with which algorithm and guards, for how many environment steps."""
@@ -98,8 +101,9 @@ class FinetuneConfig:
     """Adam step size for actor and critic."""
     gamma: float = 0.8
     """Discount factor (highway-env's examples use 0.8: rewards are dense and the horizon short)."""
-    critic_warmup_steps: int = 5_000
-    """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off)."""
+    critic_warmup_steps: int | None = None
+    """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off);
+    default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch."""
     kl_weight: float = 1.0
     """Initial weight of the regulariser toward the pretrained policy (0: off): for PPO the KL divergence,
     for SAC the squared distance between the two actors' actions on replay states (docs/RESULTS.md says
@@ -135,6 +139,10 @@ class FinetuneConfig:
 
     def __post_init__(self) -> None:
         check_algorithm_fits(self.algorithm, self.scenario)
+        warmup = self.critic_warmup_steps
+        if warmup is None:
+            warmup = 0 if self.init is None else min(DEFAULT_CRITIC_WARMUP, self.total_timesteps // 2)
+            object.__setattr__(self, "critic_warmup_steps", warmup)
         core = "batch" if self.scenario.sim == "batch" else "exact"
         for name, value in ROLLOUT_DEFAULTS[self.algorithm, core].items():
             if getattr(self, name) is None:
@@ -156,11 +164,11 @@ class FinetuneConfig:
             raise ValueError(f"{self.n_envs} envs: use at most 1,000")
         if self.utd_ratio is not None and not self.utd_ratio > 0:
             raise ValueError(f"update-to-data ratio is {self.utd_ratio}: use a positive value, e.g. 0.25")
-        if self.critic_warmup_steps < 0 or self.critic_warmup_steps >= self.total_timesteps:
+        if warmup < 0 or warmup >= self.total_timesteps:
             raise ValueError(
-                f"critic warm-up of {self.critic_warmup_steps} steps must be >= 0 and below the {self.total_timesteps}-step budget"
+                f"critic warm-up of {warmup} steps must be >= 0 and below the {self.total_timesteps}-step budget"
             )
-        if self.critic_warmup_steps and self.init is None:
+        if warmup and self.init is None:
             raise ValueError(
                 "critic warm-up needs a pretrained actor: pass --critic-warmup 0 with --init none"
             )
@@ -307,6 +315,7 @@ def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> An
                         self._pull_actor_actions()
             if self.num_timesteps >= run.state["next_eval"]:
                 _evaluate_now(config, self.model, run)
+                _show_last_evaluation(bar, run)
             return True
 
         def _pull_actor_actions(self) -> None:
@@ -422,8 +431,20 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run) -> None:
         save_replay_buffer(model, out / "checkpoints" / REPLAY_BUFFER_FILE)
     write_csv(out / CURVE_FILE, state["curve"])
     run.save()
-    logger.info(
-        "step %d: return %.2f, collisions %.1f%%", step, row["return_mean"], 100 * row["collision_rate"]
+    # The progress bar shows the last evaluation; without one, each is a log line.
+    logger.log(
+        logging.DEBUG if config.progress else logging.INFO,
+        "step %d: return %.2f, collisions %.1f%%",
+        step,
+        row["return_mean"],
+        100 * row["collision_rate"],
+    )
+
+
+def _show_last_evaluation(bar: Any, run: Run) -> None:
+    row = run.state["curve"][-1]
+    bar.set_postfix_str(
+        f"val return {row['return_mean']:.2f}, collisions {100 * row['collision_rate']:.1f}%", refresh=False
     )
 
 
@@ -590,8 +611,9 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     if model.num_timesteps == 0:
         # Step 0: the pretrained policy's own level, the no-collapse baseline.
         _evaluate_now(config, model, run)
+    _show_last_evaluation(bar, run)
     warmup_left = (
-        max(0, config.critic_warmup_steps - int(model.num_timesteps)) if config.init is not None else 0
+        max(0, (config.critic_warmup_steps or 0) - int(model.num_timesteps)) if config.init is not None else 0
     )
     if warmup_left:
         _set_actor_frozen(model, config.algorithm, True)

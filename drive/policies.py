@@ -69,7 +69,8 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
 
 
 def make_sb3_logger(folder: Path) -> Any:
-    """SB3's logger writing stdout, CSV (logs/progress.csv) and TensorBoard, as every training stage does.
+    """SB3's logger writing CSV (logs/progress.csv) and TensorBoard, as every training stage does, and its
+    stdout table too when drive logs at debug level (`drive --verbose`): otherwise it buries the progress bar.
 
     A resumed run appends to the CSV rows already written: SB3's own CSV writer would start the file again."""
     from stable_baselines3.common.logger import (
@@ -91,11 +92,9 @@ def make_sb3_logger(folder: Path) -> Any:
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    formats = [
-        HumanOutputFormat(sys.stdout),
-        AppendingCSV(str(folder / "progress.csv")),
-        TensorBoardOutputFormat(str(folder)),
-    ]
+    formats = [AppendingCSV(str(folder / "progress.csv")), TensorBoardOutputFormat(str(folder))]
+    if logging.getLogger("drive").isEnabledFor(logging.DEBUG):
+        formats.insert(0, HumanOutputFormat(sys.stdout))
     return Logger(folder=str(folder), output_formats=formats)
 
 

@@ -373,7 +373,7 @@ def open_run(
         shutil.rmtree(work)
     elif _holds_something(work):
         raise error(
-            f"{out} exists and is not {what}: choose another --out, or pass --overwrite to replace it"
+            f"{out} holds files that are not {what} ({_listing(out)}): choose another --out, or move them away"
         )
     run = Run(
         out=out,

@@ -86,6 +86,26 @@ def test_collect_info_refuse_resume_overwrite(tmp_path):
     assert before != frames_digest(out)
 
 
+def test_a_folder_of_other_files_is_named_as_such_and_kept(tmp_path):
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "todo.txt").write_text("keep me")
+    refused = run("collect", "--episodes", "1", "--out", str(notes), *TINY, check=False)
+    assert refused.returncode == 2 and "holds files that are not a dataset (todo.txt)" in refused.stderr
+    assert "already holds" not in refused.stderr and (notes / "todo.txt").read_text() == "keep me"
+
+
+def test_training_shows_its_bar_not_sb3_tables_unless_verbose(tmp_path):
+    data = tmp_path / "ds"
+    run("collect", "--episodes", "2", "--out", str(data), *TINY)
+    train = ["train", "bc", "--dataset", str(data), "--epochs", "2", "--no-progress"]
+    quiet = run(*train, "--out", str(tmp_path / "quiet"))
+    assert len(quiet.stdout.strip().splitlines()) == 1, quiet.stdout  # the closing line
+    assert (tmp_path / "quiet" / "logs" / "progress.csv").is_file()
+    verbose = run("--verbose", *train, "--out", str(tmp_path / "verbose"))
+    assert "| bc/" in verbose.stdout and "val_loss" in verbose.stdout  # SB3's table
+
+
 def test_same_command_twice_gives_identical_frames_and_workers_do_not_matter(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     run("collect", "--episodes", "3", "--out", str(a), *TINY)
@@ -133,6 +153,7 @@ def test_resumed_dataset_equals_one_collected_in_one_go(tmp_path):
         (["--episodes", "0"], "at least 1"),
         (["--out", "/proc/forbidden/ds"], "cannot write"),
         (["--target-speeds", "fast"], "comma-separated"),
+        (["--episode", "1"], "unrecognized arguments: --episode"),  # no prefix matching
     ],
 )
 def test_bad_arguments_give_one_line_errors(args, message, tmp_path):

@@ -331,6 +331,15 @@ def test_rollout_sizes_follow_the_core_unless_given():
         FinetuneConfig(algorithm="sac", scenario=TINY.replace(action="continuous"), utd_ratio=0.0)
 
 
+def test_the_critic_warms_up_only_a_pretrained_actor_and_within_the_budget():
+    continuous = TINY.replace(action="continuous")
+    assert FinetuneConfig(algorithm="sac", scenario=continuous, init=None).critic_warmup_steps == 0
+    assert FinetuneConfig(scenario=TINY, total_timesteps=100_000).critic_warmup_steps == 5_000
+    assert FinetuneConfig(scenario=TINY, total_timesteps=10).critic_warmup_steps == 5
+    with pytest.raises(ValueError, match="needs a pretrained actor"):
+        FinetuneConfig(scenario=TINY, init=None, critic_warmup_steps=100)
+
+
 def test_sac_takes_as_many_gradient_steps_as_the_update_to_data_ratio_asks(policies, tmp_path):
     from stable_baselines3 import SAC
 
