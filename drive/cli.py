@@ -236,9 +236,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_dataset_info(args: argparse.Namespace) -> int:
-    from drive.dataset import load_demonstrations, summarize
+    from drive.dataset import summarize
 
-    summary = summarize(load_demonstrations(Path(args.path)))
+    summary = summarize(Path(args.path))
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0

@@ -754,30 +754,41 @@ def _stack_images(images: Any, episode_index: np.ndarray, obs_shape: tuple[int, 
     return out
 
 
-def summarize(demos: Demonstrations) -> dict[str, Any]:
-    """Episodes, frames, action histogram (discrete) or ranges (continuous), returns and collisions."""
-    episodes = np.unique(demos.episode_index)
-    returns = np.array([demos.rewards[demos.episode_index == e].sum() for e in episodes])
-    crashed = np.array([demos.crashed[demos.episode_index == e].any() for e in episodes])
+def summarize(path: Path) -> dict[str, Any]:
+    """Episodes, frames, action histogram (discrete) or ranges (continuous), returns and collisions of the
+    dataset at `path`. Reads only those columns, straight from its parquet files: `drive dataset info` takes
+    a second, not the many LeRobot needs to import and open the whole dataset."""
+    import pyarrow.parquet as pq
+
+    meta = read_metadata(Path(path))
+    columns = ["episode_index", "action", "next.reward", "next.crashed", "ego.speed_mps"]
+    tables = [pq.read_table(f, columns=columns) for f in sorted((Path(path) / "data").rglob("*.parquet"))]
+    column = lambda key: np.concatenate([np.asarray(t[key].to_pylist()) for t in tables])
+    episode_index = column("episode_index").reshape(-1)
+    actions = column("action")
+    episodes, first = np.unique(episode_index, return_inverse=True)
+    returns = np.bincount(first, weights=column("next.reward").reshape(-1), minlength=len(episodes))
+    crashed = np.bincount(first, weights=column("next.crashed").reshape(-1), minlength=len(episodes)) > 0
     summary: dict[str, Any] = {
-        "expert": demos.metadata.get("expert"),
-        "scenario": demos.metadata.get("scenario", {}).get("name"),
-        "action_noise": float(demos.metadata.get("action_noise", 0.0)),
+        "expert": meta.get("expert"),
+        "scenario": meta.get("scenario", {}).get("name"),
+        "action_noise": float(meta.get("action_noise", 0.0)),
         "episodes": len(episodes),
-        "frames": len(demos.actions),
+        "frames": len(actions),
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "return_min": float(returns.min()),
         "return_max": float(returns.max()),
         "collisions": int(crashed.sum()),
         "collision_rate": float(crashed.mean()),
-        "mean_speed_mps": float(demos.ego["speed_mps"].mean()),
+        "mean_speed_mps": float(column("ego.speed_mps").mean()),
     }
-    if demos.metadata["action_kind"] == "discrete":
-        n = int(demos.metadata.get("n_actions") or demos.actions.max() + 1)
-        summary["action_histogram"] = np.bincount(demos.actions, minlength=n).tolist()
+    if meta["action_kind"] == "discrete":
+        actions = actions.reshape(-1).astype(np.int64)
+        n = int(meta.get("n_actions") or actions.max() + 1)
+        summary["action_histogram"] = np.bincount(actions, minlength=n).tolist()
     else:
-        summary["action_min"] = demos.actions.min(axis=0).tolist()
-        summary["action_max"] = demos.actions.max(axis=0).tolist()
-        summary["action_mean"] = demos.actions.mean(axis=0).tolist()
+        summary["action_min"] = actions.min(axis=0).tolist()
+        summary["action_max"] = actions.max(axis=0).tolist()
+        summary["action_mean"] = actions.mean(axis=0).tolist()
     return summary

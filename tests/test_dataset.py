@@ -12,6 +12,7 @@ from drive.dataset import (
     open_lerobot,
     read_metadata,
     recover,
+    summarize,
 )
 from drive.envs import ScenarioConfig
 from drive.experts.rule import RuleConfig
@@ -91,6 +92,36 @@ def test_interrupted_swap_is_recovered(rule_dataset, tmp_path):
     (_staging(path) / "junk").write_text("x")
     recover(path)
     assert not _staging(path).exists() and load_demonstrations(path).n_episodes == 3
+
+
+def _summary_through_lerobot(path: Path) -> dict:
+    demos = load_demonstrations(path)
+    episodes = np.unique(demos.episode_index)
+    returns = np.array([demos.rewards[demos.episode_index == e].sum() for e in episodes])
+    crashed = np.array([demos.crashed[demos.episode_index == e].any() for e in episodes])
+    return {
+        "episodes": len(episodes),
+        "frames": len(demos.actions),
+        "return_mean": returns.mean(),
+        "return_min": returns.min(),
+        "collisions": crashed.sum(),
+        "mean_speed_mps": demos.ego["speed_mps"].mean(),
+        "actions": demos.actions,
+    }
+
+
+def test_the_summary_read_from_the_files_is_the_loaded_datasets(rule_dataset, tmp_path):
+    continuous = _disturbed(tmp_path, "continuous", 0.0, "continuous")
+    collect(continuous)
+    for path in (rule_dataset, continuous.out):
+        summary, loaded = summarize(path), _summary_through_lerobot(path)
+        actions = loaded.pop("actions")
+        for key, value in loaded.items():
+            assert summary[key] == pytest.approx(value, rel=1e-6), key
+        if actions.ndim == 1:
+            assert summary["action_histogram"] == np.bincount(actions, minlength=5).tolist()
+        else:
+            assert np.allclose(summary["action_mean"], actions.mean(axis=0), rtol=1e-6)
 
 
 def test_not_a_dataset_is_a_clear_error(tmp_path):
