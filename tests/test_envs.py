@@ -107,3 +107,14 @@ def test_the_default_core_is_the_batched_one_where_it_is_exact():
     assert ScenarioConfig(observation="image", sim="batch").sim == "batch"
     assert ScenarioConfig(sim="fast").sim == "fast"
     assert ScenarioConfig() == ScenarioConfig(sim="fast")  # the cores simulate the same world
+
+
+def test_gym_make_imports_drive_itself():
+    """`gym.make("drive:drive/...")` works in a process that never imported drive (gymnasium's module:id
+    form), as rl-zoo3's `--gym-packages drive` does."""
+    import subprocess
+    import sys
+
+    code = "import gymnasium as gym; print(gym.make('drive:drive/highway-fast-v0').reset(seed=0)[0].shape)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip() == "(15, 9)", result.stderr
