@@ -32,6 +32,7 @@ logger = logging.getLogger(__name__)
 Algorithm = Literal["ppo", "sac"]
 MODEL_FILE = "model.zip"
 CARD_FILE = "model_card.json"
+README_FILE = "README.md"
 
 
 class PolicyError(ValueError):
@@ -349,8 +350,97 @@ def read_card(path: Path) -> dict[str, Any]:
 
 
 def write_card(path: Path, card: dict[str, Any]) -> None:
-    """Write a model card next to its model, atomically."""
+    """Write a model card next to its model, atomically: `model_card.json` for drive and a Hugging Face
+    style `README.md` (YAML metadata, then what the policy is and how to open it) for people and the Hub."""
     write_json(Path(path) / CARD_FILE, card, sort_keys=True)
+    readme = hub_card(card, Path(path).name)
+    write_atomically(Path(path) / README_FILE, lambda target: Path(target).write_text(readme))
+
+
+_KIND_TEXT = {
+    "bc": "behavioural cloning of {expert} expert demonstrations",
+    "dagger": "DAgger: the policy drove, the {expert} expert labelled, {rounds} rounds",
+    "finetune": "{algorithm_upper} fine-tuning of {init}",
+}
+
+
+def hub_card(card: dict[str, Any], folder: str = "POLICY") -> str:
+    """A Hugging Face model card (huggingface_hub's ModelCard) for the drive model card `card` of the policy
+    folder named `folder`."""
+    from huggingface_hub import ModelCard, ModelCardData
+
+    algorithm = str(card.get("algorithm", "ppo"))
+    sb3 = ALGORITHMS[algorithm].sb3_class if algorithm in ALGORITHMS else "PPO"
+    scenario = card.get("scenario", {})
+    env_id = f"drive/{scenario.get('name', 'highway-fast')}-v0"
+    kind = str(card.get("kind", "policy"))
+    dataset = card.get("dataset") or {}
+    made = _KIND_TEXT.get(kind, kind).format(
+        expert=card.get("expert") or dataset.get("expert") or "the",
+        rounds=card.get("round", "?"),
+        algorithm_upper=algorithm.upper(),
+        init=card.get("init") or "a policy trained from scratch",
+    )
+    data = ModelCardData(
+        library_name="stable-baselines3",
+        tags=[
+            "reinforcement-learning",
+            "imitation-learning",
+            "stable-baselines3",
+            "highway-env",
+            "drive",
+            kind,
+        ],
+    )
+    lines = [
+        f"# drive {kind} policy: {sb3} on {env_id}",
+        "",
+        f"A driving policy for highway-env's `{scenario.get('name')}` scenario, made by {made}. It acts on "
+        f"{scenario.get('observation', 'kinematics')} observations (`{card.get('observation_space')}`) with "
+        f"{scenario.get('action', 'discrete')} actions (`{card.get('action_space')}`), through drive's "
+        f"`{card.get('network')}` network.",
+        "",
+        "## Use",
+        "",
+        "```python",
+        f"from stable_baselines3 import {sb3}",
+        "",
+        f'model = {sb3}.load("model.zip")',
+        "```",
+        "",
+        "Driving it needs drive's environments: `gym.make(\"drive:" + env_id + '")`. Its safety and comfort '
+        f"report: `drive eval --policy path/to/{folder} --scenario {scenario.get('name')}`.",
+    ]
+    facts = []
+    if dataset:
+        facts.append(
+            f"| demonstrations | {dataset.get('episodes', 0):,} episodes, {dataset.get('frames', 0):,} frames |"
+        )
+    training = card.get("training") or {}
+    for key, label in (("val_accuracy", "validation accuracy"), ("val_action_mse", "validation action MSE")):
+        if training.get(key) is not None:
+            facts.append(f"| {label} | {training[key]:.3f} |")
+    best = card.get("best") or {}
+    if best:
+        facts.append(
+            f"| kept checkpoint | step {best.get('step')}: validation return {best.get('return_mean', 0):.2f}, "
+            f"collisions {100 * best.get('collision_rate', 0):.1f}% |"
+        )
+    if training.get("total_timesteps"):
+        facts.append(f"| environment steps | {training['total_timesteps']:,} |")
+    versions = ", ".join(
+        f"{name} {version}" for name, version in sorted((card.get("versions") or {}).items())
+    )
+    if versions:
+        facts.append(f"| made with | {versions} (commit {str(card.get('git_commit'))[:12]}) |")
+    if facts:
+        lines += ["", "## Training", "", "| | |", "|---|---|", *facts]
+    lines += [
+        "",
+        f"Everything else (settings, the per-epoch history or evaluation curve) is in `{CARD_FILE}`. Figures here "
+        "are on validation seeds; held-out results come from `drive eval`.",
+    ]
+    return str(ModelCard(f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines) + "\n"))
 
 
 def _class_of(zip_path: Path, card: dict[str, Any]) -> str:

@@ -62,6 +62,12 @@ def test_bc_trains_a_ppo_policy_that_ppo_load_opens(datasets, tmp_path):
     assert (result.out / "logs" / "progress.csv").is_file()
     assert any(p.name.startswith("events.out.tfevents") for p in (result.out / "logs").iterdir())
     assert "bc/val_loss" in (result.out / "logs" / "progress.csv").read_text().splitlines()[0]
+    # A Hugging Face model card beside drive's: Hub metadata, and how to open the model.
+    from huggingface_hub import ModelCard
+
+    hub = ModelCard.load(result.out / "README.md")
+    assert hub.data.library_name == "stable-baselines3" and "bc" in hub.data.tags
+    assert 'PPO.load("model.zip")' in hub.text and "6 episodes" in hub.text
 
 
 def test_bc_is_deterministic_for_a_seed(datasets, tmp_path):
@@ -124,6 +130,7 @@ def test_bc_for_sac_trains_the_actor_that_sac_load_opens(datasets, tmp_path):
     action, _ = model.predict(obs, deterministic=True)
     assert action.shape == (2,) and np.all(np.abs(action) <= 1)
     assert result.fit.val_action_mse is not None
+    assert 'SAC.load("model.zip")' in (result.out / "README.md").read_text()
 
 
 def test_bc_continuous_ppo_fits_the_experts_actions(datasets, tmp_path):
