@@ -10,12 +10,17 @@ export PYTHONWARNINGS := ignore::DeprecationWarning
 # FFmpeg 5.1 libraries let torchcodec load (LeRobot otherwise falls back to PyAV after a long warning).
 FFMPEG_LIBS := libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8
 
-.PHONY: demo test lint test-slow bench install sysdeps clean
+.PHONY: demo test lint test-slow bench install install-test sysdeps clean
 
+# The main job needs drive alone; the suite adds the test extra (pytest, Ray, ruff, mypy: about 240 MB).
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install python3.12 or set PYTHON312=/path/to/python3.12"; exit 1; }
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' || true
+	set -o pipefail; $(PY) -m pip install -q -e . 2>&1 | { grep -v '^WARNING: Location' || true; }
+	touch $@
+
+$(VENV)/.installed-test: $(VENV)/.installed
 	set -o pipefail; $(PY) -m pip install -q -e '.[test]' 2>&1 | { grep -v '^WARNING: Location' || true; }
 	touch $@
 
@@ -28,11 +33,13 @@ sysdeps:
 
 install: sysdeps $(VENV)/.installed
 
+install-test: install $(VENV)/.installed-test
+
 demo: install
 	HF_HUB_OFFLINE=1 $(VENV)/bin/drive pipeline --config configs/quick.toml
 
 # Format, lint and types first: they take seconds and keep the habits in CI.
-lint: install
+lint: install-test
 	$(PY) -m ruff format --check drive tests tools
 	$(PY) -m ruff check drive tests tools
 	$(PY) -m mypy
@@ -41,7 +48,7 @@ lint: install
 test: lint
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
-test-slow: install
+test-slow: install-test
 	$(PY) -m pytest -q -m slow
 
 bench: install
