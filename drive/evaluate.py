@@ -8,12 +8,10 @@ folder, so a killed evaluation resumes where it stopped; the report appears only
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import heapq
 import json
 import logging
-import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -406,19 +404,6 @@ def validation_row(
 # ------------------------------------------------------------------------------------------------ video
 
 
-@contextlib.contextmanager
-def _quiet_stderr() -> Iterator[None]:
-    """OpenCV's FFmpeg backend prints codec-tag notices straight to fd 2; keep them off users' terminals."""
-    saved = os.dup(2)
-    with open(os.devnull, "w") as devnull:
-        os.dup2(devnull.fileno(), 2)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-
-
 def video_episode(config: EvalConfig, spec: str, seed: int, mode: str) -> Episode:
     """The evaluated episode of `spec` on `seed` in `mode`, driven again through the one episode loop with the
     same supervisor and rendered frame by frame; rendering changes nothing in the simulation."""
@@ -426,39 +411,32 @@ def video_episode(config: EvalConfig, spec: str, seed: int, mode: str) -> Episod
     return next(run_episodes(config.scenario, PolicySource(spec), [seed], supervisor=supervisor, render=True))
 
 
-def _write_frames(
-    images: tuple[np.ndarray, ...], codec: str, fps: int, size: tuple[int, int], path: Path
-) -> None:
-    import cv2
+def _write_h264(images: tuple[np.ndarray, ...], fps: int, path: Path) -> None:
+    """H.264 in MP4 (yuv420p, index at the front), which browsers and players open, through PyAV's libx264."""
+    import av
 
-    with _quiet_stderr():
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*codec), fps, size)
-    if not writer.isOpened():
-        raise OSError(f"OpenCV cannot write {codec} video here")
-    for image in images:
-        writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    writer.release()
-
-
-def write_video(images: tuple[np.ndarray, ...], fps: int, path: Path) -> list[Path]:
-    """Write RGB frames as MP4 (and WebM, which browsers play inline); returns the files written."""
     height, width = images[0].shape[:2]
-    written = []
-    for suffix, codec in ((".mp4", "mp4v"), (".webm", "VP90")):
-        target = path.with_suffix(suffix)
-        try:
-            write_atomically(target, functools.partial(_write_frames, images, codec, fps, (width, height)))
-        except OSError as error:
-            logger.warning("%s; skipped %s", error, target.name)
-            continue
-        written.append(target)
-    return written
+    height, width = height - height % 2, width - width % 2  # 4:2:0 chroma needs even sides
+    with av.open(str(path), mode="w", format="mp4", options={"movflags": "+faststart"}) as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        for image in images:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image[:height, :width]), format="rgb24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
+
+
+def write_video(images: tuple[np.ndarray, ...], fps: int, path: Path) -> Path:
+    """Write RGB frames as an H.264 MP4 at `path` (suffix .mp4), atomically; returns the file."""
+    target = path.with_suffix(".mp4")
+    write_atomically(target, functools.partial(_write_h264, images, fps))
+    return target
 
 
 def _render_worst(
     config: EvalConfig, labels: dict[str, str], parts: dict[str, Any], work: Path
 ) -> dict[str, list[dict[str, Any]]]:
-    """Videos of each policy's worst episodes by score: label -> [{seed, score, mp4, webm}]."""
+    """Videos of each policy's worst episodes by score: label -> [{seed, score, collision, mp4}]."""
     videos: dict[str, list[dict[str, Any]]] = {}
     if config.n_videos == 0:
         return videos
@@ -483,7 +461,6 @@ def _render_worst(
                     "score": row["score"],
                     "collision": row["collision"],
                     "mp4": f"videos/{target.name}.mp4",
-                    "webm": f"videos/{target.name}.webm",
                 }
             )
     return videos

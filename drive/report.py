@@ -290,12 +290,12 @@ def _html_page(
     clips = []
     for label, items in videos.items():
         for item in items:
-            webm = folder / item["webm"]
-            if not webm.is_file():
+            mp4 = folder / item["mp4"]
+            if not mp4.is_file():
                 continue
-            data = base64.b64encode(webm.read_bytes()).decode()
+            data = base64.b64encode(mp4.read_bytes()).decode()
             clips.append(
-                f"<figure><video controls muted loop src='data:video/webm;base64,{data}'></video>"
+                f"<figure><video controls muted loop src='data:video/mp4;base64,{data}'></video>"
                 f"<figcaption>{esc(label)}, seed {item['seed']}: score {_fmt(item['score'])}"
                 f"{', collision' if item['collision'] else ''} (MP4: {esc(item['mp4'])})</figcaption></figure>"
             )
@@ -331,6 +331,13 @@ window.addEventListener("load", () => {{
   document.body.dataset.imagesOk = images.filter(i => i.complete && i.naturalWidth > 0).length;
   document.body.dataset.imagesTotal = images.length;
   document.body.dataset.tableRows = document.querySelectorAll("#comparison tbody tr").length;
+  const videos = [...document.querySelectorAll("video")];
+  document.body.dataset.videosTotal = videos.length;
+  document.body.dataset.videosOk = 0;
+  for (const video of videos) {{
+    const decoded = () => {{ if (video.videoWidth > 0) document.body.dataset.videosOk++; }};
+    if (video.readyState >= 1) decoded(); else video.addEventListener("loadedmetadata", decoded, {{ once: true }});
+  }}
 }});
 </script>
 </body></html>
@@ -459,8 +466,8 @@ def compare_reports(
         for label, items in summary.get("videos", {}).items():
             videos[renames[label]] = items
             for item in items:
-                for key in ("mp4", "webm"):
-                    if (folder / item[key]).is_file():
+                for key in ("mp4", "webm"):  # reports before H.264 MP4s also kept a WebM copy
+                    if key in item and (folder / item[key]).is_file():
                         shutil.copy2(folder / item[key], work / item[key])
         for path in (folder / "frames").glob("*.npz"):
             label, _, seed = path.stem.rpartition("-")

@@ -102,7 +102,7 @@ def test_takeover_mode_hands_control_to_the_fallback(report):
 
 
 def test_a_takeover_video_shows_the_evaluated_episode(report, tmp_path):
-    import cv2
+    import av
 
     from drive.envs import ScenarioConfig
     from drive.evaluate import EvalConfig, TakeoverSource, video_episode, write_video
@@ -136,8 +136,11 @@ def test_a_takeover_video_shows_the_evaluated_episode(report, tmp_path):
     # One image per simulation frame of the evaluated episode, and the video holds them all.
     assert len(shown.images) == len(evaluated.frames["t_s"]) or evaluated.crashed
     written = write_video(shown.images, config.scenario.effective_simulation_frequency_hz, tmp_path / "idle")
-    capture = cv2.VideoCapture(str(written[0]))
-    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == len(shown.images)
+    # H.264 in yuv420p, the MP4 that browsers play; every frame in it.
+    with av.open(str(written)) as container:
+        stream = container.streams.video[0]
+        assert (stream.codec_context.name, stream.codec_context.pix_fmt) == ("h264", "yuv420p")
+        assert sum(1 for _ in container.decode(stream)) == len(shown.images)
 
 
 def _rows(folder: Path, policy: str) -> pd.DataFrame:
@@ -307,6 +310,8 @@ def test_html_report_renders_in_a_real_browser(report):
     assert int(attributes["images-total"]) >= 4
     assert attributes["images-ok"] == attributes["images-total"], "an image did not decode"
     assert int(attributes["table-rows"]) == len(TABLE) + 1
+    assert int(attributes["videos-total"]) == 3
+    assert attributes["videos-ok"] == attributes["videos-total"], "a video did not play"
 
 
 @pytest.mark.parametrize(
