@@ -16,10 +16,12 @@ Examples:
         --out policies/highway-fast-ppo-ft
     drive finetune sac --init policies/highway-fast-cont-bc --scenario highway-fast --action continuous \\
         --timesteps 100000 --out policies/highway-fast-sac-ft
-    drive finetune ppo --init none --critic-warmup 0 --timesteps 100000 --out policies/highway-fast-ppo-scratch
+    drive finetune ppo --init none --timesteps 100000 --out policies/highway-fast-ppo-scratch
     drive pipeline --config configs/quick.toml
-    drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast --episodes 1000 \\
-        --out reports/highway-fast --workers 2 --fail-above collision_rate=0.05
+    drive pipeline --config configs/full.toml --run-dir runs/full
+    drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast
+    drive eval --policy policies/highway-fast-dagger --episodes 200 --videos 0 --out reports/dagger-quick \\
+        --fail-above collision_rate=0.05
     drive report compare reports/highway-fast reports/highway-fast-ppo --out reports/merged
     python -m drive --help
 """
@@ -101,12 +103,29 @@ def _option(
     parser.add_argument(flag, help=help_text, **kwargs)
 
 
+def _examples(command: str) -> str | None:
+    """The lines of this module's examples that run `drive COMMAND`, for that command's --help."""
+    examples = __doc__.split("Examples:")[1] if __doc__ else ""
+    runs: list[str] = []
+    for line in examples.splitlines():
+        if line.startswith("        ") and runs:  # the continuation of a long command
+            runs[-1] += line + "\n"
+        elif line.strip():
+            runs.append(line + "\n")
+    chosen = [run for run in runs if run.startswith(f"    drive {command} ")]
+    return "examples:\n" + "".join(chosen) if chosen else None
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors that point at --help instead of dumping the usage, and no prefix
     matching: `--episode 1` is an error, not `--episodes 1`."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         kwargs.setdefault("allow_abbrev", False)
+        command = str(kwargs.get("prog", "")).removeprefix("drive").strip()
+        if command and "epilog" not in kwargs:  # a subcommand: its examples under its options
+            kwargs["epilog"] = _examples(command)
+            kwargs["formatter_class"] = argparse.RawDescriptionHelpFormatter
         super().__init__(*args, **kwargs)
 
     def error(self, message: str):  # type: ignore[override]

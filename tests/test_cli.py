@@ -41,6 +41,8 @@ def test_every_subcommand_help_renders():
     def walk(parser, name):
         text = parser.format_help()  # argparse %-formats every help text here
         assert "usage:" in text, name
+        if name != "drive":  # each command shows how it is run
+            assert f"examples:\n    {name} " in text, name
         yield name
         for action in parser._actions:
             if isinstance(action, argparse._SubParsersAction):
