@@ -24,14 +24,17 @@ from drive.policies import (
     ALGORITHMS,
     MODEL_FILE,
     Algorithm,
+    Device,
     Network,
     PolicyError,
     actor_network,
     check_algorithm_fits,
+    check_device,
     make_sb3_logger,
     model_card,
     network_name,
     new_model,
+    resolve_device,
     save_policy,
     set_training_threads,
 )
@@ -104,6 +107,9 @@ class BCConfig:
     """Replace an existing policy at `out`."""
     resume: bool = False
     """Continue an interrupted training from its last epoch checkpoint."""
+    device: Device = "auto"
+    """Where training runs: auto (a CUDA GPU where one is visible, else the CPU), cpu or cuda. Rollouts and
+    evaluations drive on the CPU."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -112,10 +118,11 @@ class BCConfig:
             raise ValueError(f"--for {self.algorithm!r}: use one of {', '.join(ALGORITHMS)}")
         if self.overwrite and self.resume:
             raise ValueError("--resume and --overwrite contradict each other: pick one")
+        check_device(self.device)
 
     def identity(self) -> dict[str, Any]:
         """What a resumed training must share with the one it continues."""
-        return identity(self, ("out", "overwrite", "resume", "progress"))
+        return identity(self, ("out", "overwrite", "resume", "progress", "device"))
 
 
 @dataclass(frozen=True)
@@ -287,6 +294,7 @@ def fit_policy(
     network = actor_network(model, algorithm)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
     image = observations.dtype == np.uint8
+    device = model.device  # the data stays on the CPU; each batch goes to the model's device
     obs_all = torch.as_tensor(observations)
     act_all = torch.as_tensor(actions)
     discrete = actions.ndim == 1
@@ -301,7 +309,7 @@ def fit_policy(
         "seconds": 0.0,
     }
     if checkpoint is not None and checkpoint.is_file():
-        saved = torch.load(checkpoint, weights_only=False)
+        saved = torch.load(checkpoint, weights_only=False, map_location=device)
         network.load_state_dict(saved["network"])
         optimizer.load_state_dict(saved["optimizer"])
         state = saved["state"]
@@ -313,12 +321,14 @@ def fit_policy(
         with torch.no_grad():
             for start in range(0, len(indices), 4096):
                 batch = indices[start : start + 4096]
-                obs, act = obs_all[batch], act_all[batch]
+                obs, act, weight = (
+                    obs_all[batch].to(device),
+                    act_all[batch].to(device),
+                    sample_weight[batch].to(device),
+                )
                 log_prob, entropy = _nll_terms(model, algorithm, obs, act)
                 totals["nll"] += float(-log_prob.sum())
-                totals["loss"] += float(
-                    (-log_prob * sample_weight[batch] - config.ent_weight * entropy).sum()
-                )
+                totals["loss"] += float((-log_prob * weight - config.ent_weight * entropy).sum())
                 predicted = _deterministic_actions(model, algorithm, obs)
                 if discrete:
                     totals["correct"] += float((predicted.reshape(-1) == act).sum())
@@ -352,8 +362,9 @@ def fit_policy(
             obs = obs_all[batch]
             if image and config.augment:
                 obs = _augment(obs, generator)
-            log_prob, entropy = _nll_terms(model, algorithm, obs, act_all[batch], for_training=True)
-            loss = -(log_prob * sample_weight[batch]).mean() - config.ent_weight * entropy.mean()
+            obs, act, weight = obs.to(device), act_all[batch].to(device), sample_weight[batch].to(device)
+            log_prob, entropy = _nll_terms(model, algorithm, obs, act, for_training=True)
+            loss = -(log_prob * weight).mean() - config.ent_weight * entropy.mean()
             if config.l2_weight:
                 loss = loss + config.l2_weight * sum((p**2).sum() for p in network.parameters())
             if not torch.isfinite(loss):
@@ -439,7 +450,13 @@ def train_bc(config: BCConfig) -> BCResult:
             what="a BC policy",
         )
         model = new_model(
-            scenario, config.algorithm, env, seed=config.fit.seed, network=config.network, for_bc=True
+            scenario,
+            config.algorithm,
+            env,
+            seed=config.fit.seed,
+            network=config.network,
+            for_bc=True,
+            device=resolve_device(config.device),
         )
         checkpoint = run.work / CHECKPOINT_FILE
         result = fit_policy(

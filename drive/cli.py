@@ -339,6 +339,7 @@ def _cmd_train_bc(args: argparse.Namespace) -> int:
         fit=_fit_from_args(args),
         overwrite=args.overwrite,
         resume=args.resume,
+        device=args.device,
         progress=not args.no_progress,
     )
     result = train_bc(config)
@@ -377,6 +378,7 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
         backend=args.backend,
         ray_address=args.ray_address,
         overwrite=args.overwrite,
+        device=args.device,
         progress=not args.no_progress,
     )
     result = run_dagger(config)
@@ -420,6 +422,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         n_eval_workers=args.eval_workers,
         best_by=args.best_by,
         overwrite=args.overwrite,
+        device=args.device,
         progress=not args.no_progress,
     )
     result = finetune(config)
@@ -489,6 +492,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         autonomy_mode=args.autonomy_mode,
         n_videos=args.videos,
         overwrite=args.overwrite,
+        device=args.device,
         progress=not args.no_progress,
     )
     result = evaluate(config)
@@ -560,6 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(bc, "--network", BCConfig, "network")
     _option(bc, "--overwrite", BCConfig, "overwrite")
     _option(bc, "--resume", BCConfig, "resume")
+    _option(bc, "--device", BCConfig, "device")
     bc.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_fit_options(bc)
     bc.set_defaults(func=_cmd_train_bc)
@@ -581,6 +586,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(dagger, "--workers", DAggerConfig, "n_workers", dest="workers")
     _option(dagger, "--envs", DAggerConfig, "n_envs", dest="envs")
     _option(dagger, "--overwrite", DAggerConfig, "overwrite")
+    _option(dagger, "--device", DAggerConfig, "device")
     dagger.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_fit_options(dagger, class_balance=CLASS_BALANCE)
     _add_scenario_options(dagger)
@@ -621,6 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--eval-workers", FinetuneConfig, "n_eval_workers", dest="eval_workers")
     _option(ft, "--best-by", FinetuneConfig, "best_by")
     _option(ft, "--overwrite", FinetuneConfig, "overwrite")
+    _option(ft, "--device", FinetuneConfig, "device")
     ft.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_scenario_options(ft)
     ft.set_defaults(func=_cmd_finetune)
@@ -667,6 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="exit with status 3 when any policy's METRIC is above VALUE, e.g. collision_rate=0.05",
     )
     _option(evaluation, "--overwrite", EvalConfig, "overwrite")
+    _option(evaluation, "--device", EvalConfig, "device")
     evaluation.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_scenario_options(evaluation)
     _add_engine_options(evaluation)

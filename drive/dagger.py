@@ -32,7 +32,9 @@ from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import validation_row
 from drive.experts import check_expert_fits, expert_settings
 from drive.policies import (
+    Device,
     PolicySource,
+    check_device,
     check_fits,
     copy_policy,
     load_model,
@@ -40,6 +42,7 @@ from drive.policies import (
     model_card,
     model_path,
     read_card,
+    resolve_device,
     save_policy,
 )
 from drive.rollout import LOCKSTEP_ENVS, Backend, ExpertSource, LabellingPolicy, labelled, run_episodes
@@ -104,6 +107,9 @@ class DAggerConfig:
     """Ray cluster to join with --backend ray (e.g. auto or ray://HEAD:10001); unset starts a local Ray."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
+    device: Device = "auto"
+    """Where training runs: auto (a CUDA GPU where one is visible, else the CPU), cpu or cuda. Rollouts and
+    evaluations drive on the CPU."""
     progress: bool = True
     """Show progress bars."""
 
@@ -120,11 +126,14 @@ class DAggerConfig:
                 )
         if not 0.0 <= self.beta_value <= 1.0:
             raise ValueError(f"beta value is {self.beta_value}: use a probability in [0, 1]")
+        check_device(self.device)
 
     def identity(self) -> dict[str, Any]:
         # The labeller's thresholds too: a resume must not mix labels from two versions of an expert.
         return {
-            **identity(self, ("n_workers", "n_envs", "overwrite", "progress", "backend", "ray_address")),
+            **identity(
+                self, ("n_workers", "n_envs", "overwrite", "progress", "backend", "ray_address", "device")
+            ),
             "expert_settings": expert_settings(self.expert, self.scenario),
         }
 
@@ -296,7 +305,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         rollout_s = time.perf_counter() - start
         demos = load_demonstrations(dataset)
         learner_share, agreement = _round_figures(demos, round_number, discrete)
-        model = load_model(Path(state["policy"]))
+        model = load_model(Path(state["policy"]), resolve_device(config.device))
         check_demonstrations(demos, config.scenario, model, algorithm, str(dataset))
         fit = fit_policy(
             model,

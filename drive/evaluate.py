@@ -32,7 +32,7 @@ from drive.metrics import (
     summarize_report,
     time_to_collision,
 )
-from drive.policies import PolicySource
+from drive.policies import Device, PolicySource, check_device, resolve_device
 from drive.report import write_report
 from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
 from drive.runs import open_run, provenance, write_atomically, write_json
@@ -80,6 +80,9 @@ class EvalConfig:
     """Replace an existing report at `out`."""
     reference_cache: Path | None = None
     """JSON file keeping the reference driver's distances per seed, shared by repeated evaluations (training)."""
+    device: Device = "auto"
+    """Where the policies' forward passes run: auto (a CUDA GPU where one is visible, else the CPU), cpu or
+    cuda."""
     progress: bool = True
     """Show progress bars."""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
@@ -105,6 +108,7 @@ class EvalConfig:
                 raise ValueError(f"{name.removeprefix('n_')} is {getattr(self, name)}: use at least 1")
         if self.n_videos < 0 or self.first_seed < 0:
             raise ValueError("videos and first seed must be >= 0")
+        check_device(self.device)
 
     @property
     def fallback(self) -> str:
@@ -246,7 +250,12 @@ def _evaluate_part(
         config=config.metrics,
     )
     episodes = _episodes(
-        config, PolicySource(spec), seeds, f"{label} ({mode})", supervisor=supervisor, summarize=summarize
+        config,
+        PolicySource(spec, resolve_device(config.device)),
+        seeds,
+        f"{label} ({mode})",
+        supervisor=supervisor,
+        summarize=summarize,
     )
     for episode in episodes:
         row = {
@@ -408,7 +417,8 @@ def video_episode(config: EvalConfig, spec: str, seed: int, mode: str) -> Episod
     """The evaluated episode of `spec` on `seed` in `mode`, driven again through the one episode loop with the
     same supervisor and rendered frame by frame; rendering changes nothing in the simulation."""
     supervisor = TakeoverSource(config.fallback, config.metrics) if mode == "takeover" else None
-    return next(run_episodes(config.scenario, PolicySource(spec), [seed], supervisor=supervisor, render=True))
+    source = PolicySource(spec, resolve_device(config.device))
+    return next(run_episodes(config.scenario, source, [seed], supervisor=supervisor, render=True))
 
 
 def _write_h264(images: tuple[np.ndarray, ...], fps: int, path: Path) -> None:

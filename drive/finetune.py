@@ -32,10 +32,12 @@ from drive.evaluate import ROW_FIGURES, validation_row
 from drive.policies import (
     ALGORITHMS,
     Algorithm,
+    Device,
     Network,
     PolicyError,
     actor_network,
     check_algorithm_fits,
+    check_device,
     check_fits,
     copy_policy,
     load_model,
@@ -44,6 +46,7 @@ from drive.policies import (
     model_card,
     new_model,
     read_card,
+    resolve_device,
     save_policy,
     save_replay_buffer,
     set_training_threads,
@@ -134,6 +137,9 @@ class FinetuneConfig:
     by fewer collisions). docs/RESULTS.md compares the two."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
+    device: Device = "auto"
+    """Where training runs: auto (a CUDA GPU where one is visible, else the CPU), cpu or cuda. Rollouts and
+    evaluations drive on the CPU."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -176,6 +182,7 @@ class FinetuneConfig:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
         if self.best_by not in get_args(BestBy):
             raise ValueError(f"best_by {self.best_by!r}: use return or score")
+        check_device(self.device)
 
     @property
     def train_schedule(self) -> tuple[int, int]:
@@ -186,7 +193,7 @@ class FinetuneConfig:
         return round(1 / per_env_step), 1
 
     def identity(self) -> dict[str, Any]:
-        return identity(self, ("overwrite", "progress", "n_eval_workers"))
+        return identity(self, ("overwrite", "progress", "n_eval_workers", "device"))
 
 
 @dataclass(frozen=True)
@@ -353,7 +360,7 @@ def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> An
                 return
             weight = _kl_weight(config, self.num_timesteps)
             policy: Any = self.model.policy
-            flat = torch.as_tensor(states.reshape(-1, *states.shape[2:]))
+            flat = torch.as_tensor(states.reshape(-1, *states.shape[2:])).to(policy.device)
             order = torch.randperm(len(flat))
             losses = []
             size = config.batch_size
@@ -551,7 +558,7 @@ def _resume_or_build(
     """The model at the run's last checkpoint, or a new one that starts from the pretrained actor's weights."""
     checkpoints = run.work / "checkpoints"
     if run.state["last_checkpoint"]:
-        model = load_model(Path(run.state["last_checkpoint"]), env=env)
+        model = load_model(Path(run.state["last_checkpoint"]), resolve_device(config.device), env=env)
         if ALGORITHMS[config.algorithm].off_policy and (checkpoints / REPLAY_BUFFER_FILE).is_file():
             load_replay_buffer(model, checkpoints / REPLAY_BUFFER_FILE)
         logger.info("resuming %s at step %d", run.out, model.num_timesteps)
@@ -562,6 +569,7 @@ def _resume_or_build(
         env,
         seed=config.seed,
         network=_network(config, init_card),
+        device=resolve_device(config.device),
         **ALGORITHM_KWARGS[config.algorithm](config),
     )
     if pretrained is not None:
@@ -597,7 +605,11 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         _attach_demonstrations(model, config)
     _seed_episodes(model, config)
     model.set_logger(make_sb3_logger(out / "logs"))
-    reference = load_model(Path(config.init)) if config.init is not None and config.kl_weight > 0 else None
+    reference = (
+        load_model(Path(config.init), str(model.device))
+        if config.init is not None and config.kl_weight > 0
+        else None
+    )
     bar = tqdm(
         total=config.total_timesteps,
         initial=int(model.num_timesteps),

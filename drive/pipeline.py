@@ -182,6 +182,7 @@ _NOT_SETTINGS = (
     "commit_every",
     "reference_cache",
     "progress",
+    "device",
 )
 
 

@@ -253,6 +253,30 @@ def network_name(scenario: ScenarioConfig, network: Network) -> str:
     return "pilotnet" if scenario.observation == "image" else network
 
 
+Device = Literal["auto", "cpu", "cuda"]
+
+
+def check_device(device: str) -> None:
+    """PolicyError unless `device` is one drive can run on here (configs check it before anything is written)."""
+    if device not in ("auto", "cpu", "cuda"):
+        raise PolicyError(f"unknown device {device!r}: use auto, cpu or cuda")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise PolicyError("--device cuda, but no CUDA GPU is visible here: use --device cpu or auto")
+
+
+def resolve_device(device: str) -> str:
+    """The torch device `device` names: auto is cuda where a CUDA GPU is visible, else cpu."""
+    check_device(device)
+    if device == "auto":
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
 def new_model(
     scenario: ScenarioConfig,
     algorithm: Algorithm,
@@ -261,9 +285,10 @@ def new_model(
     seed: int,
     network: Network = "attention",
     for_bc: bool = False,
+    device: str = "cpu",
     **algorithm_kwargs: Any,
 ) -> Any:
-    """A fresh SB3 model of `algorithm` with drive's network for `scenario`, on the CPU.
+    """A fresh SB3 model of `algorithm` with drive's network for `scenario`, on the torch `device`.
 
     `for_bc`: the model only carries a policy for behavioural cloning, so it gets no large replay buffer.
     """
@@ -277,7 +302,7 @@ def new_model(
         env,
         policy_kwargs=policy_kwargs(scenario, algorithm, network),
         seed=seed,
-        device="cpu",
+        device=device,
         verbose=0,
         **algorithm_kwargs,
     )
@@ -294,6 +319,7 @@ def model_card(
         "scenario": scenario.to_dict(),
         "observation_space": str(model.observation_space),
         "action_space": str(model.action_space),
+        "device": str(model.device),  # where it was trained; SB3's load maps it to any device
         **details,
         **provenance(),
     }
@@ -555,6 +581,8 @@ class PolicySource:
     """
 
     spec: str
+    device: str = "cpu"
+    """The torch device its model runs on (a resolved one: cpu or cuda)."""
 
     @property
     def path(self) -> str:
@@ -599,13 +627,13 @@ class PolicySource:
     def build(self, scenario: ScenarioConfig, env: gym.Env, seed: int) -> Any:
         if self.is_expert:
             return ExpertSource(self.path).build(scenario, env, seed)
-        model = _loaded.get(self.path)
+        model = _loaded.get((self.path, self.device))
         if model is None:
-            model = _loaded[self.path] = load_model(Path(self.path))
+            model = _loaded[self.path, self.device] = load_model(Path(self.path), self.device)
         lockstep = lockstep_of(env)
         if lockstep is not None:  # one env of a batched rollout: one forward pass per step for all
             return lockstep.predictor(model, env, predict_rows)
         return BlockPredictor(model)
 
 
-_loaded: dict[str, Any] = {}  # per process: a worker loads each model once
+_loaded: dict[tuple[str, str], Any] = {}  # per process: a worker loads each model once per device

@@ -88,6 +88,30 @@ def test_bc_is_deterministic_for_a_seed(datasets, tmp_path):
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
+def test_device_auto_trains_where_a_gpu_is_and_on_the_cpu_the_cpus_policy(datasets, tmp_path):
+    from drive.policies import resolve_device
+
+    gpu = torch.cuda.is_available()
+    assert resolve_device("auto") == ("cuda" if gpu else "cpu")
+    with pytest.raises(PolicyError, match="use auto, cpu or cuda"):
+        resolve_device("tpu")
+    if not gpu:
+        with pytest.raises(PolicyError, match="no CUDA GPU"):
+            BCConfig(dataset=datasets["discrete"], device="cuda")
+    runs = {}
+    for device in ("cpu", "auto"):
+        result = train_bc(
+            BCConfig(
+                dataset=datasets["discrete"], out=tmp_path / device, fit=QUICK, device=device, progress=False
+            )
+        )
+        runs[device] = _weights(result.out)[1]
+        card = json.loads((result.out / "model_card.json").read_text())
+        assert card["device"].startswith("cuda" if device == "auto" and gpu else "cpu")
+    if not gpu:  # auto is the CPU here, and gives the CPU's policy bit for bit
+        assert all(torch.equal(runs["cpu"][k], runs["auto"][k]) for k in runs["cpu"])
+
+
 def test_a_resumed_fit_equals_an_uninterrupted_one(datasets, tmp_path):
     demos = load_demonstrations(datasets["discrete"])
     scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
