@@ -23,6 +23,8 @@ Examples:
     drive eval --policy policies/highway-fast-dagger --episodes 200 --videos 0 --out reports/dagger-quick \\
         --fail-above collision_rate=0.05
     drive report compare reports/highway-fast reports/highway-fast-ppo --out reports/merged
+    drive watch --policy policies/highway-fast-dagger --scenario highway-fast --episodes 3
+    drive watch --policy rule --first-seed 17 --episodes 1 --out videos/rule-seed-17
     python -m drive --help
 """
 
@@ -511,6 +513,34 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 3 if failures else 0
 
 
+def _cmd_watch(args: argparse.Namespace) -> int:
+    import os
+
+    from drive.evaluate import watch
+    from drive.policies import PolicySource, policy_kinds
+    from drive.seeding import scenario_seeds
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes {args.episodes}: watch at least 1")
+    action, observation = policy_kinds([args.policy])
+    scenario = _scenario_from_args(args, action, observation, drivers=(args.policy,))
+    # Rendering runs on the exact core, whose episodes the batched core's equal.
+    scenario = scenario.replace(sim="fast") if scenario.sim != "fast" else scenario
+    source = PolicySource(args.policy)
+    source.validate(scenario)
+    display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    out = Path(args.out) if args.out else Path("videos") / source.label
+    seeds = scenario_seeds("eval", args.first_seed, args.episodes)
+    for episode, path in watch(
+        scenario, args.policy, seeds, out, window=display and not args.no_window, device=args.device
+    ):
+        print(
+            f"{path}: seed {episode.seed}, {len(episode)} steps, return {episode.episode_return:.2f}"
+            f"{', collision' if episode.crashed else ''}"
+        )
+    return 0
+
+
 def _cmd_report_compare(args: argparse.Namespace) -> int:
     from drive.report import compare_reports
 
@@ -679,6 +709,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_options(evaluation)
     _add_engine_options(evaluation)
     evaluation.set_defaults(func=_cmd_eval)
+
+    watching = commands.add_parser(
+        "watch", help="drive a policy on a few held-out seeds and render each episode to MP4 (and a window)"
+    )
+    watching.add_argument(
+        "--policy", required=True, help="an expert name, a drive policy folder or an SB3 zip (LABEL=PATH)"
+    )
+    watching.add_argument("--episodes", type=int, default=3, help="episodes to watch (default: %(default)s)")
+    watching.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="offset of the first seed in the held-out range, as drive eval counts it (default: %(default)s)",
+    )
+    watching.add_argument("--out", help="folder for the MP4s (default: videos/LABEL)")
+    watching.add_argument(
+        "--no-window", action="store_true", help="write the MP4s only, even where a display exists"
+    )
+    _option(watching, "--device", EvalConfig, "device")
+    _add_scenario_options(watching)
+    watching.set_defaults(func=_cmd_watch)
 
     pipeline = commands.add_parser(
         "pipeline", help="collect, BC, DAgger, fine-tuning, baselines and the report, cached"

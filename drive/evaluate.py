@@ -476,6 +476,50 @@ def _render_worst(
     return videos
 
 
+def watch(
+    scenario: ScenarioConfig,
+    spec: str,
+    seeds: list[int],
+    out: Path,
+    *,
+    window: bool = False,
+    device: str = "cpu",
+) -> list[tuple[Episode, Path]]:
+    """Drive `spec` on each seed, rendered, and write each episode to `out/LABEL-SEED.mp4` (as rl-zoo3's
+    `enjoy` shows a policy); with `window`, show every episode in a pygame window as well."""
+    source = PolicySource(spec, resolve_device(device))
+    fps = scenario.effective_simulation_frequency_hz
+    shown = []
+    Path(out).mkdir(parents=True, exist_ok=True)
+    for episode in run_episodes(scenario, source, seeds, render=True):
+        if window:
+            _show(episode.images, fps, f"drive watch: {source.label}, seed {episode.seed}")
+        shown.append(
+            (episode, write_video(episode.images, fps, Path(out) / f"{source.label}-{episode.seed}"))
+        )
+    return shown
+
+
+def _show(images: tuple[np.ndarray, ...], fps: int, title: str) -> None:
+    """Play RGB frames in a window (pygame, which highway-env renders with)."""
+    import pygame
+
+    pygame.display.init()
+    try:
+        height, width = images[0].shape[:2]
+        screen = pygame.display.set_mode((width, height))
+        pygame.display.set_caption(title)
+        clock = pygame.time.Clock()
+        for image in images:
+            if any(event.type == pygame.QUIT for event in pygame.event.get()):
+                return
+            screen.blit(pygame.surfarray.make_surface(image.swapaxes(0, 1)), (0, 0))
+            pygame.display.flip()
+            clock.tick(fps)
+    finally:
+        pygame.display.quit()
+
+
 # summary.json numbers a gate can test.
 GATE_METRICS: set[str] = set(HIGHER_IS_BETTER) | {
     "interventions",

@@ -143,6 +143,22 @@ def test_a_takeover_video_shows_the_evaluated_episode(report, tmp_path):
         assert sum(1 for _ in container.decode(stream)) == len(shown.images)
 
 
+def test_watch_renders_the_episodes_the_report_scored(report, tmp_path):
+    import av
+
+    result = run("watch", "--policy", "rule", "--episodes", "2", "--first-seed", "1", "--out", str(tmp_path))
+    table = pd.read_parquet(report / "episodes.parquet")
+    scored = table[(table["policy"] == "rule") & (table["mode"] == "counting")].set_index("seed")
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 2
+    for seed, line in zip((9_000_001, 9_000_002), lines):
+        video = tmp_path / f"rule-{seed}.mp4"
+        assert line.startswith(f"{video}: seed {seed}, {scored.loc[seed, 'steps']} steps")
+        assert f"return {scored.loc[seed, 'return']:.2f}" in line
+        with av.open(str(video)) as container:
+            assert container.streams.video[0].codec_context.name == "h264"
+
+
 def _rows(folder: Path, policy: str) -> pd.DataFrame:
     table = pd.read_parquet(folder / "episodes.parquet")
     return table[table["policy"] == policy].reset_index(drop=True)
