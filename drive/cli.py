@@ -438,7 +438,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
 
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
-    from drive.pipeline import PipelineConfig, run_pipeline
+    from drive.pipeline import VERDICT_FILE, PipelineConfig, run_pipeline
     from drive.runs import read_json
 
     config = PipelineConfig.from_toml(Path(args.config))
@@ -452,6 +452,8 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
             f"{values['return_mean']:7.2f}  {values['score']:6.3f}  {values['autonomy_pct']:7.1f}%"
         )
     print(f"report: {report / 'report.html'} (summary.md, summary.json)")
+    print()
+    print((report.parent / VERDICT_FILE).read_text(), end="")
     return 0
 
 

@@ -39,6 +39,7 @@ logger = logging.getLogger(__name__)
 
 STAGE_FILE = "stage.json"
 HEADLINE_FILE = "headline.md"
+VERDICT_FILE = "verdict.txt"
 
 
 @dataclass(frozen=True)
@@ -484,6 +485,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             )
             policies["continuous"].append(f"sac-scratch={sac_scratch / 'policy'}")
 
+    # What each learned policy is judged against besides its track's expert: where it started from.
+    started_from = {"dagger": "bc", "ppo-finetuned": ppo_init, "sac-finetuned": "bc-continuous"}
     reports = []
     for track, specs in policies.items():
         name = f"eval-{track}"
@@ -507,6 +510,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         copy_tree(reports[0], final)
     specs = [spec for track in policies.values() for spec in track]
     write_text(root / HEADLINE_FILE, headline_table(read_json(final / "summary.json"), specs))
+    write_text(root / VERDICT_FILE, verdict(reports, started_from))
     write_json(
         root / "pipeline.json",
         {
@@ -515,6 +519,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             "skipped": runner.skipped,
             "report": str(final),
             "headline": str(root / HEADLINE_FILE),
+            "verdict": str(root / VERDICT_FILE),
         },
     )
     lock.release()
@@ -568,4 +573,53 @@ def headline_table(summary: dict[str, Any], specs: list[str]) -> str:
             f"{cell(stats, 'score', digits=3)} | {cell(stats, 'autonomy_pct', unit='%', digits=1)} | "
             f"{cell(stats, 'comfort_pct', unit='%', digits=1)} |"
         )
+    return "\n".join(lines) + "\n"
+
+
+def _versus(rows: dict[str, list[dict[str, Any]]], label: str, other: str) -> str:
+    """`label` against `other` on the same seeds, in words: collisions with McNemar's p-value, return with
+    the paired bootstrap's."""
+    import numpy as np
+
+    from drive.metrics import paired_differences
+
+    paired = paired_differences(rows[label], rows[other], np.random.default_rng(0))
+    rate = {k: sum(bool(r["collision"]) for r in rows[k]) / max(len(rows[k]), 1) for k in (label, other)}
+    mean = {k: float(np.mean([r["return"] for r in rows[k]])) for k in (label, other)}
+
+    def judged(p: float, better: bool) -> str:
+        return ("better" if better else "worse") if p < 0.05 else "not separable"
+
+    def shown(p: float) -> str:  # 2,000 resamples resolve a p-value to 0.001
+        return "p<0.001" if p < 0.001 else f"p={p:.2g}"
+
+    p_collision, p_return = paired["collision_diff_p"], paired["return_diff_p"]
+    return (
+        f"vs {other}: collisions {100 * rate[label]:.1f}% vs {100 * rate[other]:.1f}% "
+        f"({judged(p_collision, rate[label] < rate[other])}, McNemar {shown(p_collision)}), "
+        f"return {mean[label]:.2f} vs {mean[other]:.2f} ({judged(p_return, mean[label] > mean[other])}, "
+        f"{shown(p_return)})"
+    )
+
+
+def verdict(reports: list[Path], started_from: dict[str, str]) -> str:
+    """What each stage achieved, one line per learned policy: its collisions against its track's expert and
+    against the policy it started from, on the same held-out seeds (counting mode, the policy alone)."""
+    import pandas as pd
+
+    lines = []
+    for report in reports:
+        table = pd.read_parquet(report / "episodes.parquet")
+        table = table[table["mode"] == "counting"]
+        labels = list(dict.fromkeys(table["policy"]))
+        rows = {label: table[table["policy"] == label].to_dict("records") for label in labels}
+        expert = labels[0]
+        episodes = len(rows[expert])
+        lines.append(f"{expert} track, {episodes:,} held-out episodes per policy, the same seeds for all:")
+        width = max(len(label) for label in labels)
+        for label in labels[1:]:
+            lines.append(f"  {label:<{width}}  {_versus(rows, label, expert)}")
+            origin = started_from.get(label)
+            if origin in rows:
+                lines.append(f"  {'':<{width}}  {_versus(rows, label, origin)}")
     return "\n".join(lines) + "\n"

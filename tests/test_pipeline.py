@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drive.bc import FitConfig
@@ -139,12 +140,48 @@ def test_the_headline_table_names_each_policy_with_what_it_cost(pipeline):
     assert "RL" in steps["sac-scratch"] and "expert-labelled" not in steps["sac-scratch"]
 
 
+def test_the_verdict_judges_each_learned_policy_against_its_expert_and_its_start(pipeline):
+    import pandas as pd
+
+    from drive.metrics import paired_differences
+
+    _, run_dir = pipeline
+    lines = (run_dir / "verdict.txt").read_text().splitlines()
+    assert lines[0].startswith("rule track") and any(line.startswith("pursuit track") for line in lines)
+    judged = [line.split()[0] for line in lines if line.startswith("  ") and line.split()[0] != "vs"]
+    assert judged == [
+        "bc",
+        "dagger",
+        "ppo-finetuned",
+        "ppo-scratch",
+        "bc-continuous",
+        "sac-finetuned",
+        "sac-scratch",
+    ]
+    assert (
+        sum(" vs bc:" in line for line in lines) == 1
+        and sum(" vs bc-continuous:" in line for line in lines) == 1
+    )
+    # The figures are the report's: DAgger against BC on the same seeds, McNemar's p-value included.
+    table = pd.read_parquet(run_dir / "stages" / "eval-discrete" / "report" / "episodes.parquet")
+    rows = {
+        k: table[(table["policy"] == k) & (table["mode"] == "counting")].to_dict("records")
+        for k in ("dagger", "bc")
+    }
+    p = paired_differences(rows["dagger"], rows["bc"], np.random.default_rng(0))["collision_diff_p"]
+    rate = lambda k: 100 * np.mean([r["collision"] for r in rows[k]])
+    expected = f"vs bc: collisions {rate('dagger'):.1f}% vs {rate('bc'):.1f}%"
+    line = next(line for line in lines if " vs bc:" in line)
+    assert expected in line and ("McNemar p<0.001" if p < 0.001 else f"McNemar p={p:.2g}") in line
+
+
 def test_a_rerun_skips_every_stage(pipeline):
     config, run_dir = pipeline
     result = run(config, run_dir)
     stages = json.loads((run_dir / "pipeline.json").read_text())
     assert set(stages["skipped"]) == set(stages["stages"])
     assert "running" not in result.stderr
+    assert result.stdout.endswith((run_dir / "verdict.txt").read_text())  # the run ends with its verdict
 
 
 def test_the_experts_thresholds_key_the_stages_they_teach(pipeline):
