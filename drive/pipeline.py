@@ -619,7 +619,7 @@ def verdict(reports: list[Path], started_from: dict[str, str]) -> str:
         width = max(len(label) for label in labels)
         for label in labels[1:]:
             lines.append(f"  {label:<{width}}  {_versus(rows, label, expert)}")
-            origin = started_from.get(label)
+            origin = started_from.get(label, "")
             if origin in rows:
                 lines.append(f"  {'':<{width}}  {_versus(rows, label, origin)}")
     return "\n".join(lines) + "\n"
