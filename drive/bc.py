@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from tqdm import tqdm
 
 from drive.dataset import DatasetError, Demonstrations, load_demonstrations
 from drive.envs import ScenarioConfig, make_env
@@ -38,7 +37,7 @@ from drive.policies import (
     save_policy,
     set_training_threads,
 )
-from drive.runs import identity, open_run, write_atomically
+from drive.runs import Progress, identity, open_run, write_atomically
 
 if TYPE_CHECKING:
     import torch
@@ -342,7 +341,7 @@ def fit_policy(
         ) / n
         return out
 
-    bar = tqdm(
+    bar = Progress(
         total=config.n_epochs,
         initial=state["epoch"],
         desc=f"{log_prefix} epochs",

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 import drive
 from drive.dataset import DRIVE_META, DatasetError, DatasetSpec, read_metadata, recover, write_episodes
@@ -29,7 +28,7 @@ from drive.rollout import (
     labelled,
     run_episodes,
 )
-from drive.runs import Run, open_run
+from drive.runs import Progress, Run, open_run
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -219,7 +218,7 @@ def collect(config: CollectConfig) -> CollectResult:
     start = time.perf_counter()
     pending: list[Episode] = []
     frames = 0
-    bar = tqdm(total=len(seeds), unit="ep", desc=f"collect {config.expert}", disable=not config.progress)
+    bar = Progress(total=len(seeds), unit="ep", desc=f"collect {config.expert}", disable=not config.progress)
     for episode in run_episodes(
         config.scenario,
         source,

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from tqdm import tqdm
 
 from drive.bc import FitConfig, check_demonstrations, fit_policy
 from drive.dataset import (
@@ -46,7 +45,7 @@ from drive.policies import (
     save_policy,
 )
 from drive.rollout import LOCKSTEP_ENVS, Backend, ExpertSource, LabellingPolicy, labelled, run_episodes
-from drive.runs import Run, copy_tree, identity, open_run, write_csv
+from drive.runs import Progress, Run, copy_tree, identity, open_run, write_csv
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -269,7 +268,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         env.close()
     sb3_logger = make_sb3_logger(out / "logs")
     spec = _dataset_spec(dataset)
-    bar = tqdm(
+    bar = Progress(
         total=config.n_rounds,
         initial=state["completed_round"],
         desc="dagger rounds",

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from tqdm import tqdm
 
 import drive
 from drive.envs import ScenarioConfig
@@ -35,7 +34,7 @@ from drive.metrics import (
 from drive.policies import Device, PolicySource, check_device, resolve_device
 from drive.report import write_report
 from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
-from drive.runs import open_run, provenance, write_atomically, write_json
+from drive.runs import Progress, open_run, provenance, write_atomically, write_json
 from drive.seeding import SeedUse, scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -181,7 +180,7 @@ def _episodes(
     supervisor: Any = None,
     summarize: Any = None,
 ) -> Iterator[Episode]:
-    bar = tqdm(total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True)
+    bar = Progress(total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True)
     try:
         yield from run_episodes(
             scenario or config.scenario,

@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
-from tqdm import tqdm
 
 from drive.dataset import DatasetError, load_demonstrations
 from drive.envs import ScenarioConfig, make_env, make_sb3_vec_env
@@ -51,7 +50,7 @@ from drive.policies import (
     save_replay_buffer,
     set_training_threads,
 )
-from drive.runs import Run, identity, open_run, write_csv
+from drive.runs import Progress, Run, identity, open_run, write_csv
 from drive.seeding import SEED_RANGES
 
 if TYPE_CHECKING:
@@ -610,7 +609,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         if config.init is not None and config.kl_weight > 0
         else None
     )
-    bar = tqdm(
+    bar = Progress(
         total=config.total_timesteps,
         initial=int(model.num_timesteps),
         desc=f"{config.algorithm} steps",

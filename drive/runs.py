@@ -11,11 +11,13 @@ import csv
 import dataclasses
 import fcntl
 import json
+import logging
 import math
 import os
 import platform
 import shutil
 import subprocess
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata
@@ -23,6 +25,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
+
+logger = logging.getLogger(__name__)
 
 _PACKAGES = ("drive", "highway-env", "gymnasium", "stable-baselines3", "torch", "lerobot", "numpy")
 
@@ -427,3 +432,45 @@ def provenance() -> dict[str, Any]:
         "platform": platform.platform(),
         "git_commit": commit,
     }
+
+
+def _duration(seconds: float) -> str:
+    minutes, secs = divmod(round(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes} min" if hours else f"{minutes} min {secs} s" if minutes else f"{secs} s"
+
+
+class Progress(tqdm):
+    """tqdm that says once, early, how long the whole job will take: as soon as 2% of it is done and 5 s have
+    passed, a log line (which the bar keeps above itself) projects the rest at the rate so far. It says so
+    with the bar hidden too (`--no-progress`), for logs and terminals without one."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # A hidden bar keeps neither its description nor its unit.
+        self._what, self._unit = kwargs.get("desc") or "", kwargs.get("unit") or "it"
+        self._counted: float = 0
+        self._started, self._told = time.monotonic(), False
+
+    def update(self, n: float | None = 1) -> None:
+        super().update(n)
+        self._counted += n or 0
+        elapsed = time.monotonic() - self._started
+        total = self.total or 0
+        if (
+            not self._told
+            and total
+            and 0 < self._counted < total
+            and self._counted >= total / 50
+            and elapsed >= 5
+        ):
+            self._told = True
+            logger.info(
+                "%s: about %s to go (%s so far for %d of %d %s)",
+                self._what,
+                _duration(elapsed * (total - self._counted) / self._counted),
+                _duration(elapsed),
+                self._counted,
+                total,
+                self._unit,
+            )

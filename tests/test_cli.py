@@ -199,3 +199,21 @@ def test_killed_collection_loads_and_resumes(tmp_path):
         *TINY,
     )
     assert load_demonstrations(out).n_episodes == max(5, committed + 1)
+
+
+def test_a_long_job_says_early_how_long_it_will_take(monkeypatch, caplog):
+    import logging
+
+    import drive.runs
+    from drive.runs import Progress
+
+    clock = iter([0.0, 1.0, 10.0, 11.0, 12.0])
+    monkeypatch.setattr(drive.runs.time, "monotonic", lambda: next(clock))
+    with caplog.at_level(logging.INFO, logger="drive.runs"):
+        bar = Progress(total=100, desc="rule (counting)", unit="ep", disable=True)  # hidden: it still says
+        bar.update(1)  # 1 s in: too early to judge
+        bar.update(1)  # 2% done after 10 s: 98 to go at 5 s each
+        bar.update(1)
+        bar.update(1)
+    said = [r.getMessage() for r in caplog.records]
+    assert said == ["rule (counting): about 8 min 10 s to go (10 s so far for 2 of 100 ep)"]
