@@ -471,16 +471,9 @@ def _metric_bounds(items: list[str], flag: str) -> dict[str, float]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from drive.evaluate import GATE_METRICS, EvalConfig, check_gates, evaluate
+    from drive.evaluate import EvalConfig, evaluate
     from drive.policies import policy_kinds
 
-    below, above = (
-        _metric_bounds(args.fail_below, "--fail-below"),
-        _metric_bounds(args.fail_above, "--fail-above"),
-    )
-    unknown = sorted((set(below) | set(above)) - GATE_METRICS)
-    if unknown:
-        raise ValueError(f"cannot gate on {', '.join(unknown)}: use one of {', '.join(sorted(GATE_METRICS))}")
     action, observation = policy_kinds(args.policy)
     config = EvalConfig(
         scenario=_scenario_from_args(args, action, observation, drivers=tuple(args.policy)),
@@ -496,6 +489,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         autonomy_mode=args.autonomy_mode,
         n_videos=args.videos,
         overwrite=args.overwrite,
+        fail_below=_metric_bounds(args.fail_below, "--fail-below"),
+        fail_above=_metric_bounds(args.fail_above, "--fail-above"),
         device=args.device,
         progress=not args.no_progress,
     )
@@ -509,7 +504,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         )
     videos = ", videos/" if config.n_videos else ""
     print(f"report: {result.out / 'report.html'} (summary.json, summary.md, episodes.csv/.parquet{videos})")
-    failures = check_gates(result.summary, below, above)
+    failures = result.summary["gates"]["failed"]
     for failure in failures:
         print(f"gate failed: {failure}", file=sys.stderr)
     return 3 if failures else 0

@@ -79,6 +79,10 @@ class EvalConfig:
     """Replace an existing report at `out`."""
     reference_cache: Path | None = None
     """JSON file keeping the reference driver's distances per seed, shared by repeated evaluations (training)."""
+    fail_below: dict[str, float] = field(default_factory=dict)
+    """Gates: summary figures each policy must reach (e.g. {"score": 0.7}); the report says which failed."""
+    fail_above: dict[str, float] = field(default_factory=dict)
+    """Gates: summary figures no policy may exceed (e.g. {"collision_rate": 0.05})."""
     device: Device = "auto"
     """Where the policies' forward passes run: auto (a CUDA GPU where one is visible, else the CPU), cpu or
     cuda."""
@@ -108,6 +112,11 @@ class EvalConfig:
         if self.n_videos < 0 or self.first_seed < 0:
             raise ValueError("videos and first seed must be >= 0")
         check_device(self.device)
+        unknown = sorted((set(self.fail_below) | set(self.fail_above)) - GATE_METRICS)
+        if unknown:
+            raise ValueError(
+                f"cannot gate on {', '.join(unknown)}: use one of {', '.join(sorted(GATE_METRICS))}"
+            )
 
     @property
     def fallback(self) -> str:
@@ -351,6 +360,11 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "elapsed_s": elapsed_before + time.monotonic() - start,
     }
     summary = summarize_report(meta, parts, config.metrics, bucket_by=config.bucket_by or None)
+    summary["gates"] = {
+        "below": config.fail_below,
+        "above": config.fail_above,
+        "failed": check_gates(summary, config.fail_below, config.fail_above),
+    }
     rows = [row for modes_rows in parts.values() for mode_rows in modes_rows.values() for row in mode_rows]
     videos = _render_worst(config, labels, parts, work)
     write_report(work, summary, rows, videos)

@@ -184,6 +184,8 @@ _NOT_SETTINGS = (
     "reference_cache",
     "progress",
     "device",
+    "fail_below",
+    "fail_above",
 )
 
 
@@ -234,7 +236,16 @@ def _section_keys() -> dict[str, set[str]]:
         "sac": tuning,
         "scratch": {"ppo", "sac"},
         "eval": fields(
-            EvalConfig, "scenario", "policies", "out", "n_workers", "overwrite", "reference_cache", "progress"
+            EvalConfig,
+            "scenario",
+            "policies",
+            "out",
+            "n_workers",
+            "overwrite",
+            "reference_cache",
+            "progress",
+            "fail_below",
+            "fail_above",
         ),
     }
 

@@ -1,5 +1,6 @@
 """`drive eval` and `drive report compare` through the real console script, on small settings."""
 
+import html
 import json
 import os
 import re
@@ -176,8 +177,37 @@ def test_gates_exit_nonzero_when_they_fail(tmp_path):
     quick = [*SMALL, "--episodes", "3", "--autonomy-mode", "counting", "--videos", "0", "--out", str(out)]
     result = run("eval", "--policy", "idle", *quick, "--fail-above", "collision_rate=0.01", check_rc=3)
     assert "gate failed: idle: collision_rate" in result.stderr
+    # The report opens with the same verdict.
+    assert "Gates failed: idle: collision_rate" in (out / "summary.md").read_text()
+    assert "Gates failed: idle: collision_rate" in (out / "report.html").read_text()
     result = run("eval", "--policy", "idle", *quick, "--overwrite", "--fail-below", "collision_rate=0.0")
     assert "gate failed" not in result.stderr
+    assert "Every policy passed its gates (collision_rate >= 0.0)." in (out / "summary.md").read_text()
+
+
+def test_the_report_opens_with_a_verdict_in_percent_with_every_metric_defined(report):
+    from drive.report import SHARES
+
+    summary = json.loads((report / "summary.json").read_text())
+    rule = summary["policies"]["rule"]
+    text = (report / "summary.md").read_text()
+    lines = text.splitlines()
+    assert lines[2].startswith("Safest: ") and lines[3].startswith("Best score: ") and "No gates" in lines[4]
+    # Shares in percent, and the episodes row inside the table.
+    low, high = rule["collision_rate_ci"]
+    row = next(line for line in lines if line.startswith("| collision rate |"))
+    assert f"| {100 * rule['collision_rate']:.1f}% [{100 * low:.1f}, {100 * high:.1f}]" in row
+    table = [line for line in lines if line.startswith("| ")]
+    assert table[0].startswith("| metric |") and table[1].startswith("| episodes | 8 |")
+    assert {"collision_rate", "ttc_pass_rate", "tailgating_share"} <= SHARES
+    page = (report / "report.html").read_text()
+    for _, label, _, definition in TABLE:  # every metric has a one-line definition beside its label
+        assert definition and f"<th title='{html.escape(definition)}'>{html.escape(label)}</th>" in page
+    assert "ttc_pass_rate" not in page.split("<h2>Thresholds used</h2>")[0]  # no raw keys before the config
+    # idle crashes far more than rule: its comfort is not judged against rule's.
+    idle = summary["policies"]["idle"]
+    if idle["collision_rate_ci"][0] > rule["collision_rate_ci"][1]:
+        assert "○" in next(line for line in lines if line.startswith("| graded comfort |"))
 
 
 @pytest.mark.parametrize(
