@@ -87,6 +87,19 @@ class DatasetSpec:
     n_actions: int | None  # meta-actions count, discrete only
     metadata: dict[str, Any]  # scenario config, expert, drive version, ...
 
+    def description(self) -> dict[str, Any]:
+        """What made the dataset and what its frames hold: drive's metadata less what each commit adds (the
+        seeds recorded, the files' sizes)."""
+        return dict(
+            {k: v for k, v in self.metadata.items() if k not in ("seeds", "files")},
+            observation_shape=list(self.observation_shape),
+            image_shape=list(self.image_shape) if self.image_shape else None,
+            action_kind=self.action_kind,
+            action_dim=self.action_dim,
+            n_actions=self.n_actions,
+            fps=self.fps,
+        )
+
     def lerobot_features(self) -> dict[str, dict]:
         state_dim = int(np.prod(self.observation_shape)) if self.image_shape is None else len(_STATE_SIGNALS)
         features: dict[str, dict] = {
@@ -99,7 +112,15 @@ class DatasetSpec:
             "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
             "next.done": {"dtype": "bool", "shape": (1,), "names": None},
             "next.crashed": {"dtype": "bool", "shape": (1,), "names": None},
-            "episode.seed": {"dtype": "int64", "shape": (1,), "names": None},
+            # A seed means something only with its scenario: drive's description of the dataset rides in this
+            # feature's `info` (LeRobot's own place for a feature's details), which LeRobot's editing tools keep
+            # when they drop meta/drive.json.
+            "episode.seed": {
+                "dtype": "int64",
+                "shape": (1,),
+                "names": None,
+                "info": {"drive": json.loads(json.dumps(self.description()))},
+            },
             # DAgger's provenance of each label; a plain demonstration is round 0, driven by the expert.
             "dagger.round": {"dtype": "int64", "shape": (1,), "names": None},
             "dagger.learner_acted": {"dtype": "bool", "shape": (1,), "names": None},
@@ -216,13 +237,31 @@ def read_metadata(path: Path) -> dict[str, Any]:
     meta_file = path / DRIVE_META
     if not (path / "meta" / "info.json").exists():
         raise DatasetError(f"{path} is not a LeRobot dataset (no meta/info.json): check the path")
-    if not meta_file.exists():
+    if meta_file.exists():
+        meta = read_json(meta_file, DatasetError)
+    else:
+        meta = _described_by_lerobot(path)
+    check_files(path, meta)
+    return meta
+
+
+def _described_by_lerobot(path: Path) -> dict[str, Any]:
+    """drive's metadata of a dataset that LeRobot's tools rewrote (they keep features, not meta/drive.json):
+    the description in the episode.seed feature, and each episode's seed from the frames."""
+    import pyarrow.parquet as pq
+
+    info = read_json(path / "meta" / "info.json", DatasetError)
+    described = info.get("features", {}).get("episode.seed", {}).get("info", {}).get("drive")
+    if described is None:
         raise DatasetError(
             f"{path} is a LeRobot dataset without drive's metadata ({DRIVE_META}): collect it with `drive collect`"
         )
-    meta = read_json(meta_file, DatasetError)
-    check_files(path, meta)
-    return meta
+    seeds: dict[int, int] = {}
+    for name in sorted((path / "data").rglob("*.parquet")):
+        table = pq.read_table(name, columns=["episode_index", "episode.seed"])
+        for episode, seed in zip(table["episode_index"].to_pylist(), table["episode.seed"].to_pylist()):
+            seeds.setdefault(int(episode), int(seed[0] if isinstance(seed, list) else seed))
+    return dict(described, seeds=[seeds[e] for e in sorted(seeds)])
 
 
 def _data_files(path: Path) -> list[Path]:
@@ -348,16 +387,7 @@ def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task
     repo_id = REPO_PREFIX + path.name
     new = not path.exists()
     if new:
-        meta = dict(
-            spec.metadata,
-            seeds=[],
-            observation_shape=list(spec.observation_shape),
-            image_shape=list(spec.image_shape) if spec.image_shape else None,
-            action_kind=spec.action_kind,
-            action_dim=spec.action_dim,
-            n_actions=spec.n_actions,
-            fps=spec.fps,
-        )
+        meta = dict(spec.description(), seeds=[])
         stage.parent.mkdir(parents=True, exist_ok=True)
     else:
         meta = read_metadata(path)

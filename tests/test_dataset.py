@@ -124,6 +124,34 @@ def test_the_summary_read_from_the_files_is_the_loaded_datasets(rule_dataset, tm
             assert np.allclose(summary["action_mean"], actions.mean(axis=0), rtol=1e-6)
 
 
+def test_a_dataset_edited_by_lerobots_tools_stays_a_drive_dataset(tmp_path):
+    """LeRobot's episode deletion (`lerobot-edit-dataset --operation.type delete_episodes`) writes a new
+    dataset without meta/drive.json: drive reads what it keeps, loads it and resumes it."""
+    from lerobot.datasets.dataset_tools import delete_episodes
+
+    config = CollectConfig(
+        scenario=ScenarioConfig(name="highway-fast", duration_s=4),
+        n_episodes=3,
+        out=tmp_path / "ds",
+        progress=False,
+    )
+    collect(config)
+    seeds = read_metadata(config.out)["seeds"]
+    edited = tmp_path / "edited"
+    delete_episodes(open_lerobot(config.out), [1], output_dir=edited, repo_id="drive/edited")
+    assert not (edited / "meta" / "drive.json").exists()
+    meta = read_metadata(edited)
+    assert meta["seeds"] == [seeds[0], seeds[2]] and meta["expert"] == "rule"
+    assert meta["scenario"] == read_metadata(config.out)["scenario"]
+    demos = load_demonstrations(edited)
+    assert demos.n_episodes == 2 and summarize(edited)["episodes"] == 2
+    # --resume records the deleted episode's seed again, and the dataset has drive's metadata once more.
+    collect(CollectConfig(**{**config.__dict__, "out": edited, "resume": True}))
+    assert (
+        sorted(read_metadata(edited)["seeds"]) == sorted(seeds) and (edited / "meta" / "drive.json").is_file()
+    )
+
+
 def test_not_a_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(DatasetError, match="not a LeRobot dataset"):
         read_metadata(tmp_path)
