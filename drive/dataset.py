@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from drive.envs import KINEMATICS_FEATURES
 from drive.rollout import EGO_SIGNALS, Episode
 from drive.runs import read_json
 
@@ -100,10 +101,22 @@ class DatasetSpec:
             fps=self.fps,
         )
 
+    def state_names(self) -> list[str] | None:
+        """A name for every dimension of observation.state: `ego.x`, `vehicle_3.vy`, ... for kinematics rows
+        (the ego first), the ego's signals for image datasets; None for a layout drive does not know."""
+        if self.image_shape is not None:
+            return [f"ego.{name}" for name in _STATE_SIGNALS]
+        rows, columns = self.observation_shape[0], self.observation_shape[-1]
+        if len(self.observation_shape) != 2 or columns != len(KINEMATICS_FEATURES):
+            return None
+        return [
+            f"{'ego' if i == 0 else f'vehicle_{i}'}.{f}" for i in range(rows) for f in KINEMATICS_FEATURES
+        ]
+
     def lerobot_features(self) -> dict[str, dict]:
         state_dim = int(np.prod(self.observation_shape)) if self.image_shape is None else len(_STATE_SIGNALS)
         features: dict[str, dict] = {
-            "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
+            "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": self.state_names()},
             "action": {
                 "dtype": "int64" if self.action_kind == "discrete" else "float32",
                 "shape": (self.action_dim,),
@@ -132,7 +145,7 @@ class DatasetSpec:
         }
         for name in _STATE_SIGNALS:
             dtype = "bool" if name == "on_road" else "int64" if name == "lane" else "float32"
-            features[f"ego.{name}"] = {"dtype": dtype, "shape": (1,), "names": None}
+            features[f"ego.{name}"] = {"dtype": dtype, "shape": (1,), "names": [name]}
         if self.image_shape is not None:
             h, w = self.image_shape
             features["observation.image"] = {

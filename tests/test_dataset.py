@@ -41,6 +41,11 @@ def test_lerobot_loads_what_drive_writes(rule_dataset):
     item = dataset[0]
     assert item["observation.state"].shape == (15 * 9,)
     assert {"action", "next.reward", "next.done", "ego.speed_mps", "ego.lane", "next.crashed"} <= set(item)
+    # Every dimension named, as LeRobot's policies and viewers read them: the ego's row first.
+    names = dataset.meta.features["observation.state"]["names"]
+    assert (
+        len(names) == 15 * 9 and names[:2] == ["ego.presence", "ego.x"] and names[9] == "vehicle_1.presence"
+    )
     meta = read_metadata(rule_dataset)
     assert meta["expert"] == "rule" and meta["seeds"] == [10, 11, 12]
     assert meta["scenario"]["name"] == "highway-fast" and "drive_version" in meta
