@@ -101,22 +101,35 @@ class DatasetSpec:
             fps=self.fps,
         )
 
-    def state_names(self) -> list[str] | None:
-        """A name for every dimension of observation.state: `ego.x`, `vehicle_3.vy`, ... for kinematics rows
-        (the ego first), the ego's signals for image datasets; None for a layout drive does not know."""
-        if self.image_shape is not None:
-            return [f"ego.{name}" for name in _STATE_SIGNALS]
-        rows, columns = self.observation_shape[0], self.observation_shape[-1]
-        if len(self.observation_shape) != 2 or columns != len(KINEMATICS_FEATURES):
-            return None
-        return [
-            f"{'ego' if i == 0 else f'vehicle_{i}'}.{f}" for i in range(rows) for f in KINEMATICS_FEATURES
-        ]
+    @property
+    def split_rows(self) -> bool:
+        """Kinematics rows go in LeRobot's layout: the ego's row in observation.state, the other vehicles' in
+        observation.environment_state (what LeRobot's policies, ACT and diffusion, take as the scene)."""
+        return self.image_shape is None and len(self.observation_shape) == 2 and self.observation_shape[0] > 1
+
+    def _row_names(self, rows: range) -> list[str]:
+        """`ego.x`, `vehicle_3.vy`, ...: a name for every value of the kinematics rows `rows`."""
+        columns = self.observation_shape[-1]
+        names = (
+            KINEMATICS_FEATURES if columns == len(KINEMATICS_FEATURES) else [f"f{j}" for j in range(columns)]
+        )
+        return [f"{'ego' if i == 0 else f'vehicle_{i}'}.{f}" for i in rows for f in names]
 
     def lerobot_features(self) -> dict[str, dict]:
-        state_dim = int(np.prod(self.observation_shape)) if self.image_shape is None else len(_STATE_SIGNALS)
+        state: dict[str, Any]
+        if self.image_shape is not None:  # the ego's signals beside the image
+            names = [f"ego.{name}" for name in _STATE_SIGNALS]
+            state = {"dtype": "float32", "shape": (len(names),), "names": names}
+        elif self.split_rows:
+            state = {
+                "dtype": "float32",
+                "shape": (self.observation_shape[1],),
+                "names": self._row_names(range(1)),
+            }
+        else:
+            state = {"dtype": "float32", "shape": (int(np.prod(self.observation_shape)),), "names": None}
         features: dict[str, dict] = {
-            "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": self.state_names()},
+            "observation.state": state,
             "action": {
                 "dtype": "int64" if self.action_kind == "discrete" else "float32",
                 "shape": (self.action_dim,),
@@ -143,6 +156,13 @@ class DatasetSpec:
                 "names": None,
             },
         }
+        if self.split_rows:
+            rows, columns = self.observation_shape
+            features["observation.environment_state"] = {
+                "dtype": "float32",
+                "shape": ((rows - 1) * columns,),
+                "names": self._row_names(range(1, rows)),
+            }
         for name in _STATE_SIGNALS:
             dtype = "bool" if name == "on_road" else "int64" if name == "lane" else "float32"
             features[f"ego.{name}"] = {"dtype": dtype, "shape": (1,), "names": [name]}
@@ -177,7 +197,11 @@ def _columns(episode: Episode, spec: DatasetSpec) -> dict[str, np.ndarray]:
     for name in _STATE_SIGNALS:
         dtype = bool if name == "on_road" else np.int64 if name == "lane" else np.float32
         columns[f"ego.{name}"] = np.asarray(episode.ego[name]).astype(dtype).reshape(n, 1)
-    if spec.image_shape is None:
+    if spec.split_rows:
+        rows = np.asarray(episode.observations, dtype=np.float32).reshape(n, *spec.observation_shape)
+        columns["observation.state"] = rows[:, 0]
+        columns["observation.environment_state"] = rows[:, 1:].reshape(n, -1)
+    elif spec.image_shape is None:
         columns["observation.state"] = np.asarray(episode.observations).reshape(n, -1).astype(np.float32)
     else:
         columns["observation.state"] = np.concatenate(
@@ -740,11 +764,12 @@ class Demonstrations:
         return len(np.unique(self.episode_index))
 
 
-def open_lerobot(path: Path):
-    """The dataset as LeRobot's own `LeRobotDataset` (for LeRobot tooling)."""
+def open_lerobot(path: Path, **options: Any):
+    """The dataset as LeRobot's own `LeRobotDataset` (for LeRobot tooling); `options` go to it, e.g.
+    `delta_timestamps` for the action chunks LeRobot's policies train on."""
     path = Path(path)
     read_metadata(path)
-    return _lerobot()(REPO_PREFIX + path.name, root=path)
+    return _lerobot()(REPO_PREFIX + path.name, root=path, **options)
 
 
 def load_demonstrations(path: Path) -> Demonstrations:
@@ -755,7 +780,11 @@ def load_demonstrations(path: Path) -> Demonstrations:
     obs_shape = tuple(meta["observation_shape"])
     if meta.get("image_shape"):
         observations = _stack_images(table["observation.image"], table["episode_index"], obs_shape)
-    else:
+    elif "observation.environment_state" in table:  # the ego's row, then the others'
+        ego = np.asarray(table["observation.state"], dtype=np.float32)
+        others = np.asarray(table["observation.environment_state"], dtype=np.float32)
+        observations = np.concatenate([ego, others], axis=1).reshape((-1, *obs_shape))
+    else:  # datasets written before the split: every row in observation.state
         observations = np.asarray(table["observation.state"], dtype=np.float32).reshape((-1, *obs_shape))
     actions = np.asarray(table["action"])
     executed = np.asarray(table["dagger.executed_action"])

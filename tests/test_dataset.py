@@ -39,18 +39,69 @@ def test_lerobot_loads_what_drive_writes(rule_dataset):
     dataset = open_lerobot(rule_dataset)
     assert dataset.num_episodes == 3
     item = dataset[0]
-    assert item["observation.state"].shape == (15 * 9,)
-    assert {"action", "next.reward", "next.done", "ego.speed_mps", "ego.lane", "next.crashed"} <= set(item)
-    # Every dimension named, as LeRobot's policies and viewers read them: the ego's row first.
-    names = dataset.meta.features["observation.state"]["names"]
-    assert (
-        len(names) == 15 * 9 and names[:2] == ["ego.presence", "ego.x"] and names[9] == "vehicle_1.presence"
+    # LeRobot's layout: the ego's row in observation.state, the other 14 vehicles' in environment_state,
+    # every dimension named.
+    assert item["observation.state"].shape == (9,) and item["observation.environment_state"].shape == (
+        14 * 9,
     )
+    assert {"action", "next.reward", "next.done", "ego.speed_mps", "ego.lane", "next.crashed"} <= set(item)
+    features = dataset.meta.features
+    assert features["observation.state"]["names"][:2] == ["ego.presence", "ego.x"]
+    names = features["observation.environment_state"]["names"]
+    assert len(names) == 14 * 9 and names[0] == "vehicle_1.presence" and names[-1] == "vehicle_14.ang_off"
     meta = read_metadata(rule_dataset)
     assert meta["expert"] == "rule" and meta["seeds"] == [10, 11, 12]
     assert meta["scenario"]["name"] == "highway-fast" and "drive_version" in meta
     # The rule's thresholds for the scenario's set-points, so a dataset says which rule taught it.
     assert meta["expert_settings"]["dead_end_ttc_s"] == RuleConfig.brisk_floored().dead_end_ttc_s > 0
+
+
+def test_a_lerobot_policy_trains_on_a_drive_dataset(tmp_path):
+    """LeRobot's ACT, which takes the scene as observation.environment_state, trains on drive's
+    demonstrations as LeRobot's own datasets feed it: action chunks through delta_timestamps."""
+    import torch
+    from lerobot.configs.types import FeatureType
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    config = _disturbed(tmp_path, "continuous", 0.0, "pursuit")
+    collect(config)
+    chunk = 4
+    fps = open_lerobot(config.out).fps
+    dataset = open_lerobot(config.out, delta_timestamps={"action": [i / fps for i in range(chunk)]})
+    features = dataset_to_policy_features(dataset.meta.features)
+    assert features["observation.environment_state"].type == FeatureType.ENV
+    act = ACTConfig(
+        input_features={k: f for k, f in features.items() if f.type != FeatureType.ACTION},
+        output_features={k: f for k, f in features.items() if f.type == FeatureType.ACTION},
+        chunk_size=chunk,
+        n_action_steps=chunk,
+        dim_model=32,
+        n_heads=2,
+        dim_feedforward=64,
+        n_encoder_layers=1,
+        n_decoder_layers=1,
+        use_vae=False,
+        pretrained_backbone_weights=None,
+        device="cpu",
+    )
+    torch.manual_seed(0)
+    policy = ACTPolicy(act)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    batch = next(iter(torch.utils.data.DataLoader(dataset, batch_size=16, shuffle=False)))
+    assert batch["action"].shape == (16, chunk, 2) and batch["observation.environment_state"].shape == (
+        16,
+        126,
+    )
+    losses = []
+    for _ in range(20):
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
 
 
 def test_resume_refuses_a_dataset_that_another_rule_recorded(tmp_path):
