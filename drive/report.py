@@ -199,7 +199,7 @@ def _fmt(value: Any, unit: str = "") -> str:
 
 
 def _scaled(value: Any, key: str) -> Any:
-    return 100 * value if key in SHARES and isinstance(value, (int, float)) and value is not None else value
+    return 100 * value if key in SHARES and isinstance(value, (int, float)) else value
 
 
 def _cell(values: dict[str, Any], key: str, unit: str) -> str:
