@@ -53,8 +53,9 @@ class FitConfig:
 
     n_epochs: int = 200
     """Most passes over the training episodes; early stopping usually ends sooner."""
-    batch_size: int = 256
-    """Samples per gradient step."""
+    batch_size: int = 64
+    """Samples per gradient step. Gradient steps are what BC's attention network needs: on 200 rule episodes,
+    60 epochs at 64 reached 0.88 validation accuracy, at 256 0.80 (docs/RESULTS.md)."""
     learning_rate: float = 1e-3
     """Adam step size."""
     ent_weight: float = 1e-3
