@@ -529,7 +529,13 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("videos") / source.label
     seeds = scenario_seeds("eval", args.first_seed, args.episodes)
     for episode, path in watch(
-        scenario, args.policy, seeds, out, window=display and not args.no_window, device=args.device
+        scenario,
+        args.policy,
+        seeds,
+        out,
+        window=display and not args.no_window,
+        device=args.device,
+        overwrite=args.overwrite,
     ):
         print(
             f"{path}: seed {episode.seed}, {len(episode)} steps, return {episode.episode_return:.2f}"
@@ -721,6 +727,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="offset of the first seed in the held-out range, as drive eval counts it (default: %(default)s)",
     )
     watching.add_argument("--out", help="folder for the MP4s (default: videos/LABEL)")
+    watching.add_argument("--overwrite", action="store_true", help="replace videos already in --out")
     watching.add_argument(
         "--no-window", action="store_true", help="write the MP4s only, even where a display exists"
     )
@@ -786,10 +793,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"drive {args.command}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(
-            f"drive {args.command}: interrupted; committed episodes are kept (resume with --resume)",
-            file=sys.stderr,
-        )
+        if hasattr(args, "resume"):
+            kept = "committed work is kept (resume with --resume)"
+        elif args.command in ("train", "finetune", "eval", "pipeline"):
+            kept = "committed work is kept (the same command resumes it)"
+        elif args.command == "watch":
+            kept = "the videos written so far are kept"
+        else:
+            kept = "nothing was changed"
+        print(f"drive {args.command}: interrupted; {kept}", file=sys.stderr)
         return 130
     finally:
         # Free pyarrow's readers while Arrow is alive: left to the interpreter's teardown, their threads can

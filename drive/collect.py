@@ -218,7 +218,13 @@ def collect(config: CollectConfig) -> CollectResult:
     start = time.perf_counter()
     pending: list[Episode] = []
     frames = 0
-    bar = Progress(total=len(seeds), unit="ep", desc=f"collect {config.expert}", disable=not config.progress)
+    bar = Progress(
+        total=len(seeds),
+        unit="ep",
+        desc=f"collect {config.expert}",
+        disable=not config.progress,
+        tell_at=0.25,
+    )
     for episode in run_episodes(
         config.scenario,
         source,

@@ -14,7 +14,7 @@ import json
 import logging
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -34,7 +34,7 @@ from drive.metrics import (
 from drive.policies import Device, PolicySource, check_device, resolve_device
 from drive.report import write_report
 from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
-from drive.runs import Progress, open_run, provenance, write_atomically, write_json
+from drive.runs import Progress, RunError, open_run, provenance, write_atomically, write_json
 from drive.seeding import SeedUse, scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -71,8 +71,9 @@ class EvalConfig:
     """Ray cluster to join with --backend ray (e.g. auto or ray://HEAD:10001); unset starts a local Ray."""
     bucket_by: tuple[str, ...] = ()
     """Policies (labels) whose crashes group the seeds into the report's difficulty buckets; default the first."""
-    autonomy_mode: AutonomyMode = "both"
-    """Autonomy: counting (policy keeps driving), takeover (a fallback drives 6 s after each trigger), or both."""
+    autonomy_mode: AutonomyMode = "counting"
+    """Autonomy: counting (policy keeps driving), takeover (a fallback drives 6 s after each trigger), or both.
+    Takeover replays each episode with a supervisor and costs about 3 times as much as counting."""
     n_videos: int = 2
     """Worst episodes (by score) per policy rendered to MP4."""
     overwrite: bool = False
@@ -189,7 +190,9 @@ def _episodes(
     supervisor: Any = None,
     summarize: Any = None,
 ) -> Iterator[Episode]:
-    bar = Progress(total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True)
+    bar = Progress(
+        total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True, tell_at=0.25
+    )
     try:
         yield from run_episodes(
             scenario or config.scenario,
@@ -259,7 +262,7 @@ def _evaluate_part(
     )
     episodes = _episodes(
         config,
-        PolicySource(spec, resolve_device(config.device)),
+        PolicySource(spec, config.device),
         seeds,
         f"{label} ({mode})",
         supervisor=supervisor,
@@ -326,6 +329,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
     if run.resumed:
         logger.info("resuming the unfinished evaluation in %s", run.work)
     work = run.work
+    config = replace(config, device=resolve_device(config.device))  # once, not per policy and mode
     seeds = scenario_seeds(config.seed_range, config.first_seed, config.n_episodes)
     start, elapsed_before = time.monotonic(), float(run.state.get("elapsed_s", 0.0))
     modes = ["counting", "takeover"] if config.autonomy_mode == "both" else [config.autonomy_mode]
@@ -497,19 +501,23 @@ def watch(
     *,
     window: bool = False,
     device: str = "cpu",
+    overwrite: bool = False,
 ) -> list[tuple[Episode, Path]]:
     """Drive `spec` on each seed, rendered, and write each episode to `out/LABEL-SEED.mp4` (as rl-zoo3's
-    `enjoy` shows a policy); with `window`, show every episode in a pygame window as well."""
+    `enjoy` shows a policy); with `window`, show every episode in a pygame window as well. Each video is
+    written whole or not at all; one already there is kept unless `overwrite`."""
     source = PolicySource(spec, resolve_device(device))
     fps = scenario.effective_simulation_frequency_hz
+    targets = {seed: Path(out) / f"{source.label}-{seed}" for seed in seeds}
+    there = [str(t.with_suffix(".mp4")) for t in targets.values() if t.with_suffix(".mp4").exists()]
+    if there and not overwrite:
+        raise RunError(f"{there[0]} already exists: pass --overwrite to replace it, or choose another --out")
     shown = []
     Path(out).mkdir(parents=True, exist_ok=True)
     for episode in run_episodes(scenario, source, seeds, render=True):
         if window:
             _show(episode.images, fps, f"drive watch: {source.label}, seed {episode.seed}")
-        shown.append(
-            (episode, write_video(episode.images, fps, Path(out) / f"{source.label}-{episode.seed}"))
-        )
+        shown.append((episode, write_video(episode.images, fps, targets[episode.seed])))
     return shown
 
 

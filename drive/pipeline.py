@@ -592,11 +592,16 @@ def _versus(rows: dict[str, list[dict[str, Any]]], label: str, other: str) -> st
     the paired bootstrap's."""
     import numpy as np
 
-    from drive.metrics import paired_differences
+    from drive.stats import mcnemar_p, paired_bootstrap
 
-    paired = paired_differences(rows[label], rows[other], np.random.default_rng(0))
-    rate = {k: sum(bool(r["collision"]) for r in rows[k]) / max(len(rows[k]), 1) for k in (label, other)}
-    mean = {k: float(np.mean([r["return"] for r in rows[k]])) for k in (label, other)}
+    base = {r["seed"]: r for r in rows[other]}
+    pairs = [(r, base[r["seed"]]) for r in rows[label] if r["seed"] in base]
+    crashed = [(bool(r["collision"]), bool(b["collision"])) for r, b in pairs]
+    p_collision = mcnemar_p(sum(c and not d for c, d in crashed), sum(d and not c for c, d in crashed))
+    returns = np.array([[float(r["return"]), float(b["return"])] for r, b in pairs]).reshape(-1, 2)
+    _, _, p_return = paired_bootstrap(returns[:, 0] - returns[:, 1], rng=np.random.default_rng(0))
+    rate = {label: np.mean([c for c, _ in crashed]), other: np.mean([d for _, d in crashed])}
+    mean = {label: returns[:, 0].mean(), other: returns[:, 1].mean()}
 
     def judged(p: float, better: bool) -> str:
         return ("better" if better else "worse") if p < 0.05 else "not separable"
@@ -604,7 +609,6 @@ def _versus(rows: dict[str, list[dict[str, Any]]], label: str, other: str) -> st
     def shown(p: float) -> str:  # 2,000 resamples resolve a p-value to 0.001
         return "p<0.001" if p < 0.001 else f"p={p:.2g}"
 
-    p_collision, p_return = paired["collision_diff_p"], paired["return_diff_p"]
     return (
         f"vs {other}: collisions {100 * rate[label]:.1f}% vs {100 * rate[other]:.1f}% "
         f"({judged(p_collision, rate[label] < rate[other])}, McNemar {shown(p_collision)}), "

@@ -267,14 +267,14 @@ def check_device(device: str) -> None:
             raise PolicyError("--device cuda, but no CUDA GPU is visible here: use --device cpu or auto")
 
 
-def resolve_device(device: str) -> str:
+def resolve_device(device: str) -> Device:
     """The torch device `device` names: auto is cuda where a CUDA GPU is visible, else cpu."""
     check_device(device)
     if device == "auto":
         import torch
 
         return "cuda" if torch.cuda.is_available() else "cpu"
-    return device
+    return "cuda" if device == "cuda" else "cpu"
 
 
 def new_model(

@@ -441,12 +441,17 @@ def _duration(seconds: float) -> str:
 
 
 class Progress(tqdm):
-    """tqdm that says once, early, how long the whole job will take: as soon as 2% of it is done and 5 s have
-    passed, a log line (which the bar keeps above itself) projects the rest at the rate so far. It says so
-    with the bar hidden too (`--no-progress`), for logs and terminals without one."""
+    """tqdm that says once, early, how long the whole job will take: as soon as `tell_at` of it is done and
+    5 s have passed, a log line (which the bar keeps above itself) projects the rest at the rate so far. It
+    says so with the bar hidden too (`--no-progress`), for logs and terminals without one.
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    Steps and epochs come at an even rate, so 2% tells. Episodes run in lockstep batches end crashes first
+    and the rest together: bars of episodes pass 0.25, past the first batch (at 2% a 35 s collection was
+    projected at 20 minutes)."""
+
+    def __init__(self, *args: Any, tell_at: float = 0.02, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self._tell_at = tell_at
         # A hidden bar keeps neither its description nor its unit.
         self._what, self._unit = kwargs.get("desc") or "", kwargs.get("unit") or "it"
         self._counted: float = 0
@@ -461,7 +466,7 @@ class Progress(tqdm):
             not self._told
             and total
             and 0 < self._counted < total
-            and self._counted >= total / 50
+            and self._counted >= total * self._tell_at
             and elapsed >= 5
         ):
             self._told = True

@@ -217,3 +217,20 @@ def test_a_long_job_says_early_how_long_it_will_take(monkeypatch, caplog):
         bar.update(1)
     said = [r.getMessage() for r in caplog.records]
     assert said == ["rule (counting): about 8 min 10 s to go (10 s so far for 2 of 100 ep)"]
+
+
+def test_bars_of_lockstep_episodes_wait_past_the_first_batch_to_tell(monkeypatch, caplog):
+    import logging
+
+    import drive.runs
+    from drive.runs import Progress
+
+    clock = iter(float(t) for t in range(0, 1000, 10))
+    monkeypatch.setattr(drive.runs.time, "monotonic", lambda: next(clock))
+    with caplog.at_level(logging.INFO, logger="drive.runs"):
+        bar = Progress(total=8, desc="collect rule", unit="ep", disable=True, tell_at=0.25)
+        bar.update(1)  # the first crash of the batch: 1 of 8 is short of a quarter
+        bar.update(1)
+        bar.update(1)
+    said = [r.getMessage() for r in caplog.records]
+    assert said == ["collect rule: about 1 min 0 s to go (20 s so far for 2 of 8 ep)"]

@@ -19,7 +19,18 @@ from drive.report import TABLE
 
 DRIVE = [sys.executable, "-m", "drive"]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
-SMALL = ["--scenario", "highway-fast", "--episodes", "8", "--videos", "1", "--no-progress"]
+# Both autonomy modes (the default is counting alone): the report's takeover figures are tested too.
+SMALL = [
+    "--scenario",
+    "highway-fast",
+    "--episodes",
+    "8",
+    "--videos",
+    "1",
+    "--autonomy-mode",
+    "both",
+    "--no-progress",
+]
 
 
 def run(*args: str, check_rc: int | None = 0) -> subprocess.CompletedProcess:
@@ -158,6 +169,21 @@ def test_watch_renders_the_episodes_the_report_scored(report, tmp_path):
         assert f"return {scored.loc[seed, 'return']:.2f}" in line
         with av.open(str(video)) as container:
             assert container.streams.video[0].codec_context.name == "h264"
+
+
+def test_watch_keeps_the_videos_it_finds_unless_told_to_replace_them(tmp_path):
+    watch = ["watch", "--policy", "idle", "--episodes", "1", "--out", str(tmp_path)]
+    run(*watch)
+    video = tmp_path / "idle-9000000.mp4"
+    video.write_bytes(b"a video of somebody else's")
+    again = run(*watch, check_rc=2)
+    assert again.stderr.strip() == (
+        f"drive watch: error: {video} already exists: pass --overwrite to replace it, or choose another --out"
+    )
+    assert video.read_bytes() == b"a video of somebody else's"
+    run(*watch, "--overwrite")
+    assert video.read_bytes()[4:8] == b"ftyp"  # an MP4 again
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["idle-9000000.mp4"]  # no temporary left beside it
 
 
 def _rows(folder: Path, policy: str) -> pd.DataFrame:
