@@ -13,15 +13,16 @@ FFMPEG_LIBS := libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4
 .PHONY: demo test lint test-slow bench install install-test sysdeps clean
 
 # The main job needs drive alone; the suite adds the test extra (pytest, Ray, ruff, mypy: about 240 MB).
+# PYTHONWARNINGS=ignore for pip: setuptools' multi-line notice on editable installs says nothing to act on.
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found: install python3.12 or set PYTHON312=/path/to/python3.12"; exit 1; }
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' || true
-	set -o pipefail; $(PY) -m pip install -q -e . 2>&1 | { grep -v '^WARNING: Location' || true; }
+	set -o pipefail; PYTHONWARNINGS=ignore $(PY) -m pip install -q -e . 2>&1 | { grep -v '^WARNING: Location' || true; }
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed
-	set -o pipefail; $(PY) -m pip install -q -e '.[test]' 2>&1 | { grep -v '^WARNING: Location' || true; }
+	set -o pipefail; PYTHONWARNINGS=ignore $(PY) -m pip install -q -e '.[test]' 2>&1 | { grep -v '^WARNING: Location' || true; }
 	touch $@
 
 sysdeps:

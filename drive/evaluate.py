@@ -376,9 +376,12 @@ def evaluate(config: EvalConfig) -> EvalResult:
     for part in work.glob("rows-*.json"):
         part.unlink()
     run.finish()
-    logger.info(
-        "evaluated %d policies on %d seeds in %.0f s",
+    # Validation evaluations are a training's own: its bar shows their figures.
+    logger.log(
+        logging.DEBUG if config.seed_range == "validation" else logging.INFO,
+        "evaluated %d %s on %d seeds in %.0f s",
         len(config.policies),
+        "policy" if len(config.policies) == 1 else "policies",
         len(seeds),
         time.monotonic() - start,
     )
