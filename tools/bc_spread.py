@@ -1,0 +1,82 @@
+"""BC's spread across demonstration sets: the same settings on several rule datasets, every policy on the
+same held-out seeds.
+
+    python tools/bc_spread.py --sets 5 --batch-size 64 --batch-size 256 --eval-episodes 2000 --out /tmp/bc-spread
+
+Set k holds `--episodes` rule episodes from training seed k x 10,000 on (disjoint sets). Each set trains one
+BC policy per `--batch-size`, all other settings at drive's defaults; one `drive eval` then drives every
+policy on the same held-out seeds (counting mode), so the spread is the sets', not the seeds'. Everything
+goes through the CLI as a user runs it; finished steps are skipped when the tool runs again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+DRIVE = [sys.executable, "-m", "drive"]
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+
+
+def _drive(*args: str) -> None:
+    subprocess.run([*DRIVE, *args, "--no-progress"], check=True, env=ENV, stdout=subprocess.DEVNULL)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sets", type=int, default=5)
+    parser.add_argument("--episodes", type=int, default=200, help="rule episodes per set")
+    parser.add_argument("--batch-size", type=int, action="append", required=True)
+    parser.add_argument("--eval-episodes", type=int, default=2000)
+    parser.add_argument("--jobs", type=int, default=2, help="BC trainings at once (one thread each)")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    datasets = [args.out / f"rule-{k}" for k in range(args.sets)]
+    for k, dataset in enumerate(datasets):
+        if not dataset.exists():
+            _drive("collect", "--scenario", "highway-fast", "--expert", "rule", "--episodes", str(args.episodes),
+                   "--seed", str(k * 10_000), "--workers", "2", "--out", str(dataset))  # fmt: skip
+    runs = {f"set{k}-bs{b}": (dataset, b) for k, dataset in enumerate(datasets) for b in args.batch_size}
+
+    def train(label: str) -> None:
+        dataset, batch = runs[label]
+        if not (args.out / label / "model_card.json").exists():
+            _drive("train", "bc", "--dataset", str(dataset), "--out", str(args.out / label),
+                   "--batch-size", str(batch), "--overwrite")  # fmt: skip
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(train, runs))
+    report = args.out / "report"
+    if not (report / "summary.json").exists():
+        _drive("eval", "--scenario", "highway-fast", "--policy", "rule",
+               *[f"--policy={label}={args.out / label}" for label in runs], "--episodes", str(args.eval_episodes),
+               "--autonomy-mode", "counting", "--videos", "0", "--workers", "2", "--out", str(report))  # fmt: skip
+    summary = json.loads((report / "summary.json").read_text())["policies"]
+    print("| policy | epochs (best) | validation accuracy | collision rate | return |")
+    print("|---|---|---|---|---|")
+    rates: dict[int, list[float]] = {b: [] for b in args.batch_size}
+    for label, (_, batch) in runs.items():
+        fit = json.loads((args.out / label / "model_card.json").read_text())["training"]
+        figures = summary[label]
+        low, high = figures["collision_rate_ci"]
+        rates[batch].append(100 * figures["collision_rate"])
+        print(
+            f"| {label} | {fit['epochs_run']} ({fit['best_epoch']}) | {fit['val_accuracy']:.3f} | "
+            f"{100 * figures['collision_rate']:.1f}% [{100 * low:.1f}, {100 * high:.1f}] | {figures['return_mean']:.2f} |"
+        )
+    rule = summary["rule"]
+    print(f"| rule | - | - | {100 * rule['collision_rate']:.1f}% | {rule['return_mean']:.2f} |")
+    for batch, values in rates.items():
+        print(
+            f"batch {batch}: collision rates {min(values):.1f}-{max(values):.1f}%, spread {max(values) - min(values):.1f} points"
+        )
+
+
+if __name__ == "__main__":
+    main()
