@@ -28,7 +28,7 @@ from drive.rollout import (
     labelled,
     run_episodes,
 )
-from drive.runs import Progress, Run, open_run
+from drive.runs import EPISODES_TELL_AT, Progress, Run, open_run
 from drive.seeding import scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -223,7 +223,7 @@ def collect(config: CollectConfig) -> CollectResult:
         unit="ep",
         desc=f"collect {config.expert}",
         disable=not config.progress,
-        tell_at=0.25,
+        tell_at=EPISODES_TELL_AT,
     )
     for episode in run_episodes(
         config.scenario,

@@ -34,7 +34,15 @@ from drive.metrics import (
 from drive.policies import Device, PolicySource, check_device, resolve_device
 from drive.report import write_report
 from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
-from drive.runs import Progress, RunError, open_run, provenance, write_atomically, write_json
+from drive.runs import (
+    EPISODES_TELL_AT,
+    Progress,
+    RunError,
+    open_run,
+    provenance,
+    write_atomically,
+    write_json,
+)
 from drive.seeding import SeedUse, scenario_seeds
 
 logger = logging.getLogger(__name__)
@@ -191,7 +199,12 @@ def _episodes(
     summarize: Any = None,
 ) -> Iterator[Episode]:
     bar = Progress(
-        total=len(seeds), desc=desc, unit="ep", disable=not config.progress, dynamic_ncols=True, tell_at=0.25
+        total=len(seeds),
+        desc=desc,
+        unit="ep",
+        disable=not config.progress,
+        dynamic_ncols=True,
+        tell_at=EPISODES_TELL_AT,
     )
     try:
         yield from run_episodes(

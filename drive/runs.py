@@ -440,13 +440,17 @@ def _duration(seconds: float) -> str:
     return f"{hours} h {minutes} min" if hours else f"{minutes} min {secs} s" if minutes else f"{secs} s"
 
 
+# Where bars of lockstep episodes tell their projection: past the first batch (see Progress).
+EPISODES_TELL_AT = 0.25
+
+
 class Progress(tqdm):
     """tqdm that says once, early, how long the whole job will take: as soon as `tell_at` of it is done and
     5 s have passed, a log line (which the bar keeps above itself) projects the rest at the rate so far. It
     says so with the bar hidden too (`--no-progress`), for logs and terminals without one.
 
     Steps and epochs come at an even rate, so 2% tells. Episodes run in lockstep batches end crashes first
-    and the rest together: bars of episodes pass 0.25, past the first batch (at 2% a 35 s collection was
+    and the rest together: bars of episodes pass EPISODES_TELL_AT, past the first batch (at 2% a 35 s collection was
     projected at 20 minutes)."""
 
     def __init__(self, *args: Any, tell_at: float = 0.02, **kwargs: Any) -> None:
