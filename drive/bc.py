@@ -45,6 +45,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_FILE = "bc-checkpoint.pt"
+TRAIN_PROBE_FRAMES = 2048
 
 
 @dataclass(frozen=True)
@@ -315,12 +316,17 @@ def fit_policy(
         state = saved["state"]
         logger.info("resuming from epoch %d (%s)", state["epoch"], checkpoint)
 
+    # The training figures of each epoch come from an evenly spaced subset: a full pass over the training
+    # frames cost image BC a third of its epoch (the validation figures, which stop training, use every frame).
+    train_probe = train_idx[:: max(1, len(train_idx) // TRAIN_PROBE_FRAMES)]
+    chunk = 256 if image else 4096  # frames per forward pass when evaluating
+
     def evaluate(indices: np.ndarray) -> dict[str, float]:
         network.eval()
         totals = {"loss": 0.0, "nll": 0.0, "correct": 0.0, "sq_error": 0.0}
         with torch.no_grad():
-            for start in range(0, len(indices), 4096):
-                batch = indices[start : start + 4096]
+            for start in range(0, len(indices), chunk):
+                batch = indices[start : start + chunk]
                 obs, act, weight = (
                     obs_all[batch].to(device),
                     act_all[batch].to(device),
@@ -375,7 +381,7 @@ def fit_policy(
             loss.backward()
             optimizer.step()
             samples += len(batch)
-        train = evaluate(train_idx)
+        train = evaluate(train_probe)
         val = evaluate(val_idx)
         state["epoch"] = epoch + 1
         row = {

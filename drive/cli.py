@@ -45,7 +45,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from drive.envs import ActionKind, ObservationKind, ScenarioConfig
+from drive.envs import CAMERA_DEFAULTS, ActionKind, ObservationKind, ScenarioConfig
 
 logger = logging.getLogger("drive")
 
@@ -134,7 +134,8 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
+def _add_scenario_options(parser: argparse.ArgumentParser, on_policy: bool = True) -> None:
+    """The scenario's options; `on_policy`: the command acts on a policy, whose observation and camera it uses."""
     group = parser.add_argument_group("scenario")
     _option(group, "--scenario", ScenarioConfig, "name", dest="scenario")
     _option(
@@ -176,6 +177,32 @@ def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
         metavar="M/S,M/S,...",
         default_text="highway-env's 20,25,30; comma-separated, e.g. 10,15,20,25,30",
     )
+    camera = "the policy's, else %s" if on_policy else "%s"
+    _option(
+        group,
+        "--image-size",
+        ScenarioConfig,
+        "image_size_px",
+        dest="image_size_px",
+        type=str,
+        metavar="WxH",
+        default=None,
+        default_text=camera % "x".join(map(str, CAMERA_DEFAULTS["image_size_px"])),
+    )
+    for flag, name in (
+        ("--image-px-per-m", "image_px_per_m"),
+        ("--image-ego-x", "image_ego_x"),
+        ("--image-stack", "image_stack"),
+    ):
+        _option(
+            group,
+            flag,
+            ScenarioConfig,
+            name,
+            dest=name,
+            default=None,
+            default_text=camera % CAMERA_DEFAULTS[name],
+        )
     _option(group, "--sim", ScenarioConfig, "sim")
 
 
@@ -187,14 +214,37 @@ def _add_engine_options(parser: argparse.ArgumentParser) -> None:
     _option(group, "--ray-address", CollectConfig, "ray_address")
 
 
+def _camera_from_args(
+    args: argparse.Namespace, policies: tuple[str, ...], observation: str
+) -> dict[str, Any]:
+    """The image settings given; on images, the others those of the first image policy in `policies` (or the
+    defaults)."""
+    from drive.policies import policy_camera
+
+    camera = policy_camera(list(policies)) if observation == "image" else {}
+    if args.image_size_px:
+        width, _, height = args.image_size_px.partition("x")
+        if not (width.isdigit() and height.isdigit()):
+            raise ValueError(
+                f"--image-size {args.image_size_px!r} is not WIDTHxHEIGHT in pixels, e.g. 192x64"
+            )
+        camera["image_size_px"] = (int(width), int(height))
+    for name in ("image_px_per_m", "image_ego_x", "image_stack"):
+        if getattr(args, name) is not None:
+            camera[name] = getattr(args, name)
+    return camera
+
+
 def _scenario_from_args(
     args: argparse.Namespace,
     default_action: ActionKind = "discrete",
     default_observation: ObservationKind = "kinematics",
     drivers: tuple[str, ...] = (),
+    policies: tuple[str, ...] = (),
 ) -> ScenarioConfig:
     """The scenario the options name; `drivers` (experts or policy paths) who read highway-env's simulator
-    get the exact core when the user left the core to drive."""
+    get the exact core when the user left the core to drive; image settings left unset are those of the
+    first image policy in `policies`."""
     speeds = None
     if args.target_speeds_mps:
         try:
@@ -203,9 +253,10 @@ def _scenario_from_args(
             raise ValueError(
                 f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers"
             ) from None
+    observation = args.observation or default_observation
     return ScenarioConfig(
         name=args.scenario,
-        observation=args.observation or default_observation,
+        observation=observation,
         action=args.action or default_action,
         observed_vehicles=args.observed_vehicles,
         vehicles_count=args.vehicles_count,
@@ -216,6 +267,7 @@ def _scenario_from_args(
         simulation_frequency_hz=args.simulation_frequency_hz,
         target_speeds_mps=speeds,
         sim="fast" if args.sim == "auto" and _reads_simulator(drivers) else args.sim,
+        **_camera_from_args(args, policies, observation),
     )
 
 
@@ -364,7 +416,9 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
 
     action, observation = policy_kinds([args.init])
     config = DAggerConfig(
-        scenario=_scenario_from_args(args, action, observation, drivers=(args.expert,)),
+        scenario=_scenario_from_args(
+            args, action, observation, drivers=(args.expert,), policies=(args.init,)
+        ),
         expert=args.expert,
         init=Path(args.init),
         dataset=Path(args.dataset) if args.dataset else None,
@@ -402,7 +456,9 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     action, observation = policy_kinds([args.init] if init else [], algorithm=args.algorithm)
     config = FinetuneConfig(
         algorithm=args.algorithm,
-        scenario=_scenario_from_args(args, default_action=action, default_observation=observation),
+        scenario=_scenario_from_args(
+            args, default_action=action, default_observation=observation, policies=(args.init,)
+        ),
         init=init,
         out=Path(args.out),
         total_timesteps=args.timesteps,
@@ -476,7 +532,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     action, observation = policy_kinds(args.policy)
     config = EvalConfig(
-        scenario=_scenario_from_args(args, action, observation, drivers=tuple(args.policy)),
+        scenario=_scenario_from_args(
+            args, action, observation, drivers=tuple(args.policy), policies=tuple(args.policy)
+        ),
         policies=tuple(args.policy),
         n_episodes=args.episodes,
         first_seed=args.first_seed,
@@ -520,7 +578,7 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: watch at least 1")
     action, observation = policy_kinds([args.policy])
-    scenario = _scenario_from_args(args, action, observation, drivers=(args.policy,))
+    scenario = _scenario_from_args(args, action, observation, drivers=(args.policy,), policies=(args.policy,))
     # Rendering runs on the exact core, whose episodes the batched core's equal.
     scenario = scenario.replace(sim="fast") if scenario.sim != "fast" else scenario
     source = PolicySource(args.policy)
@@ -582,7 +640,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(collect, "--overwrite", CollectConfig, "overwrite")
     _option(collect, "--commit-every", CollectConfig, "commit_every")
     collect.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    _add_scenario_options(collect)
+    _add_scenario_options(collect, on_policy=False)
     _add_engine_options(collect)
     collect.set_defaults(func=_cmd_collect)
 

@@ -63,8 +63,10 @@ KINEMATICS_RANGES: dict[str, tuple[float, float]] = {
 }
 LANE_WIDTH_M = 4.0  # highway-env's AbstractLane.DEFAULT_WIDTH
 CONTINUOUS_POLICY_FREQUENCY_HZ = 5
-IMAGE_SHAPE = (128, 64)  # width, height in pixels
-IMAGE_STACK = 4
+# The camera of image scenarios recorded before its settings were: 128 x 64 pixels at 1.75 px/m with the ego
+# at 0.3 of the width, 4 frames stacked.
+_LEGACY_CAMERA = {"image_size_px": (128, 64), "image_px_per_m": 1.75, "image_ego_x": 0.3, "image_stack": 4}
+CAMERA_FIELDS = tuple(_LEGACY_CAMERA)  # the ScenarioConfig fields of the image observation
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,15 @@ class ScenarioConfig:
     """Simulation frames per second (default 15 highway, 5 highway-fast)."""
     target_speeds_mps: tuple[float, ...] | None = None
     """Cruise set-points of the discrete meta-actions in m/s (default highway-env's 20, 25, 30)."""
+    image_size_px: tuple[int, int] = (128, 64)
+    """Image observation: width (along the road) and height of each grayscale frame, in pixels."""
+    image_px_per_m: float = 1.75
+    """Image observation: pixels per metre of road (vehicles are 5 m long)."""
+    image_ego_x: float = 0.3
+    """Image observation: where the ego sits across the frame's width, from its left (0) to its right (1) edge;
+    traffic moves right to left, so a lower value shows more road ahead and less behind."""
+    image_stack: int = 4
+    """Image observation: frames stacked, one per decision, newest last."""
     sim: SimCore = dataclasses.field(default="auto", compare=False)
     """Simulation core: batch (drive's compiled core of the highway scenarios, many envs in lockstep), fast (drive's exact accelerated core of every scenario; both bitwise identical to stock), stock (highway-env's own), or auto: batch where it runs the scenario exactly (kinematics observations), else fast."""
 
@@ -134,6 +145,24 @@ class ScenarioConfig:
                     "target_speeds_mps must be at least two increasing speeds >= 0, e.g. 10,15,20,25,30"
                 )
             object.__setattr__(self, "target_speeds_mps", speeds)
+        size = tuple(self.image_size_px)
+        if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in size):
+            raise ValueError(f"image_size_px is {self.image_size_px!r}: give [width, height] in whole pixels")
+        object.__setattr__(self, "image_size_px", size)
+        if self.observation != "image":
+            changed = [k for k in CAMERA_FIELDS if getattr(self, k) != CAMERA_DEFAULTS[k]]
+            if changed:
+                raise ValueError(f"{', '.join(changed)} apply to --observation image only")
+        width, height = self.image_size_px
+        if width < 64 or height < 64:
+            # PilotNet's five unpadded convolutions need 61 pixels each way.
+            raise ValueError(f"image size is {width}x{height}: use at least 64x64 pixels")
+        if not 0.5 <= self.image_px_per_m < 6.67:
+            raise ValueError(f"image_px_per_m is {self.image_px_per_m}: use 0.5 to 6.6 pixels per metre")
+        if not 0.0 <= self.image_ego_x <= 1.0:
+            raise ValueError(f"image_ego_x is {self.image_ego_x}: use a fraction of the width, 0 to 1")
+        if self.image_stack < 1:
+            raise ValueError(f"image_stack is {self.image_stack}: stack at least 1 frame")
         if self.action == "continuous" and self.name not in _TRAFFIC_KNOB_SCENARIOS:
             # highway-env 1.12 writes merge's and roundabout's rewards for meta-actions only.
             raise ValueError(f"{self.name} supports discrete actions only: drop --action continuous")
@@ -161,12 +190,21 @@ class ScenarioConfig:
     def replace(self, **changes: Any) -> ScenarioConfig:
         return dataclasses.replace(self, **changes)
 
+    def with_kinematics(self, **changes: Any) -> ScenarioConfig:
+        """The same road and traffic observed as kinematics: the camera settings go back to their defaults."""
+        return dataclasses.replace(self, **{**CAMERA_DEFAULTS, "observation": "kinematics", **changes})
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ScenarioConfig:
         data = dict(data)
+        if data.get("observation") == "image":
+            for key, value in _LEGACY_CAMERA.items():
+                data.setdefault(key, value)
+        if data.get("image_size_px") is not None:
+            data["image_size_px"] = tuple(data["image_size_px"])
         if data.get("target_speeds_mps") is not None:
             data["target_speeds_mps"] = tuple(data["target_speeds_mps"])
         return cls(**data)
@@ -190,10 +228,11 @@ class ScenarioConfig:
         else:
             config["observation"] = {
                 "type": "GrayscaleObservation",
-                "observation_shape": IMAGE_SHAPE,
-                "stack_size": IMAGE_STACK,
+                "observation_shape": self.image_size_px,
+                "stack_size": self.image_stack,
                 "weights": [0.2989, 0.5870, 0.1140],
-                "scaling": 1.75,
+                "scaling": self.image_px_per_m,
+                "centering_position": [self.image_ego_x, 0.5],
             }
         if self.action == "discrete":
             action = dict(defaults["action"], type="DiscreteMetaAction")
@@ -255,6 +294,9 @@ class ScenarioConfig:
     def policy_dt_s(self) -> float:
         return 1.0 / self.effective_policy_frequency_hz
 
+
+# The image observation's settings where none are given.
+CAMERA_DEFAULTS: dict[str, Any] = {k: ScenarioConfig.__dataclass_fields__[k].default for k in CAMERA_FIELDS}
 
 # Settings of a resolved highway-env config (a report's `scenario_config`) that say how the ego acts, not what
 # traffic it meets: reports that differ only in them compare the same traffic.

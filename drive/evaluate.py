@@ -21,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 
 import drive
-from drive.envs import ScenarioConfig
+from drive.envs import CAMERA_FIELDS, ScenarioConfig
 from drive.metrics import (
     HIGHER_IS_BETTER,
     MetricsConfig,
@@ -31,7 +31,7 @@ from drive.metrics import (
     summarize_report,
     time_to_collision,
 )
-from drive.policies import Device, PolicySource, check_device, resolve_device
+from drive.policies import Device, PolicySource, check_device, read_card, resolve_device
 from drive.report import write_report
 from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
 from drive.runs import (
@@ -232,7 +232,7 @@ def _reference_distances(config: EvalConfig, seeds: list[int], work: Path) -> di
     if config.reference_cache is not None and Path(config.reference_cache).is_file():
         shared = {int(k): v for k, v in json.loads(Path(config.reference_cache).read_text()).items()}
     missing = [s for s in seeds if s not in shared]
-    scenario = config.scenario.replace(action="discrete", observation="kinematics")
+    scenario = config.scenario.with_kinematics(action="discrete")
     shared.update(
         {
             episode.seed: float(episode.frames["ds_m"].sum())
@@ -248,6 +248,25 @@ def _reference_distances(config: EvalConfig, seeds: list[int], work: Path) -> di
     distances = {s: shared[s] for s in seeds}
     write_json(cache, {str(k): v for k, v in distances.items()})
     return distances
+
+
+def scenario_for(scenario: ScenarioConfig, spec: str) -> ScenarioConfig:
+    """The scenario `spec` drives in: `scenario`, seen through the policy's own observation (and camera) where
+    its model card names another one; experts see any. The cores simulate the same world, so every policy of a
+    report meets the same traffic on each seed."""
+    source = PolicySource(spec)
+    if source.is_expert:
+        return scenario
+    recorded = read_card(Path(source.path)).get("scenario") or {}
+    observation = recorded.get("observation", scenario.observation)
+    if observation == scenario.observation:
+        return scenario
+    if observation == "kinematics":
+        return scenario.with_kinematics(sim="auto")
+    trained = ScenarioConfig.from_dict({**recorded, "sim": "auto"})
+    return scenario.replace(
+        observation="image", sim="auto", **{k: getattr(trained, k) for k in CAMERA_FIELDS}
+    )
 
 
 def _evaluate_part(
@@ -278,6 +297,7 @@ def _evaluate_part(
         PolicySource(spec, config.device),
         seeds,
         f"{label} ({mode})",
+        scenario=scenario_for(config.scenario, spec),
         supervisor=supervisor,
         summarize=summarize,
     )
@@ -328,7 +348,7 @@ def _save_frames(path: Path, episode: Episode, metrics: MetricsConfig) -> None:
 def evaluate(config: EvalConfig) -> EvalResult:
     """Run the evaluation and write the report folder (see `drive.report.write_report`)."""
     for spec in config.policies:
-        PolicySource(spec).validate(config.scenario)
+        PolicySource(spec).validate(scenario_for(config.scenario, spec))
     run = open_run(
         config.out,
         "eval",
@@ -372,6 +392,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "fallback": config.fallback,
         "reference_driver": REFERENCE_DRIVER,
         "policy_specs": {labels[s]: s for s in config.policies},
+        "observations": {labels[s]: scenario_for(config.scenario, s).observation for s in config.policies},
         "metrics_config": config.metrics.to_dict(),
         **provenance(),
         "elapsed_s": elapsed_before + time.monotonic() - start,
@@ -451,7 +472,8 @@ def video_episode(config: EvalConfig, spec: str, seed: int, mode: str) -> Episod
     same supervisor and rendered frame by frame; rendering changes nothing in the simulation."""
     supervisor = TakeoverSource(config.fallback, config.metrics) if mode == "takeover" else None
     source = PolicySource(spec, resolve_device(config.device))
-    return next(run_episodes(config.scenario, source, [seed], supervisor=supervisor, render=True))
+    scenario = scenario_for(config.scenario, spec)
+    return next(run_episodes(scenario, source, [seed], supervisor=supervisor, render=True))
 
 
 def _write_h264(images: tuple[np.ndarray, ...], fps: int, path: Path) -> None:

@@ -21,7 +21,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from drive.envs import ActionKind, ObservationKind, ScenarioConfig
+from drive.envs import CAMERA_FIELDS, ActionKind, ObservationKind, ScenarioConfig
 from drive.rollout import ExpertSource
 from drive.runs import install, provenance, read_json, write_atomically, write_json
 from drive.seeding import global_generators_kept
@@ -558,6 +558,34 @@ def check_fits(
             )
 
 
+def check_camera(path: Path, scenario: ScenarioConfig) -> None:
+    """Raise PolicyError when an image policy would see through another camera than it was trained with (the
+    frames keep their shape, so the spaces alone do not tell)."""
+    recorded = read_card(path).get("scenario")
+    if not recorded or recorded.get("observation") != "image" or scenario.observation != "image":
+        return
+    trained = ScenarioConfig.from_dict({**recorded, "sim": "fast"})
+    differs = [k for k in CAMERA_FIELDS if getattr(trained, k) != getattr(scenario, k)]
+    if differs:
+        settings = ", ".join(f"{k} {getattr(trained, k)} (here {getattr(scenario, k)})" for k in differs)
+        raise PolicyError(f"{path} was trained with {settings}: leave the --image-* options to the policy")
+
+
+def policy_camera(specs: list[str]) -> dict[str, Any]:
+    """The camera settings of the first image policy among `specs` ({} if none): the default of commands on it."""
+    from drive.experts import EXPERTS
+
+    for spec in specs:
+        path = spec.split("=", 1)[-1]
+        if path in EXPERTS or not Path(path).exists():
+            continue
+        recorded = read_card(Path(path)).get("scenario")
+        if recorded and recorded.get("observation") == "image":
+            trained = ScenarioConfig.from_dict({**recorded, "sim": "fast"})
+            return {k: getattr(trained, k) for k in CAMERA_FIELDS}
+    return {}
+
+
 def policy_kinds(specs: list[str], algorithm: str | None = None) -> tuple[ActionKind, ObservationKind]:
     """Default action and observation kinds for a command on these policies: the first one's (an expert's kind,
     or a model card's scenario), else the first kind `algorithm` drives, else discrete kinematics."""
@@ -618,6 +646,7 @@ class PolicySource:
             from drive.experts import EXPERTS
 
             raise PolicyError(f"{self.path} is neither an expert ({', '.join(EXPERTS)}) nor a policy path")
+        check_camera(Path(self.path), scenario)
         env = make_env(scenario)
         try:
             check_fits(load_model(Path(self.path)), env, self.path)

@@ -248,16 +248,27 @@ def _image_frames(scenario: ScenarioConfig, seed: int, driver: str) -> tuple[lis
     return frames, vehicles
 
 
-@pytest.mark.parametrize("action, driver", [("discrete", "rule"), ("continuous", "pursuit")])
-def test_the_batched_image_observation_agrees_with_highway_envs(action, driver):
-    """The rasterised stacks match highway-env's pygame frames; the simulation behind them is the same."""
-    scenario = ScenarioConfig(observation="image", action=action, duration_s=12)
+@pytest.mark.parametrize(
+    "action, driver, camera",
+    [
+        ("discrete", "rule", {}),
+        ("continuous", "pursuit", {}),
+        (
+            "discrete",
+            "rule",
+            {"image_size_px": (160, 72), "image_ego_x": 0.2, "image_px_per_m": 1.5, "image_stack": 2},
+        ),
+    ],
+)
+def test_the_batched_image_observation_agrees_with_highway_envs(action, driver, camera):
+    """The rasterised stacks match highway-env's pygame frames, whatever the camera; the simulation behind
+    them is the same."""
+    scenario = ScenarioConfig(observation="image", action=action, duration_s=12, **camera)
     exact, exact_vehicles = _image_frames(scenario, 2, driver)
     batched, batched_vehicles = _image_frames(scenario.replace(sim="batch"), 2, driver)
     assert exact_vehicles == batched_vehicles
-    assert all(
-        a.shape == b.shape == (4, 128, 64) and a.dtype == b.dtype == np.uint8 for a, b in zip(exact, batched)
-    )
+    shape = (scenario.image_stack, *scenario.image_size_px)
+    assert all(a.shape == b.shape == shape and a.dtype == b.dtype == np.uint8 for a, b in zip(exact, batched))
     agreement = np.mean([np.mean(a == b) for a, b in zip(exact, batched, strict=True)])
     assert agreement > 0.9999, agreement
     assert np.array_equal(exact[0], batched[0])  # the first stack: three empty frames and the first view

@@ -191,16 +191,21 @@ def test_image_bc_uses_pilotnet_and_loads(datasets, tmp_path):
 
 
 def _synthetic_images(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Road-like frames with three 9x4-pixel cars; the label is SLOWER when one is right ahead, else IDLE."""
+    """Road-like frames with three 9x4-pixel cars; the label is SLOWER when one is right ahead, LANE_LEFT when
+    one is right ahead and the lane to the left is drawn free, else IDLE."""
     images = np.full((n, 4, 128, 64), 100, dtype=np.uint8)
     labels = np.ones(n, dtype=np.int64)
     for i in range(n):
-        ahead = rng.random() < 0.4
+        ahead = rng.random() < 0.6
         cars = [(int(rng.integers(0, 119)), int(rng.integers(0, 60))) for _ in range(3)]
         cars = [(x, y) for x, y in cars if not (66 <= x <= 90 and 26 <= y <= 36)]
         if ahead:
             cars.append((int(rng.integers(70, 86)), int(rng.integers(29, 33))))
             labels[i] = 4
+            if rng.random() < 0.5:  # a free left lane: a dark band where cars would be
+                cars = [(x, y) for x, y in cars if not 16 <= y <= 27]
+                images[i, :, :, 16:28] = 60
+                labels[i] = 0
         for x, y in cars:
             images[i, :, x : x + 9, y : y + 4] = 255
     return images, labels
@@ -226,8 +231,13 @@ def test_image_policy_learns_what_the_images_show(tmp_path):
         sb3_logger=Logger(None, []),
         progress=False,
     )
-    majority = max(np.mean(labels == 4), np.mean(labels == 1))
-    assert fit.history[-1]["train_accuracy"] > 0.9 > majority + 0.2
+    majority = np.bincount(labels).max() / len(labels)
+    assert fit.history[-1]["train_accuracy"] > 0.9 > majority + 0.3
+    # Collapse onto one action shows as a class it never predicts: every class must be found, through the
+    # predict path that drives.
+    predicted, _ = model.predict(images, deterministic=True)
+    recall = {a: float(np.mean(predicted[labels == a] == a)) for a in np.unique(labels)}
+    assert min(recall.values()) > 0.8, recall
 
 
 def test_class_balance_makes_rare_actions_count(tmp_path):

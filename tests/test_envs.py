@@ -79,6 +79,11 @@ def test_defaults_are_highway_envs_own():
         ({"target_speeds_mps": (30, 20)}, "increasing"),
         ({"action": "continuous", "target_speeds_mps": (10, 20)}, "discrete"),
         ({"name": "roundabout", "action": "continuous"}, "discrete actions only"),
+        ({"image_ego_x": 0.2}, "apply to --observation image only"),
+        ({"observation": "image", "image_size_px": (128, 32)}, "at least 64x64"),
+        ({"observation": "image", "image_ego_x": 1.5}, "fraction of the width"),
+        ({"observation": "image", "image_px_per_m": 8.0}, "0.5 to 6.6"),
+        ({"observation": "image", "image_stack": 0}, "at least 1 frame"),
     ],
 )
 def test_bad_scenario_options_say_what_to_do(kwargs, message):
@@ -95,6 +100,40 @@ def test_image_observation_shows_the_road(driver, monkeypatch):
     obs, *_ = env.step(1)
     env.close()
     assert obs.dtype == np.uint8 and obs.std() > 10, "image observation is blank"
+
+
+def test_the_camera_settings_place_the_ego_in_the_frame():
+    """The image's size, scale and the ego's place across it are highway-env's observation settings."""
+    scenario = ScenarioConfig(observation="image", image_size_px=(192, 64), image_ego_x=0.25, image_stack=3)
+    env = make_env(scenario)
+    obs, _ = env.reset(seed=2)
+    env.close()
+    assert obs.shape == (3, 192, 64)
+    ego_grey = 132  # highway-env's EGO_COLOR through the grayscale weights
+    columns = np.flatnonzero((obs[-1] == ego_grey).any(axis=1))
+    assert abs(columns.mean() - 0.25 * 192) <= 2, columns  # the body; its headlights are white
+    # Twice the pixels per metre: the ego is drawn twice as long.
+    doubled = make_env(scenario.replace(image_px_per_m=3.5))
+    wide, _ = doubled.reset(seed=2)
+    doubled.close()
+    assert np.ptp(np.flatnonzero((wide[-1] == ego_grey).any(axis=1))) >= 2 * np.ptp(columns)
+
+
+def test_scenarios_recorded_before_the_camera_settings_keep_their_camera():
+    recorded = ScenarioConfig(observation="image").to_dict()
+    for key in ("image_size_px", "image_px_per_m", "image_ego_x", "image_stack"):
+        recorded.pop(key)
+    legacy = ScenarioConfig.from_dict(recorded)
+    assert (legacy.image_size_px, legacy.image_px_per_m, legacy.image_ego_x, legacy.image_stack) == (
+        (128, 64),
+        1.75,
+        0.3,
+        4,
+    )
+    assert (
+        ScenarioConfig.from_dict(ScenarioConfig(observation="image", image_ego_x=0.2).to_dict()).image_ego_x
+        == 0.2
+    )
 
 
 def test_the_default_core_is_the_batched_one_where_it_is_exact():

@@ -406,3 +406,43 @@ def test_reference_policies_evaluate_after_install(policy, tmp_path):
         str(tmp_path / "r"),
     )
     assert "collisions" in result.stdout
+
+
+@pytest.fixture(scope="module")
+def image_policy(tmp_path_factory) -> Path:
+    """An untrained PilotNet policy seeing through a camera other than the default."""
+    from drive.envs import ScenarioConfig, make_env
+    from drive.policies import model_card, new_model, save_policy
+
+    scenario = ScenarioConfig(observation="image", image_size_px=(160, 64), image_ego_x=0.2)
+    model = new_model(scenario, "ppo", make_env(scenario), seed=0)
+    out = tmp_path_factory.mktemp("image") / "image-policy"
+    save_policy(model, out, model_card("bc", model, scenario, "ppo", "pilotnet"))
+    return out
+
+
+def test_image_and_kinematics_policies_share_one_report(image_policy, tmp_path):
+    """Each policy sees its own observation on the same seeds; the image policy its own camera."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "r"
+    run("eval", "--policy", "rule", "--policy", str(root / "policies/highway-fast-bc"),
+        "--policy", f"camera={image_policy}", "--episodes", "2", "--duration", "6", "--videos", "1",
+        "--no-progress", "--out", str(out))  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["observations"] == {
+        "rule": "kinematics",
+        "highway-fast-bc": "kinematics",
+        "camera": "image",
+    }
+    assert set(summary["policies"]) == {"rule", "highway-fast-bc", "camera"}
+    episodes = pd.read_parquet(out / "episodes.parquet")
+    assert sorted(episodes.groupby("policy")["seed"].apply(tuple).unique()) == [(9_000_000, 9_000_001)]
+
+
+def test_an_image_policy_keeps_its_camera(image_policy, tmp_path):
+    run("eval", "--policy", str(image_policy), "--episodes", "1", "--duration", "2", "--videos", "0",
+        "--no-progress", "--out", str(tmp_path / "r"))  # fmt: skip
+    result = run("eval", "--policy", str(image_policy), "--image-size", "128x64", "--out", str(tmp_path / "s"),
+                 check_rc=2)  # fmt: skip
+    assert "image_size_px (160, 64) (here (128, 64))" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1

@@ -23,7 +23,7 @@ class KinematicsView:
 
         from drive.sim import FastKinematicObservation
 
-        config = scenario.replace(observation="kinematics").to_highway_config()["observation"]
+        config = scenario.with_kinematics().to_highway_config()["observation"]
         config.pop("type")
         self.expert = expert
         self._batch_kinematics = getattr(
