@@ -29,6 +29,8 @@ from drive.policies import (
     actor_network,
     check_algorithm_fits,
     check_device,
+    check_fits,
+    load_model,
     make_sb3_logger,
     model_card,
     network_name,
@@ -103,6 +105,10 @@ class BCConfig:
     """Policy class to train: ppo (ActorCriticPolicy, discrete or continuous) or sac (actor; continuous)."""
     network: Network = "attention"
     """Kinematics network: attention (ego-attention over vehicle rows) or mlp (flattened rows); images use PilotNet."""
+    teacher: Path | None = None
+    """Distillation: a discrete kinematics policy whose action probabilities, on the kinematics view of each
+    recorded frame, are the targets instead of the expert's labels (as Roach and learning-by-cheating train
+    camera policies)."""
     fit: FitConfig = field(default_factory=FitConfig)
     overwrite: bool = False
     """Replace an existing policy at `out`."""
@@ -247,6 +253,49 @@ def _nll_terms(
     return log_prob, -sample_log_prob
 
 
+def _soft_nll_terms(
+    model: Any, algorithm: Algorithm, obs: torch.Tensor, targets: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample expected log-likelihood under the target action distributions, and the policy's entropy."""
+    distribution = actor_network(model, algorithm).get_distribution(obs).distribution
+    return (targets * distribution.logits).sum(dim=1), distribution.entropy()
+
+
+def teacher_targets(demos: Demonstrations, scenario: ScenarioConfig, teacher: Path) -> np.ndarray:
+    """(N, actions) probabilities of the teacher's actions at every recorded frame, on the kinematics view of the
+    same world: each episode is replayed from its seed with its executed actions (the simulation is
+    deterministic, whatever the observation) and must give back its recorded rewards."""
+    import torch
+
+    if scenario.action != "discrete":
+        raise PolicyError("--teacher distils onto discrete actions: the dataset holds continuous ones")
+    kinematics = scenario.with_kinematics(sim="auto")
+    model = load_model(teacher)
+    env = make_env(kinematics)
+    try:
+        check_fits(model, env, str(teacher), "distil from a discrete kinematics policy of this scenario")
+        targets = np.empty((len(demos.actions), int(model.action_space.n)), dtype=np.float32)
+        policy = actor_network(model, "ppo")
+        for episode in np.unique(demos.episode_index):
+            frames = np.flatnonzero(demos.episode_index == episode)
+            obs, _ = env.reset(seed=int(demos.seeds[frames[0]]))
+            views = []
+            for t in frames:
+                views.append(obs)
+                obs, reward, *_ = env.step(int(demos.executed_actions[t]))
+                if not np.isclose(float(reward), float(demos.rewards[t]), rtol=1e-5, atol=1e-6):
+                    raise DatasetError(
+                        f"episode {episode} (seed {demos.seeds[t]}) does not replay as recorded at frame {t}: "
+                        "the dataset's scenario settings are not those it was collected with"
+                    )
+            with torch.no_grad():
+                batch = torch.as_tensor(np.stack(views), device=model.device)
+                targets[frames] = policy.get_distribution(batch).distribution.probs.cpu().numpy()
+    finally:
+        env.close()
+    return targets
+
+
 def _deterministic_actions(model: Any, algorithm: Algorithm, obs: torch.Tensor) -> torch.Tensor:
     return actor_network(model, algorithm)._predict(obs, deterministic=True)
 
@@ -276,6 +325,7 @@ def fit_policy(
     log_prefix: str = "bc",
     checkpoint: Path | None = None,
     progress: bool = True,
+    targets: np.ndarray | None = None,
 ) -> FitResult:
     """Fit the model's policy to the actions by maximum likelihood, with early stopping on held-out episodes.
 
@@ -285,6 +335,8 @@ def fit_policy(
         episode_index: (N,) episode of each sample, for the train/validation split.
         sb3_logger: an SB3 Logger; scalars go under `{log_prefix}/...`.
         checkpoint: file to save after every epoch and to resume from, if it exists.
+        targets: (N, actions) action distributions to fit instead of the labels (distillation, discrete actions);
+            accuracy is still measured against `actions`.
     """
     import torch
 
@@ -300,6 +352,14 @@ def fit_policy(
     act_all = torch.as_tensor(actions)
     discrete = actions.ndim == 1
     sample_weight = _class_weights(actions, train_idx, config.class_balance if discrete else 0.0)
+    soft_all = torch.as_tensor(targets) if targets is not None else None
+
+    def likelihood_terms(batch: np.ndarray, obs: torch.Tensor, for_training: bool = False):
+        if soft_all is None:
+            act = act_all[batch].to(device)
+            return _nll_terms(model, algorithm, obs, act, for_training=for_training)
+        return _soft_nll_terms(model, algorithm, obs, soft_all[batch].to(device))
+
     state: dict[str, Any] = {
         "epoch": 0,
         "best_loss": math.inf,
@@ -332,7 +392,7 @@ def fit_policy(
                     act_all[batch].to(device),
                     sample_weight[batch].to(device),
                 )
-                log_prob, entropy = _nll_terms(model, algorithm, obs, act)
+                log_prob, entropy = likelihood_terms(batch, obs)
                 totals["nll"] += float(-log_prob.sum())
                 totals["loss"] += float((-log_prob * weight - config.ent_weight * entropy).sum())
                 predicted = _deterministic_actions(model, algorithm, obs)
@@ -368,8 +428,8 @@ def fit_policy(
             obs = obs_all[batch]
             if image and config.augment:
                 obs = _augment(obs, generator)
-            obs, act, weight = obs.to(device), act_all[batch].to(device), sample_weight[batch].to(device)
-            log_prob, entropy = _nll_terms(model, algorithm, obs, act, for_training=True)
+            obs, weight = obs.to(device), sample_weight[batch].to(device)
+            log_prob, entropy = likelihood_terms(batch, obs, for_training=True)
             loss = -(log_prob * weight).mean() - config.ent_weight * entropy.mean()
             if config.l2_weight:
                 loss = loss + config.l2_weight * sum((p**2).sum() for p in network.parameters())
@@ -444,6 +504,7 @@ def train_bc(config: BCConfig) -> BCResult:
     env = make_env(scenario)
     try:
         check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))
+        targets = None if config.teacher is None else teacher_targets(demos, scenario, Path(config.teacher))
         run = open_run(
             config.out,
             "bc",
@@ -475,6 +536,7 @@ def train_bc(config: BCConfig) -> BCResult:
             sb3_logger=make_sb3_logger(run.work / "logs"),
             checkpoint=checkpoint,
             progress=config.progress,
+            targets=targets,
         )
     finally:
         env.close()
@@ -485,6 +547,8 @@ def train_bc(config: BCConfig) -> BCResult:
         "frames": len(demos.actions),
         "seeds": [int(demos.seeds.min()), int(demos.seeds.max())],
     }
+    if config.teacher is not None:
+        dataset["teacher"] = str(config.teacher)  # the targets were its action probabilities, not the labels
     training = {**asdict(config.fit), **result.record()}
     card = model_card(
         "bc",

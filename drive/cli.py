@@ -10,6 +10,8 @@ Examples:
     drive dataset info datasets/highway-fast-rule
     drive train bc --dataset datasets/highway-fast-rule --out policies/highway-fast-bc
     drive train bc --dataset datasets/highway-fast-pursuit --for sac --out policies/highway-fast-cont-bc
+    drive train bc --dataset datasets/highway-fast-image-rule --teacher policies/highway-fast-dagger \\
+        --out policies/highway-fast-image-distilled
     drive train dagger --scenario highway-fast --expert rule --init policies/highway-fast-bc --rounds 5 \\
         --episodes-per-round 50 --beta linear --out policies/highway-fast-dagger
     drive finetune ppo --init policies/highway-fast-bc --scenario highway-fast --timesteps 100000 \\
@@ -390,6 +392,7 @@ def _cmd_train_bc(args: argparse.Namespace) -> int:
         out=Path(args.out),
         algorithm=args.algorithm,
         network=args.network,
+        teacher=Path(args.teacher) if args.teacher else None,
         fit=_fit_from_args(args),
         overwrite=args.overwrite,
         resume=args.resume,
@@ -653,6 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(bc, "--out", BCConfig, "out", required=True)
     _option(bc, "--for", BCConfig, "algorithm", dest="algorithm")
     _option(bc, "--network", BCConfig, "network")
+    _option(bc, "--teacher", BCConfig, "teacher", metavar="POLICY", type=str)
     _option(bc, "--overwrite", BCConfig, "overwrite")
     _option(bc, "--resume", BCConfig, "resume")
     _option(bc, "--device", BCConfig, "device")

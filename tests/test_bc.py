@@ -387,3 +387,40 @@ def test_sac_actor_fits_demonstrations_about_as_closely_as_ppo(tmp_path):
     # Measured here: 1.3x PPO's error (plain likelihood also 1.3x on this pursuit's demonstrations; on the
     # earlier pursuit's, with its gentler IDM, plain likelihood was 3.0x).
     assert mse["sac"] <= 1.5 * mse["ppo"], mse
+
+
+def test_distillation_targets_are_the_teachers_view_of_the_same_world(tmp_path):
+    """An image dataset's teacher targets are the kinematics teacher's probabilities on the frames a kinematics
+    dataset of the same seeds holds: each episode replays exactly; and a student fits them."""
+    from drive.bc import teacher_targets
+
+    root = Path(__file__).resolve().parents[1]
+    teacher = root / "policies/highway-fast-dagger"
+    tiny = ScenarioConfig(name="highway-fast", duration_s=6)
+    kinematics = load_demonstrations(_dataset(tmp_path, "kin", tiny, "rule", n=3))
+    image_path = _dataset(
+        tmp_path, "img", tiny.replace(observation="image", image_size_px=(96, 64)), "rule", n=3
+    )
+    images = load_demonstrations(image_path)
+    targets = teacher_targets(images, ScenarioConfig.from_dict(images.metadata["scenario"]), teacher)
+    model, _ = _weights(teacher)
+    with torch.no_grad():
+        expected = model.policy.get_distribution(torch.as_tensor(kinematics.observations)).distribution.probs
+    assert targets.shape == (len(images.actions), 5)
+    np.testing.assert_allclose(targets, expected.numpy(), rtol=1e-5, atol=1e-6)
+
+    result = train_bc(BCConfig(dataset=image_path, out=tmp_path / "student", teacher=teacher, fit=QUICK,
+                               progress=False))  # fmt: skip
+    card = json.loads((result.out / "model_card.json").read_text())
+    assert card["dataset"]["teacher"] == str(teacher) and card["network"] == "pilotnet"
+
+
+def test_distillation_refuses_what_it_cannot_replay(datasets, tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    result = subprocess.run(
+        [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(datasets["continuous"]), "--for", "sac",
+         "--teacher", str(root / "policies/highway-fast-dagger"), "--out", str(tmp_path / "s")],
+        capture_output=True, text=True, env=ENV,
+    )  # fmt: skip
+    assert result.returncode == 2 and "discrete actions" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
