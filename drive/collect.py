@@ -7,6 +7,7 @@ cloned policy makes, without querying the expert on the learner's states as DAgg
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -135,9 +136,12 @@ def _recorded_identity(config: CollectConfig) -> Any:
             return None  # files, but no dataset: open_run names them
         meta = read_metadata(path)
         current = _dataset_identity(config)
-        scenario = {
-            k: v for k, v in ScenarioConfig.from_dict(meta["scenario"]).to_dict().items() if k != "sim"
-        }
+        # As JSON holds it (lists, not tuples), like the identity it is compared with.
+        scenario = json.loads(
+            json.dumps(
+                {k: v for k, v in ScenarioConfig.from_dict(meta["scenario"]).to_dict().items() if k != "sim"}
+            )
+        )
         # Datasets recorded before the settings or the noise were kept have neither: they resume as before.
         return {
             "scenario": scenario,

@@ -127,6 +127,26 @@ def test_resume_refuses_a_dataset_that_another_rule_recorded(tmp_path):
     assert read_metadata(tmp_path / "ds")["seeds"] == [0, 1]
 
 
+def test_a_dataset_with_its_own_camera_and_set_points_resumes_only_with_them(tmp_path):
+    """Settings held as lists in the metadata (an image size, cruise set-points) resume as the same settings."""
+    scenario = ScenarioConfig(
+        name="highway-fast",
+        observation="image",
+        image_size_px=(96, 64),
+        target_speeds_mps=(20, 25, 30),
+        duration_s=2,
+    )
+    config = CollectConfig(
+        scenario=scenario, expert="rule", n_episodes=1, out=tmp_path / "ds", progress=False
+    )
+    collect(config)
+    collect(CollectConfig(**{**config.__dict__, "n_episodes": 2, "resume": True}))
+    assert read_metadata(tmp_path / "ds")["seeds"] == [0, 1]
+    other = scenario.replace(image_size_px=(128, 64))
+    with pytest.raises(DatasetError, match=r"image_size_px \[96, 64\] there, \[128, 64\] here"):
+        collect(CollectConfig(**{**config.__dict__, "scenario": other, "n_episodes": 3, "resume": True}))
+
+
 def test_loader_returns_observations_in_their_shape(rule_dataset):
     demos = load_demonstrations(rule_dataset)
     assert demos.observations.shape[1:] == (15, 9) and demos.observations.dtype == np.float32
