@@ -641,12 +641,11 @@ def compare_reports(
     twice = sorted({str(f) for f, r in zip(folders, resolved) if resolved.count(r) > 1})
     if twice:
         raise ReportError(f"{', '.join(twice)} is named twice: compare each report once")
-    summaries, tables = [], []
+    summaries = []
     for folder in folders:
         if not (folder / "summary.json").is_file() or not (folder / "episodes.parquet").is_file():
             raise ReportError(f"{folder} is not a drive eval report (no summary.json / episodes.parquet)")
         summaries.append(read_json(folder / "summary.json", ReportError))
-        tables.append(pd.read_parquet(folder / "episodes.parquet"))
     first = summaries[0]
     same = lambda key, s: (
         (traffic_settings(s[key]) == traffic_settings(first[key]))
@@ -659,6 +658,9 @@ def compare_reports(
                 raise ReportError(
                     f"{folder} and {folders[0]} differ in {key}: compare reports of the same scenario, seeds and thresholds"
                 )
+    # Episodes are read once the summaries agree: a refusal then opens no Arrow reader, whose threads can abort
+    # the process at exit (see drive.cli.main).
+    tables = [pd.read_parquet(folder / "episodes.parquet") for folder in folders]
     identity = {"compared": [str(f) for f in folders], "across_action_kinds": across_action_kinds}
     run = open_run(
         out,
