@@ -21,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 
 import drive
-from drive.envs import CAMERA_FIELDS, ScenarioConfig
+from drive.envs import ScenarioConfig
 from drive.metrics import (
     HIGHER_IS_BETTER,
     MetricsConfig,
@@ -31,7 +31,7 @@ from drive.metrics import (
     summarize_report,
     time_to_collision,
 )
-from drive.policies import Device, PolicySource, check_device, read_card, resolve_device
+from drive.policies import Device, PolicySource, check_device, policy_camera, read_card, resolve_device
 from drive.report import write_report
 from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
 from drive.runs import (
@@ -257,16 +257,14 @@ def scenario_for(scenario: ScenarioConfig, spec: str) -> ScenarioConfig:
     source = PolicySource(spec)
     if source.is_expert:
         return scenario
-    recorded = read_card(Path(source.path)).get("scenario") or {}
-    observation = recorded.get("observation", scenario.observation)
+    observation = (read_card(Path(source.path)).get("scenario") or {}).get(
+        "observation", scenario.observation
+    )
     if observation == scenario.observation:
         return scenario
     if observation == "kinematics":
         return scenario.with_kinematics(sim="auto")
-    trained = ScenarioConfig.from_dict({**recorded, "sim": "auto"})
-    return scenario.replace(
-        observation="image", sim="auto", **{k: getattr(trained, k) for k in CAMERA_FIELDS}
-    )
+    return scenario.replace(observation="image", sim="auto", **policy_camera([spec]))
 
 
 def _evaluate_part(

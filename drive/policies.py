@@ -558,16 +558,24 @@ def check_fits(
             )
 
 
+def _card_camera(path: Path) -> dict[str, Any] | None:
+    """The camera settings an image policy's model card records, or None for any other policy."""
+    recorded = read_card(path).get("scenario")
+    if not recorded or recorded.get("observation") != "image":
+        return None
+    trained = ScenarioConfig.from_dict({**recorded, "sim": "fast"})  # older cards: the camera of their time
+    return {k: getattr(trained, k) for k in CAMERA_FIELDS}
+
+
 def check_camera(path: Path, scenario: ScenarioConfig) -> None:
     """Raise PolicyError when an image policy would see through another camera than it was trained with (the
     frames keep their shape, so the spaces alone do not tell)."""
-    recorded = read_card(path).get("scenario")
-    if not recorded or recorded.get("observation") != "image" or scenario.observation != "image":
+    trained = _card_camera(path)
+    if trained is None or scenario.observation != "image":
         return
-    trained = ScenarioConfig.from_dict({**recorded, "sim": "fast"})
-    differs = [k for k in CAMERA_FIELDS if getattr(trained, k) != getattr(scenario, k)]
+    differs = [k for k in CAMERA_FIELDS if trained[k] != getattr(scenario, k)]
     if differs:
-        settings = ", ".join(f"{k} {getattr(trained, k)} (here {getattr(scenario, k)})" for k in differs)
+        settings = ", ".join(f"{k} {trained[k]} (here {getattr(scenario, k)})" for k in differs)
         raise PolicyError(f"{path} was trained with {settings}: leave the --image-* options to the policy")
 
 
@@ -579,10 +587,9 @@ def policy_camera(specs: list[str]) -> dict[str, Any]:
         path = spec.split("=", 1)[-1]
         if path in EXPERTS or not Path(path).exists():
             continue
-        recorded = read_card(Path(path)).get("scenario")
-        if recorded and recorded.get("observation") == "image":
-            trained = ScenarioConfig.from_dict({**recorded, "sim": "fast"})
-            return {k: getattr(trained, k) for k in CAMERA_FIELDS}
+        camera = _card_camera(Path(path))
+        if camera is not None:
+            return camera
     return {}
 
 
