@@ -47,7 +47,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from drive.envs import CAMERA_DEFAULTS, ActionKind, ObservationKind, ScenarioConfig
+from drive.envs import CAMERA_DEFAULTS, META_ACTIONS, ActionKind, ObservationKind, ScenarioConfig
 
 logger = logging.getLogger("drive")
 
@@ -332,7 +332,7 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
     print(f"collisions  {summary['collisions']} ({100 * summary['collision_rate']:.1f}% of episodes)")
     print(f"speed       {summary['mean_speed_mps']:.2f} m/s mean")
     if "action_histogram" in summary:
-        names = ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"]
+        names = META_ACTIONS
         total = max(sum(summary["action_histogram"]), 1)
         print(
             "actions     "

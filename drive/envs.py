@@ -62,6 +62,8 @@ KINEMATICS_RANGES: dict[str, tuple[float, float]] = {
     "vy": (-80.0, 80.0),
 }
 LANE_WIDTH_M = 4.0  # highway-env's AbstractLane.DEFAULT_WIDTH
+# highway-env's meta-actions, in the order of their indices (DiscreteMetaAction.ACTIONS_ALL).
+META_ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 CONTINUOUS_POLICY_FREQUENCY_HZ = 5
 # The camera of image scenarios recorded before its settings were: 128 x 64 pixels at 1.75 px/m with the ego
 # at 0.3 of the width, 4 frames stacked.

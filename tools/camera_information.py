@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+from drive.envs import META_ACTIONS as ACTION_NAMES
 
 
 def _view(observations: np.ndarray, view: str) -> np.ndarray:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+from drive.envs import META_ACTIONS as ACTION_NAMES
 
 
 def _layer_gradient_norms(network) -> dict[str, float]:
@@ -99,7 +99,6 @@ def _picture(model, demos, indices: list[int], path: Path) -> None:
 
 def _overfit(scenario, demos, train_idx: np.ndarray, frames: int, steps: int, seed: int) -> dict:
     import torch
-    from stable_baselines3.common.utils import get_device  # noqa: F401  (SB3 imported before drive's models)
 
     from drive.envs import make_env
     from drive.policies import new_model
