@@ -1,8 +1,10 @@
-"""Behavioural cloning: maximum-likelihood training of the SB3 policy object itself on a LeRobot dataset.
+"""Behavioural cloning: training the SB3 policy object itself on a LeRobot dataset.
 
 Loss = negative log-likelihood of the expert's actions + a small entropy bonus (as imitation's
-`algorithms/bc.py`), on PPO's `ActorCriticPolicy` (discrete or continuous) or SAC's actor. The result is
-an SB3 zip that `PPO.load` / `SAC.load` open. `fit_policy` is the training loop DAgger reuses.
+`algorithms/bc.py`), on PPO's `ActorCriticPolicy` (discrete or continuous) or SAC's actor; for the networks
+that do not define a likelihood, DQfD's large-margin loss on DQN's Q-values and the squared action error of
+TD3's deterministic actor. The result is an SB3 zip that the algorithm's `load` opens. `fit_policy` is the
+training loop DAgger reuses.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drive.dataset import DatasetError, Demonstrations, load_demonstrations
+from drive.dataset import DatasetError, Demonstrations, load_demonstrations, provenance_of
+from drive.demo_replay import margin_loss
 from drive.envs import ScenarioConfig, make_env
 from drive.policies import (
     ALGORITHMS,
@@ -30,6 +33,7 @@ from drive.policies import (
     check_algorithm_fits,
     check_device,
     check_fits,
+    load_actor,
     load_model,
     make_sb3_logger,
     model_card,
@@ -102,7 +106,8 @@ class BCConfig:
     out: Path = Path("policies/highway-fast-bc")
     """Policy folder: model.zip, model_card.json, logs/ (CSV, TensorBoard)."""
     algorithm: Algorithm = "ppo"
-    """Policy class to train: ppo (ActorCriticPolicy, discrete or continuous) or sac (actor; continuous)."""
+    """Policy class to train: ppo (ActorCriticPolicy, discrete or continuous), sac or td3 (actor; continuous),
+    or dqn (Q network; discrete), each for `drive finetune` of the same algorithm."""
     network: Network = "attention"
     """Kinematics network: attention (ego-attention over vehicle rows) or mlp (flattened rows); images use PilotNet."""
     teacher: Path | None = None
@@ -125,6 +130,11 @@ class BCConfig:
             raise ValueError(f"--for {self.algorithm!r}: use one of {', '.join(ALGORITHMS)}")
         if self.overwrite and self.resume:
             raise ValueError("--resume and --overwrite contradict each other: pick one")
+        if self.teacher is not None and ALGORITHMS[self.algorithm].bc_loss != "likelihood":
+            raise ValueError(
+                f"--teacher distils action probabilities into PPO's policy: {self.algorithm.upper()}'s has none, "
+                "so drop --for or --teacher"
+            )
         check_device(self.device)
 
     def identity(self) -> dict[str, Any]:
@@ -238,10 +248,16 @@ def _nll_terms(
     """
     import torch
 
-    if ALGORITHMS[algorithm].bc_loss == "likelihood":
+    loss = ALGORITHMS[algorithm].bc_loss
+    if loss == "likelihood":
         _, log_prob, entropy = actor_network(model, algorithm).evaluate_actions(obs, actions)
         return log_prob, entropy
     actor = actor_network(model, algorithm)
+    # Networks without a likelihood: the negated loss stands in for it, and there is no entropy to reward.
+    if loss == "margin":
+        return -margin_loss(actor(obs), actions), torch.zeros(len(obs), device=obs.device)
+    if loss == "squared_error":
+        return -((actor(obs) - actions) ** 2).sum(dim=1), torch.zeros(len(obs), device=obs.device)
     mean, log_std, kwargs = actor.get_action_dist_params(obs)
     log_std = log_std.clamp(min=_BC_LOG_STD_MIN)
     pre_squash = torch.atanh(actions.clamp(-1 + _SQUASH_EPS, 1 - _SQUASH_EPS))
@@ -474,7 +490,7 @@ def fit_policy(
             write_atomically(checkpoint, functools.partial(_save_checkpoint, saved))
     bar.close()
     seconds = state["seconds"] + time.perf_counter() - start
-    network.load_state_dict(state["best"])
+    load_actor(model, algorithm, state["best"])  # its target network too, where it has one
     best = state["history"][state["best_epoch"] - 1]
     return FitResult(
         epochs=state["epoch"],
@@ -540,13 +556,7 @@ def train_bc(config: BCConfig) -> BCResult:
         )
     finally:
         env.close()
-    dataset = {
-        "path": str(config.dataset),
-        "expert": demos.metadata.get("expert"),
-        "episodes": demos.n_episodes,
-        "frames": len(demos.actions),
-        "seeds": [int(demos.seeds.min()), int(demos.seeds.max())],
-    }
+    dataset = provenance_of(demos, config.dataset)
     if config.teacher is not None:
         dataset["teacher"] = str(config.teacher)  # the targets were its action probabilities, not the labels
     training = {**asdict(config.fit), **result.record()}

@@ -10,6 +10,7 @@ Examples:
     drive dataset info datasets/highway-fast-rule
     drive train bc --dataset datasets/highway-fast-rule --out policies/highway-fast-bc
     drive train bc --dataset datasets/highway-fast-pursuit --for sac --out policies/highway-fast-cont-bc
+    drive train bc --dataset datasets/highway-fast-pursuit --for td3 --out policies/highway-fast-td3-bc
     drive train bc --dataset datasets/highway-fast-image-rule --teacher policies/highway-fast-dagger \\
         --out policies/highway-fast-image-distilled
     drive train dagger --scenario highway-fast --expert rule --init policies/highway-fast-bc --rounds 5 \\
@@ -19,6 +20,10 @@ Examples:
     drive finetune sac --init policies/highway-fast-cont-bc --scenario highway-fast --action continuous \\
         --timesteps 100000 --out policies/highway-fast-sac-ft
     drive finetune ppo --init none --timesteps 100000 --out policies/highway-fast-ppo-scratch
+    drive finetune dqn --init none --demo-dataset datasets/highway-fast-rule --timesteps 100000 \\
+        --out policies/highway-fast-dqfd
+    drive finetune td3 --init policies/highway-fast-td3-bc --demo-dataset datasets/highway-fast-pursuit \\
+        --action continuous --timesteps 100000 --out policies/highway-fast-td3-bc-ft
     drive pipeline --config configs/quick.toml
     drive pipeline --config configs/full.toml --run-dir runs/full
     drive eval --policy rule --policy policies/highway-fast-bc --scenario highway-fast
@@ -471,6 +476,9 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         learning_rate=args.lr,
         gamma=args.gamma,
         critic_warmup_steps=args.critic_warmup,
+        pretrain_steps=args.pretrain_steps,
+        pretrain_learning_rate=args.pretrain_lr,
+        exploration=args.exploration,
         kl_weight=args.kl_weight,
         kl_decay_steps=args.kl_decay_steps,
         demo_dataset=Path(args.demo_dataset) if args.demo_dataset else None,
@@ -691,7 +699,7 @@ def build_parser() -> argparse.ArgumentParser:
     from drive.finetune import FinetuneConfig
 
     ft = commands.add_parser(
-        "finetune", help="fine-tune a pretrained policy with PPO or SAC (or train from scratch)"
+        "finetune", help="fine-tune a pretrained policy with PPO, SAC, DQN or TD3 (or train from scratch)"
     )
     _option(ft, "algorithm", FinetuneConfig, "algorithm", default=None, default_text="none, name one")
     _option(ft, "--init", FinetuneConfig, "init", required=True, default_text="none to train from scratch")
@@ -703,13 +711,16 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--lr", FinetuneConfig, "learning_rate", dest="lr")
     _option(ft, "--gamma", FinetuneConfig, "gamma")
     _option(ft, "--critic-warmup", FinetuneConfig, "critic_warmup_steps", dest="critic_warmup")
+    _option(ft, "--pretrain-steps", FinetuneConfig, "pretrain_steps")
+    _option(ft, "--pretrain-lr", FinetuneConfig, "pretrain_learning_rate", dest="pretrain_lr")
+    _option(ft, "--exploration", FinetuneConfig, "exploration")
     _option(ft, "--kl-weight", FinetuneConfig, "kl_weight", dest="kl_weight")
     ft.add_argument(
         "--bc-weight",
         dest="kl_weight",
         type=float,
         default=argparse.SUPPRESS,
-        help="the same as --kl-weight, under the name that fits SAC's regulariser",
+        help="the same as --kl-weight, under the name that fits the regulariser of SAC, DQN and TD3",
     )
     _option(ft, "--kl-decay-steps", FinetuneConfig, "kl_decay_steps")
     _option(ft, "--demo-dataset", FinetuneConfig, "demo_dataset")

@@ -764,6 +764,17 @@ class Demonstrations:
         return len(np.unique(self.episode_index))
 
 
+def provenance_of(demos: Demonstrations, path: Path) -> dict[str, Any]:
+    """What a model card records of the demonstrations a policy learned from."""
+    return {
+        "path": str(path),
+        "expert": demos.metadata.get("expert"),
+        "episodes": demos.n_episodes,
+        "frames": len(demos.actions),
+        "seeds": [int(demos.seeds.min()), int(demos.seeds.max())],
+    }
+
+
 def open_lerobot(path: Path, **options: Any):
     """The dataset as LeRobot's own `LeRobotDataset` (for LeRobot tooling); `options` go to it, e.g.
     `delta_timestamps` for the action chunks LeRobot's policies train on."""

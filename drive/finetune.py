@@ -1,4 +1,4 @@
-"""Fine-tuning pretrained policies with SB3's PPO and SAC, guarded against the collapse at the start.
+"""Fine-tuning pretrained policies with SB3's PPO, SAC, DQN and TD3, guarded against the collapse at the start.
 
 A random critic can drag a good pretrained actor down in the first updates (HumanCompatibleAI/imitation#862,
 DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an option:
@@ -6,8 +6,9 @@ DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an 
   before the actor moves; those steps count against the budget;
 - a KL regulariser toward the pretrained policy on the states just visited (PPO), with a weight that decays
   linearly to zero, applied as extra gradient steps after each PPO update;
-- for SAC, a replay buffer seeded with the demonstrations and sampled at a fixed demo/online ratio (RLPD,
-  Ball et al. 2023).
+- for the off-policy algorithms, a replay buffer seeded with the demonstrations and sampled at a fixed
+  demo/online ratio (RLPD, Ball et al. 2023); DQN learns from them with DQfD's losses, after DQfD's pretraining
+  on them alone, and TD3 with TD3+BC's (drive.demo_replay).
 RL drives episodes from the RL seed range. Training evaluates with `drive eval`'s metrics every `eval_every`
 steps on validation seeds, never on the held-out seeds of reports; it keeps the best model (by drive eval's
 score unless `best_by` says return), checkpoints, and resumes from the last checkpoint on new RL seeds.
@@ -25,7 +26,14 @@ from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 
-from drive.dataset import DatasetError, load_demonstrations
+from drive.dataset import DatasetError
+from drive.demo_replay import (
+    N_STEP,
+    TRAINING_CLASSES,
+    demo_mix_replay_buffer_class,
+    demo_transitions,
+    pretrain_dqfd,
+)
 from drive.envs import ScenarioConfig, make_env, make_sb3_vec_env
 from drive.evaluate import ROW_FIGURES, validation_row
 from drive.policies import (
@@ -39,6 +47,7 @@ from drive.policies import (
     check_device,
     check_fits,
     copy_policy,
+    load_actor,
     load_model,
     load_replay_buffer,
     make_sb3_logger,
@@ -63,20 +72,29 @@ REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 BestBy = Literal["return", "score"]
 
 # Rollout sizes per (algorithm, core) where the config leaves them unset. On the batched core PPO steps 256
-# envs for 32 steps (rollouts of 8,192 steps, minibatches of 1,024: docs/RESULTS.md times it). SAC takes
-# SB3's own rhythm, one gradient step per step of all envs: a gradient step on a batch of 256 costs about
-# 130 ms here and an env step, the actor's forward pass included, under 1 ms, so fresh data is cheap and
-# updates are not (docs/RESULTS.md). On the exact cores each env is a process: 2 of them, PPO rollouts of
-# 512 steps.
+# envs for 32 steps (rollouts of 8,192 steps, minibatches of 1,024: docs/RESULTS.md times it). The off-policy
+# algorithms take SB3's own rhythm, one gradient step per step of all envs: a SAC gradient step on a batch of
+# 256 costs about 130 ms here and an env step, the actor's forward pass included, under 1 ms, so fresh data is
+# cheap and updates are not (docs/RESULTS.md). On the exact cores each env is a process: 2 of them, PPO
+# rollouts of 512 steps.
 ROLLOUT_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("ppo", "batch"): {"n_envs": 256, "n_steps": 32, "batch_size": 1024},
     ("ppo", "exact"): {"n_envs": 2, "n_steps": 256, "batch_size": 64},
     ("sac", "batch"): {"n_envs": 16, "batch_size": 256, "utd_ratio": 1 / 16},
     ("sac", "exact"): {"n_envs": 2, "batch_size": 64, "utd_ratio": 0.5},
+    ("dqn", "batch"): {"n_envs": 16, "batch_size": 256, "utd_ratio": 1 / 16},
+    ("dqn", "exact"): {"n_envs": 2, "batch_size": 64, "utd_ratio": 0.5},
+    ("td3", "batch"): {"n_envs": 16, "batch_size": 256, "utd_ratio": 1 / 16},
+    ("td3", "exact"): {"n_envs": 2, "batch_size": 64, "utd_ratio": 0.5},
 }
 
 
 DEFAULT_CRITIC_WARMUP = 5_000
+DEFAULT_PRETRAIN_STEPS = 5_000
+# (from a pretrained start, from scratch): DQN's epsilon, TD3's action noise std.
+EXPLORATION_DEFAULTS = {"dqn": (0.02, 0.05), "td3": (0.05, 0.1)}
+# DQN's target network is synced every this many gradient steps, in pretraining and in RL alike.
+TARGET_UPDATE_GRADIENT_STEPS = 500
 
 
 @dataclass(frozen=True)
@@ -105,25 +123,39 @@ class FinetuneConfig:
     """Discount factor (highway-env's examples use 0.8: rewards are dense and the horizon short)."""
     critic_warmup_steps: int | None = None
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off);
-    default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch."""
+    default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch and for DQN, whose Q
+    network is its policy (DQN warms up with --pretrain-steps)."""
+    pretrain_steps: int | None = None
+    """DQN: gradient steps of DQfD's pretraining on the demonstrations alone, before the first environment step;
+    default 5,000 when demonstrations are replayed, else 0 (pass 0 for an --init whose Q-values already
+    learned by TD, such as a fine-tuned DQN)."""
+    pretrain_learning_rate: float = 1e-3
+    """DQN: Adam step size of DQfD's pretraining, BC's (at 1e-4, 5,000 steps from scratch left the margin loss on
+    its plateau and the policy crashing in every validation episode; at 1e-3, in 11%: docs/RESULTS.md)."""
+    exploration: float | None = None
+    """DQN: the epsilon of epsilon-greedy (from scratch, where it decays from 1 over the first tenth of the
+    budget); TD3: the std of its Gaussian action noise. Default 0.02 (DQN) or 0.05 (TD3) from a pretrained start,
+    0.05 or 0.1 from scratch."""
     kl_weight: float = 1.0
-    """Initial weight of the regulariser toward the pretrained policy (0: off): for PPO the KL divergence,
-    for SAC the squared distance between the two actors' actions on replay states (docs/RESULTS.md says
-    why it is on by default)."""
+    """Initial weight of the regulariser (0: off): toward the pretrained policy, for PPO the KL divergence and
+    for SAC the squared distance between the two actors' actions on replay states (docs/RESULTS.md says why it
+    is on by default); toward the demonstrations in each batch, for DQN DQfD's margin loss and for TD3 TD3+BC's
+    squared action error (1 in both papers)."""
     kl_decay_steps: int = 50_000
     """Steps over which the KL weight decays linearly to zero."""
     demo_dataset: Path | None = None
-    """SAC: demonstrations (LeRobot dataset) that seed the replay buffer (None: the init policy's dataset)."""
+    """SAC, DQN, TD3: demonstrations (LeRobot dataset) that seed the replay buffer (None: the init policy's
+    dataset). DQN from --init none with demonstrations is DQfD: pretraining on them, then fine-tuning."""
     demo_ratio: float = 0.5
-    """SAC: share of each batch drawn from the demonstrations (RLPD's symmetric sampling; 0: off)."""
+    """SAC, DQN, TD3: share of each batch drawn from the demonstrations (RLPD's symmetric sampling; 0: off)."""
     n_steps: int | None = None
     """PPO: steps per env per rollout; default 32 on the batched core, 256 on the exact cores."""
     batch_size: int | None = None
     """Minibatch size (PPO) or batch size (SAC); default 1,024 (PPO) or 256 (SAC) on the batched core, 64 on
     the exact cores."""
     utd_ratio: float | None = None
-    """SAC: gradient steps per environment step (the update-to-data ratio); default one per step of all
-    envs, as SB3 does: 1/16 on the batched core, 1/2 on the exact cores."""
+    """SAC, DQN, TD3: gradient steps per environment step (the update-to-data ratio); default one per step of
+    all envs, as SB3 does: 1/16 on the batched core, 1/2 on the exact cores."""
     eval_every: int = 10_000
     """Evaluate (and checkpoint) every this many environment steps."""
     n_eval_episodes: int = 50
@@ -145,9 +177,24 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         check_algorithm_fits(self.algorithm, self.scenario)
         warmup = self.critic_warmup_steps
+        value_based = ALGORITHMS[self.algorithm].critic_head is None
+        if warmup and value_based:
+            raise ValueError(
+                f"{self.algorithm.upper()}'s Q network is its policy, with no critic of its own to warm up: "
+                "pass --pretrain-steps (DQfD on the demonstrations) instead of --critic-warmup"
+            )
         if warmup is None:
-            warmup = 0 if self.init is None else min(DEFAULT_CRITIC_WARMUP, self.total_timesteps // 2)
+            pretrained = self.init is not None and not value_based
+            warmup = min(DEFAULT_CRITIC_WARMUP, self.total_timesteps // 2) if pretrained else 0
             object.__setattr__(self, "critic_warmup_steps", warmup)
+        dqfd = ALGORITHMS[self.algorithm].pull == "demo_margin"
+        if not dqfd and self.pretrain_steps:
+            raise ValueError("--pretrain-steps is DQfD's, for DQN: warm up the critic with --critic-warmup")
+        if self.pretrain_steps and not self.demo_ratio > 0:
+            raise ValueError("DQfD's pretraining learns from demonstrations: pass --demo-ratio above 0")
+        if self.pretrain_steps is None:
+            replays_demos = dqfd and self.demo_ratio > 0
+            object.__setattr__(self, "pretrain_steps", DEFAULT_PRETRAIN_STEPS if replays_demos else 0)
         core = "batch" if self.scenario.sim == "batch" else "exact"
         for name, value in ROLLOUT_DEFAULTS[self.algorithm, core].items():
             if getattr(self, name) is None:
@@ -156,11 +203,22 @@ class FinetuneConfig:
             raise ValueError(f"gamma is {self.gamma}: use a discount factor in (0, 1], e.g. 0.8")
         if not self.learning_rate > 0:
             raise ValueError(f"learning rate is {self.learning_rate}: use a positive value, e.g. 1e-4")
+        if not self.pretrain_learning_rate > 0:
+            raise ValueError(
+                f"pretraining learning rate is {self.pretrain_learning_rate}: use a positive value, e.g. 1e-3"
+            )
         if self.kl_weight < 0 or self.kl_decay_steps < 1:
             raise ValueError("the KL weight must be >= 0 and its decay at least 1 step")
         if not ALGORITHMS[self.algorithm].off_policy:
             object.__setattr__(self, "demo_ratio", 0.0)  # only a replay buffer replays demonstrations
             object.__setattr__(self, "utd_ratio", None)  # nor has gradient steps per env step
+        if self.algorithm in EXPLORATION_DEFAULTS and self.exploration is None:
+            started, scratch = EXPLORATION_DEFAULTS[self.algorithm]
+            object.__setattr__(self, "exploration", started if self.pretrained_start else scratch)
+        if self.exploration is not None and not 0.0 <= self.exploration <= 1.0:
+            raise ValueError(f"exploration is {self.exploration}: use a value in [0, 1], e.g. 0.05")
+        if self.pretrain_steps < 0:  # type: ignore[operator]
+            raise ValueError(f"pretrain steps is {self.pretrain_steps}: use 0 (none) or more")
         for name in ("total_timesteps", "n_envs", "eval_every", "n_eval_episodes", "n_steps", "batch_size"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -184,8 +242,13 @@ class FinetuneConfig:
         check_device(self.device)
 
     @property
+    def pretrained_start(self) -> bool:
+        """RL starts from a pretrained policy: an --init, or DQfD's pretraining on the demonstrations."""
+        return self.init is not None or bool(self.pretrain_steps)
+
+    @property
     def train_schedule(self) -> tuple[int, int]:
-        """SAC: (steps of all envs between updates, gradient steps per update) for `utd_ratio`."""
+        """Off-policy: (steps of all envs between updates, gradient steps per update) for `utd_ratio`."""
         per_env_step = self.utd_ratio * self.n_envs  # type: ignore[operator]
         if per_env_step >= 1:
             return 1, round(per_env_step)
@@ -201,79 +264,10 @@ class FinetuneResult:
     curve: list[dict[str, Any]]
 
 
-# ------------------------------------------------------------------------------------------ SAC + demos
-
-
-def _demo_transitions(path: Path, scenario: ScenarioConfig) -> dict[str, np.ndarray]:
-    """(obs, action, reward, next_obs, done) of every demonstration step whose next observation is known.
-
-    The action is the one executed, which the reward and next observation followed; a DAgger or DART
-    dataset's label (what the expert would have done) can differ from it."""
-    demos = load_demonstrations(path)
-    if demos.actions.ndim != 2:
-        raise DatasetError(
-            f"{path} holds discrete actions; SAC's demonstrations must be continuous (collect with pursuit)"
-        )
-    same_episode = demos.episode_index[1:] == demos.episode_index[:-1]
-    keep = np.flatnonzero(same_episode)  # steps followed by another step of the same episode
-    crashed_last = np.flatnonzero(demos.crashed & demos.dones)  # terminal steps: no bootstrap needed
-    obs = np.concatenate([demos.observations[keep], demos.observations[crashed_last]])
-    next_obs = np.concatenate([demos.observations[keep + 1], demos.observations[crashed_last]])
-    return {
-        "observations": obs,
-        "next_observations": next_obs,
-        "actions": np.concatenate(
-            [demos.executed_actions[keep], demos.executed_actions[crashed_last]]
-        ).astype(np.float32),
-        "rewards": np.concatenate([demos.rewards[keep], demos.rewards[crashed_last]]).astype(np.float32),
-        "dones": np.concatenate([np.zeros(len(keep)), np.ones(len(crashed_last))]).astype(np.float32),
-    }
-
-
-@functools.cache
-def _demo_mix_replay_buffer_class() -> type:
-    """SB3's replay buffer, with a fixed share of every batch drawn from demonstrations (RLPD); built on first
-    use, so that importing this module does not import torch and SB3."""
-    import torch
-    from stable_baselines3.common.buffers import ReplayBuffer
-    from stable_baselines3.common.type_aliases import ReplayBufferSamples
-
-    class DemoMixReplayBuffer(ReplayBuffer):
-        demos: dict[str, np.ndarray] | None = None
-        demo_ratio: float = 0.0
-
-        def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
-            online_size = self.buffer_size if self.full else self.pos
-            if self.demos is None or self.demo_ratio == 0.0:
-                return super().sample(batch_size, env)
-            n_demo = batch_size if online_size == 0 else round(self.demo_ratio * batch_size)
-            index = np.random.randint(
-                0, len(self.demos["actions"]), size=n_demo
-            )  # SB3 seeds numpy's global RNG
-            demo = ReplayBufferSamples(
-                observations=self.to_torch(self.demos["observations"][index]),
-                actions=self.to_torch(self.demos["actions"][index]),
-                next_observations=self.to_torch(self.demos["next_observations"][index]),
-                dones=self.to_torch(self.demos["dones"][index, None]),
-                rewards=self.to_torch(self.demos["rewards"][index, None]),
-            )
-            if n_demo == batch_size:
-                return demo
-            online = super().sample(batch_size - n_demo, env)
-            # Fields SB3 leaves unset (None) stay unset; the others are the two parts one after the other.
-            pairs: list[tuple[Any, Any]] = list(zip(demo, online, strict=True))
-            joined: list[Any] = [None if a is None else torch.cat([a, b]) for a, b in pairs]
-            return ReplayBufferSamples(*joined)
-
-    # Pickled with SB3's checkpoints: found again as drive.finetune.DemoMixReplayBuffer (the module's __getattr__).
-    DemoMixReplayBuffer.__qualname__ = "DemoMixReplayBuffer"
-    DemoMixReplayBuffer.__module__ = __name__
-    return DemoMixReplayBuffer
-
-
 def __getattr__(name: str) -> Any:
+    # SAC zips saved before drive.demo_replay existed name the demo buffer as drive.finetune's.
     if name == "DemoMixReplayBuffer":
-        return _demo_mix_replay_buffer_class()
+        return demo_mix_replay_buffer_class()
     raise AttributeError(f"module 'drive.finetune' has no attribute {name!r}")
 
 
@@ -313,6 +307,8 @@ def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> An
 
         def _on_step(self) -> bool:
             bar.update(self.num_timesteps - bar.n)
+            if pull in ("demo_margin", "demo_bc"):  # the model's own train() weighs its demonstration term
+                self.model.demo_weight = _kl_weight(config, self.num_timesteps)  # type: ignore[attr-defined]
             if pull == "action_distance" and reference is not None:
                 # As many pull steps as the update after this env step makes gradient steps.
                 train_every, gradient_steps = config.train_schedule
@@ -497,7 +493,7 @@ def _ppo_kwargs(config: FinetuneConfig) -> dict[str, Any]:
     }
 
 
-def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+def _off_policy_kwargs(config: FinetuneConfig) -> dict[str, Any]:
     return {
         "learning_rate": config.learning_rate,
         "gamma": config.gamma,
@@ -505,11 +501,37 @@ def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
         "train_freq": (config.train_schedule[0], "step"),
         "gradient_steps": config.train_schedule[1],
         "buffer_size": max(config.total_timesteps, 1_000),
-        # From scratch SAC explores with 1,000 random steps; a pretrained actor drives from the first step
-        # and the critic warm-up takes the place of those random steps.
-        "learning_starts": 0 if config.init is not None else 1_000,
-        "ent_coef": "auto_0.01" if config.init is not None else "auto",
-        "replay_buffer_class": _demo_mix_replay_buffer_class(),
+        # From scratch an off-policy learner first explores for 1,000 steps; a pretrained policy drives from the
+        # first step, and the critic warm-up or DQfD's pretraining takes the place of those steps.
+        "learning_starts": 0 if config.pretrained_start else 1_000,
+        "replay_buffer_class": demo_mix_replay_buffer_class(),
+    }
+
+
+def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+    return {**_off_policy_kwargs(config), "ent_coef": "auto_0.01" if config.init is not None else "auto"}
+
+
+def _dqn_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+    epsilon = config.exploration
+    return {
+        **_off_policy_kwargs(config),
+        # SB3 counts the target update in env steps: this many make TARGET_UPDATE_GRADIENT_STEPS gradient steps.
+        "target_update_interval": round(TARGET_UPDATE_GRADIENT_STEPS / config.utd_ratio),  # type: ignore[operator]
+        # A pretrained Q network explores a little from the start; from scratch epsilon decays from 1.
+        "exploration_initial_eps": epsilon if config.pretrained_start else 1.0,
+        "exploration_final_eps": epsilon,
+        "exploration_fraction": 0.1,
+    }
+
+
+def _td3_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    n_actions = 2  # acceleration and steering
+    return {
+        **_off_policy_kwargs(config),
+        "action_noise": NormalActionNoise(np.zeros(n_actions), np.full(n_actions, config.exploration)),
     }
 
 
@@ -517,6 +539,8 @@ def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
 ALGORITHM_KWARGS: dict[str, Callable[[FinetuneConfig], dict[str, Any]]] = {
     "ppo": _ppo_kwargs,
     "sac": _sac_kwargs,
+    "dqn": _dqn_kwargs,
+    "td3": _td3_kwargs,
 }
 
 
@@ -531,8 +555,11 @@ def _check_init(config: FinetuneConfig, pretrained: Any, env: Any) -> None:
     check_fits(pretrained, env, str(config.init), "fine-tune it on the scenario it was trained for")
 
 
-def _attach_demonstrations(model: Any, config: FinetuneConfig) -> None:
-    """Seed an off-policy model's replay buffer with the demonstrations (the init card's dataset by default)."""
+def _demonstrations(
+    config: FinetuneConfig, action_space: Any
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The transitions an off-policy model's replay buffer is seeded with (from the init card's dataset by
+    default), and what the model card records of them."""
     recorded = read_card(Path(config.init)).get("dataset", {}).get("path") if config.init else None
     source = config.demo_dataset or recorded
     if not source or not Path(source).is_dir():
@@ -542,8 +569,8 @@ def _attach_demonstrations(model: Any, config: FinetuneConfig) -> None:
         raise DatasetError(
             f"the demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0"
         )
-    model.replay_buffer.demos = _demo_transitions(Path(source), config.scenario)
-    model.replay_buffer.demo_ratio = config.demo_ratio
+    n_step = N_STEP if ALGORITHMS[config.algorithm].pull == "demo_margin" else 1
+    return demo_transitions(Path(source), config.algorithm, action_space, config.gamma, n_step)
 
 
 def _network(config: FinetuneConfig, init_card: dict[str, Any]) -> Network:
@@ -556,8 +583,10 @@ def _resume_or_build(
 ) -> Any:
     """The model at the run's last checkpoint, or a new one that starts from the pretrained actor's weights."""
     checkpoints = run.work / "checkpoints"
+    model_class = TRAINING_CLASSES[config.algorithm]() if config.algorithm in TRAINING_CLASSES else None
     if run.state["last_checkpoint"]:
-        model = load_model(Path(run.state["last_checkpoint"]), resolve_device(config.device), env=env)
+        checkpoint = Path(run.state["last_checkpoint"])
+        model = load_model(checkpoint, resolve_device(config.device), env=env, model_class=model_class)
         if ALGORITHMS[config.algorithm].off_policy and (checkpoints / REPLAY_BUFFER_FILE).is_file():
             load_replay_buffer(model, checkpoints / REPLAY_BUFFER_FILE)
         logger.info("resuming %s at step %d", run.out, model.num_timesteps)
@@ -569,16 +598,49 @@ def _resume_or_build(
         seed=config.seed,
         network=_network(config, init_card),
         device=resolve_device(config.device),
+        model_class=model_class,
         **ALGORITHM_KWARGS[config.algorithm](config),
     )
     if pretrained is not None:
-        actor = actor_network(pretrained, config.algorithm)
-        actor_network(model, config.algorithm).load_state_dict(actor.state_dict())
+        load_actor(model, config.algorithm, actor_network(pretrained, config.algorithm).state_dict())
     return model
+
+
+def _pretrain(config: FinetuneConfig, model: Any) -> None:
+    """DQfD's pretraining on the demonstrations, at its own learning rate, with its own progress bar."""
+    from stable_baselines3.common.utils import ConstantSchedule
+
+    steps = config.pretrain_steps or 0
+    bar = Progress(
+        total=steps, desc="dqfd pretraining", unit="step", disable=not config.progress, dynamic_ncols=True
+    )
+    batch_size = config.batch_size
+    assert batch_size is not None  # settled by the config
+    schedule = model.lr_schedule  # SB3 sets the optimizer's step size from it before every update
+    model.lr_schedule = ConstantSchedule(config.pretrain_learning_rate)
+    pretrain_dqfd(
+        model, steps, batch_size, TARGET_UPDATE_GRADIENT_STEPS, lambda done: bar.update(done - bar.n)
+    )
+    model.lr_schedule = schedule
+    bar.close()
 
 
 def finetune(config: FinetuneConfig) -> FinetuneResult:
     """Fine-tune (or train from scratch) and save the best evaluated model to `config.out`."""
+    init_card = read_card(Path(config.init)) if config.init is not None else {}
+    set_training_threads()
+    # Every input is checked before the output folder is opened, so a wrong one writes nothing.
+    probe = make_env(config.scenario)
+    try:
+        pretrained = None
+        if config.init is not None:
+            pretrained = load_model(Path(config.init))
+            _check_init(config, pretrained, probe)
+        demos = None
+        if ALGORITHMS[config.algorithm].off_policy and config.demo_ratio > 0:
+            demos = _demonstrations(config, probe.action_space)
+    finally:
+        probe.close()
     inputs = tuple(Path(p) for p in (config.init, config.demo_dataset) if p is not None)
     run = open_run(
         config.out,
@@ -590,23 +652,19 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     )
     run.state = {"curve": [], "next_eval": 0, "best": None, "last_checkpoint": None, **run.state}
     out, state = run.work, run.state
-    init_card = read_card(Path(config.init)) if config.init is not None else {}
-    set_training_threads()
-    probe = make_env(config.scenario)
-    pretrained = None
-    if config.init is not None:
-        pretrained = load_model(Path(config.init))
-        _check_init(config, pretrained, probe)
-    probe.close()
     env = _vec_env(config)
+    resuming = bool(state["last_checkpoint"])
     model = _resume_or_build(config, run, env, pretrained, init_card)
-    if ALGORITHMS[config.algorithm].off_policy and config.demo_ratio > 0:
-        _attach_demonstrations(model, config)
+    if demos is not None:
+        model.replay_buffer.demos, model.replay_buffer.demo_ratio = demos[0], config.demo_ratio
     _seed_episodes(model, config)
     model.set_logger(make_sb3_logger(out / "logs"))
+    if not resuming and config.pretrain_steps:  # a checkpoint comes after the pretraining
+        _pretrain(config, model)
+    pulls_toward_init = ALGORITHMS[config.algorithm].pull in ("kl", "action_distance")
     reference = (
         load_model(Path(config.init), str(model.device))
-        if config.init is not None and config.kl_weight > 0
+        if config.init is not None and config.kl_weight > 0 and pulls_toward_init
         else None
     )
     bar = Progress(
@@ -647,7 +705,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         best=state["best"],
         curve=state["curve"],
         training={**config.identity(), "seconds_this_session": time.perf_counter() - start},
-        dataset=init_card.get("dataset") if config.init else None,
+        # What it imitated: the init policy's demonstrations, else those DQfD pretrained on.
+        dataset=init_card.get("dataset") if config.init else (demos[1] if demos else None),
     )
     copy_policy(out / "best", run.out, card)
     run.finish()

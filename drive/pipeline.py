@@ -1,6 +1,7 @@
 """`drive pipeline`: demonstrations to a safety report in one command, with stages cached by content.
 
 collect -> BC -> DAgger -> PPO fine-tuning, the continuous track (pursuit -> BC -> SAC fine-tuning), the
+value-based family where enabled (BC of DQN's Q network -> DQfD; BC of TD3's actor -> TD3+BC), the
 from-scratch baselines, then `drive eval` of every policy on the same held-out seeds and one comparison
 report. Each stage's output folder records a key (a hash of its settings and of its inputs' keys): a rerun
 skips every stage whose key matches, and a killed run resumes inside the first unfinished stage.
@@ -38,6 +39,11 @@ from drive.runs import (
 logger = logging.getLogger(__name__)
 
 STAGE_FILE = "stage.json"
+# The value-based algorithms' sections, and the track each learns on: the same demonstrations as PPO (discrete)
+# or SAC (continuous), with a BC stage of its own network.
+VALUE_BASED_TRACKS: dict[Algorithm, str] = {"dqn": "discrete", "td3": "continuous"}
+# Each learned policy is judged against its track's expert, the policy it started from, and its rival family's.
+RIVALS = {"dqn-finetuned": "ppo-finetuned", "td3-finetuned": "sac-finetuned"}
 HEADLINE_FILE = "headline.md"
 VERDICT_FILE = "verdict.txt"
 
@@ -56,6 +62,8 @@ class PipelineConfig:
     ppo: dict[str, Any] = field(default_factory=dict)
     continuous: dict[str, Any] = field(default_factory=dict)
     sac: dict[str, Any] = field(default_factory=dict)
+    dqn: dict[str, Any] = field(default_factory=dict)
+    td3: dict[str, Any] = field(default_factory=dict)
     scratch: dict[str, Any] = field(default_factory=dict)
     eval: dict[str, Any] = field(default_factory=dict)
     source: Path | None = None
@@ -161,7 +169,28 @@ class PipelineConfig:
                     algorithm="sac", scenario=continuous, init=here, out=here, seed=self.seed, **self.sac
                 ),
             ]
+        for algorithm, track in VALUE_BASED_TRACKS.items():
+            section = self.value_based(algorithm)
+            if section is not None:
+                on = scenario if track == "discrete" else continuous
+                configs.append(
+                    FinetuneConfig(
+                        algorithm=algorithm, scenario=on, init=here, out=here, seed=self.seed, **section
+                    )
+                )
         return configs
+
+    def value_based(self, algorithm: Algorithm) -> dict[str, Any] | None:
+        """The fine-tuning settings of an enabled [dqn] or [td3] section, None where it is off. TD3 learns on
+        the continuous track's demonstrations, so it needs that track."""
+        section = dict(getattr(self, algorithm))
+        if not section.pop("enabled", False):
+            return None
+        if VALUE_BASED_TRACKS[algorithm] == "continuous" and not self.continuous.get("enabled", True):
+            raise ValueError(
+                f"[{algorithm}] learns from the continuous track's demonstrations: enable [continuous]"
+            )
+        return section
 
     def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "source"}
@@ -234,7 +263,8 @@ def _section_keys() -> dict[str, set[str]]:
         "ppo": tuning | {"init"},
         "continuous": {"enabled", "expert", "episodes", "action_noise"},
         "sac": tuning,
-        "scratch": {"ppo", "sac"},
+        **{algorithm: tuning | {"enabled"} for algorithm in VALUE_BASED_TRACKS},
+        "scratch": {"ppo", "sac", *VALUE_BASED_TRACKS},
         "eval": fields(
             EvalConfig,
             "scenario",
@@ -274,7 +304,8 @@ def _field_types() -> dict[str, dict[str, Any]]:
         "ppo": {**hints[FinetuneConfig], "init": str},
         "continuous": {**collect, "enabled": bool},
         "sac": hints[FinetuneConfig],
-        "scratch": {"ppo": bool, "sac": bool},
+        **{algorithm: {**hints[FinetuneConfig], "enabled": bool} for algorithm in VALUE_BASED_TRACKS},
+        "scratch": {name: bool for name in ("ppo", "sac", *VALUE_BASED_TRACKS)},
         "eval": hints[EvalConfig],
     }
 
@@ -429,7 +460,9 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         name: str, algorithm: Algorithm, on: ScenarioConfig, init_stage: str | None, settings: dict[str, Any]
     ) -> Path:
         """Fine-tune the policy of stage `init_stage`, or train from scratch when it is None."""
-        extra = {"critic_warmup_steps": 0, "kl_weight": 0.0} if init_stage is None else {}
+        extra = (
+            {"critic_warmup_steps": 0, "kl_weight": 0.0, "pretrain_steps": 0} if init_stage is None else {}
+        )
         init = runner.folder(init_stage) / "policy" if init_stage else None
         tuning = FinetuneConfig(
             algorithm=algorithm,
@@ -496,8 +529,35 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             )
             policies["continuous"].append(f"sac-scratch={sac_scratch / 'policy'}")
 
+    # The value-based family: BC of its own network on its track's demonstrations, then fine-tuning with those
+    # demonstrations in the replay (DQfD, TD3+BC); from scratch where [scratch] asks.
+    for algorithm, track in VALUE_BASED_TRACKS.items():
+        section = config.value_based(algorithm)
+        if section is None:
+            continue
+        data_stage, on = ("collect", scenario) if track == "discrete" else ("collect-continuous", continuous)
+        cloned = bc_stage(f"bc-{algorithm}", data_stage, algorithm)
+        demos = {"demo_dataset": runner.folder(data_stage) / "dataset"}
+        tuned = finetune_stage(
+            f"{algorithm}-finetune", algorithm, on, f"bc-{algorithm}", {**section, **demos}
+        )
+        policies[track] += [
+            f"bc-{algorithm}={cloned / 'policy'}",
+            f"{algorithm}-finetuned={tuned / 'policy'}",
+        ]
+        if config.scratch.get(algorithm, True):
+            scratch_run = finetune_stage(
+                f"{algorithm}-scratch", algorithm, on, None, {**section, "demo_ratio": 0.0}
+            )
+            policies[track].append(f"{algorithm}-scratch={scratch_run / 'policy'}")
+
     # What each learned policy is judged against besides its track's expert: where it started from.
-    started_from = {"dagger": "bc", "ppo-finetuned": ppo_init, "sac-finetuned": "bc-continuous"}
+    started_from = {
+        "dagger": "bc",
+        "ppo-finetuned": ppo_init,
+        "sac-finetuned": "bc-continuous",
+        **{f"{algorithm}-finetuned": f"bc-{algorithm}" for algorithm in VALUE_BASED_TRACKS},
+    }
     reports = []
     for track, specs in policies.items():
         name = f"eval-{track}"
@@ -521,7 +581,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         copy_tree(reports[0], final)
     specs = [spec for track in policies.values() for spec in track]
     write_text(root / HEADLINE_FILE, headline_table(read_json(final / "summary.json"), specs))
-    write_text(root / VERDICT_FILE, verdict(reports, started_from))
+    write_text(root / VERDICT_FILE, verdict(reports, started_from, RIVALS))
     write_json(
         root / "pipeline.json",
         {
@@ -617,9 +677,10 @@ def _versus(rows: dict[str, list[dict[str, Any]]], label: str, other: str) -> st
     )
 
 
-def verdict(reports: list[Path], started_from: dict[str, str]) -> str:
-    """What each stage achieved, one line per learned policy: its collisions against its track's expert and
-    against the policy it started from, on the same held-out seeds (counting mode, the policy alone)."""
+def verdict(reports: list[Path], started_from: dict[str, str], rivals: dict[str, str] | None = None) -> str:
+    """What each stage achieved, one line per learned policy: its collisions against its track's expert, against
+    the policy it started from and against its rival (another family from the same demonstrations), on the same
+    held-out seeds (counting mode, the policy alone)."""
     import pandas as pd
 
     lines = []
@@ -634,7 +695,7 @@ def verdict(reports: list[Path], started_from: dict[str, str]) -> str:
         width = max(len(label) for label in labels)
         for label in labels[1:]:
             lines.append(f"  {label:<{width}}  {_versus(rows, label, expert)}")
-            origin = started_from.get(label, "")
-            if origin in rows:
-                lines.append(f"  {'':<{width}}  {_versus(rows, label, origin)}")
+            for other in (started_from.get(label, ""), (rivals or {}).get(label, "")):
+                if other in rows:
+                    lines.append(f"  {'':<{width}}  {_versus(rows, label, other)}")
     return "\n".join(lines) + "\n"

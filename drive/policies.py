@@ -1,8 +1,8 @@
 """Policies as SB3 models: the one network spec, drive's on-disk format, loading by name or path.
 
-A policy drive trains is a folder with `model.zip` (an SB3 PPO or SAC zip that `PPO.load` / `SAC.load`
-open) and `model_card.json` (what it was trained on, and how). `new_model` builds the same network for
-BC and for PPO/SAC, so fine-tuning loads BC's weights through `state_dict`. `ALGORITHMS` says what each
+A policy drive trains is a folder with `model.zip` (an SB3 PPO, SAC, DQN or TD3 zip that its class's `load`
+opens) and `model_card.json` (what it was trained on, and how). `new_model` builds the same network for
+BC and for RL, so fine-tuning loads BC's weights through `state_dict`. `ALGORITHMS` says what each
 algorithm is to drive. This module is the only one that reads and writes SB3 zips and model cards.
 """
 
@@ -29,7 +29,7 @@ from drive.sim.frames import lockstep_of
 
 logger = logging.getLogger(__name__)
 
-Algorithm = Literal["ppo", "sac"]
+Algorithm = Literal["ppo", "sac", "dqn", "td3"]
 MODEL_FILE = "model.zip"
 CARD_FILE = "model_card.json"
 README_FILE = "README.md"
@@ -47,16 +47,21 @@ class AlgorithmSpec:
     """The class in stable_baselines3 whose `load` opens the policy."""
     actions: tuple[ActionKind, ...]
     """Action kinds it can drive."""
-    critic_head: str
-    """`net_arch` key of its value (vf) or Q (qf) head."""
+    critic_head: str | None
+    """`net_arch` key of its value (vf) or Q (qf) head; None where the network that acts is the Q network
+    (DQN), whose `net_arch` is one list."""
     actor: str
     """Attribute of the model holding the network that acts: BC fits it, fine-tuning copies it."""
-    bc_loss: Literal["likelihood", "beta_nll"]
-    """How BC fits the actor: plain likelihood, or beta-NLL for a state-dependent std (see drive.bc)."""
-    pull: Literal["kl", "action_distance"]
-    """Fine-tuning's regulariser toward the pretrained actor (see drive.finetune)."""
+    bc_loss: Literal["likelihood", "beta_nll", "margin", "squared_error"]
+    """How BC fits the actor: plain likelihood, beta-NLL for a state-dependent std, DQfD's large-margin loss
+    on Q-values, or the squared error of a deterministic actor (see drive.bc)."""
+    pull: Literal["kl", "action_distance", "demo_margin", "demo_bc"]
+    """Fine-tuning's regulariser: toward the pretrained actor (kl, action_distance; drive.finetune), or toward
+    the demonstrations in each replay batch (demo_margin for DQfD, demo_bc for TD3+BC; drive.demo_replay)."""
     off_policy: bool
     """Learns from a replay buffer, which demonstrations can seed."""
+    targets: tuple[tuple[str, str], ...] = ()
+    """(network, its target network) attribute pairs, set equal when pretrained weights are loaded."""
 
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
@@ -65,6 +70,26 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     ),
     "sac": AlgorithmSpec(
         "SAC", ("continuous",), "qf", "actor", "beta_nll", "action_distance", off_policy=True
+    ),
+    "dqn": AlgorithmSpec(
+        "DQN",
+        ("discrete",),
+        None,
+        "q_net",
+        "margin",
+        "demo_margin",
+        off_policy=True,
+        targets=(("q_net", "q_net_target"),),
+    ),
+    "td3": AlgorithmSpec(
+        "TD3",
+        ("continuous",),
+        "qf",
+        "actor",
+        "squared_error",
+        "demo_bc",
+        off_policy=True,
+        targets=(("actor", "actor_target"),),
     ),
 }
 
@@ -120,8 +145,16 @@ def check_algorithm_fits(algorithm: str, scenario: ScenarioConfig) -> None:
 
 
 def actor_network(model: Any, algorithm: str) -> Any:
-    """The torch module of `model` that acts (PPO's whole policy, SAC's actor)."""
+    """The torch module of `model` that acts (PPO's whole policy, SAC's and TD3's actor, DQN's Q network)."""
     return getattr(model, ALGORITHMS[algorithm].actor)
+
+
+def load_actor(model: Any, algorithm: str, state_dict: dict[str, Any]) -> None:
+    """Load the acting network's weights into `model`, and into its target copy where it has one (DQN's target
+    Q network, TD3's target actor), so the first TD targets come from the same network."""
+    actor_network(model, algorithm).load_state_dict(state_dict)
+    for network, target in ALGORITHMS[algorithm].targets:
+        getattr(model, target).load_state_dict(getattr(model, network).state_dict())
 
 
 # drive's networks are small: with rollout workers on the other cores, two intra-op threads made a gradient
@@ -244,7 +277,8 @@ def policy_kwargs(
         }
     elif network == "attention":
         kwargs = {"features_extractor_class": _ego_attention_class()}
-    kwargs["net_arch"] = {"pi": head, ALGORITHMS[algorithm].critic_head: head}
+    critic_head = ALGORITHMS[algorithm].critic_head
+    kwargs["net_arch"] = head if critic_head is None else {"pi": head, critic_head: head}
     return kwargs
 
 
@@ -286,18 +320,21 @@ def new_model(
     network: Network = "attention",
     for_bc: bool = False,
     device: str = "cpu",
+    model_class: Any = None,
     **algorithm_kwargs: Any,
 ) -> Any:
     """A fresh SB3 model of `algorithm` with drive's network for `scenario`, on the torch `device`.
 
     `for_bc`: the model only carries a policy for behavioural cloning, so it gets no large replay buffer.
+    `model_class`: a subclass of the algorithm's SB3 class to build instead (drive.demo_replay's), whose saved
+    zips the SB3 class itself opens.
     """
     check_algorithm_fits(algorithm, scenario)
     spec = ALGORITHMS[algorithm]
     if for_bc and spec.off_policy:
         algorithm_kwargs = {"buffer_size": 1_000, **algorithm_kwargs}
     policy = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
-    return sb3_class(spec.sb3_class)(
+    return (model_class or sb3_class(spec.sb3_class))(
         policy,
         env,
         policy_kwargs=policy_kwargs(scenario, algorithm, network),
@@ -489,8 +526,9 @@ def _class_of(zip_path: Path, card: dict[str, Any]) -> str:
     return "PPO"  # an ActorCriticPolicy, which PPO and A2C share
 
 
-def load_model(path: Path, device: str = "cpu", *, env: Any = None) -> Any:
-    """Open a drive policy (folder or zip) or an SB3 zip with its algorithm's `load`.
+def load_model(path: Path, device: str = "cpu", *, env: Any = None, model_class: Any = None) -> Any:
+    """Open a drive policy (folder or zip) or an SB3 zip with its algorithm's `load` (or `model_class`'s, a
+    subclass of it that trains on).
 
     Without `env` the caller's global random generators are left as they were. With `env` (a VecEnv, to train
     further), SB3's own behaviour stands: `load` reseeds them and the env with the model's seed, so a resumed
@@ -500,9 +538,10 @@ def load_model(path: Path, device: str = "cpu", *, env: Any = None) -> Any:
     candidates = [name, "A2C"] if name == "PPO" else [name]
     errors = []
     for candidate in candidates:
+        cls = model_class if model_class is not None else sb3_class(candidate)
         try:
             with global_generators_kept() if env is None else contextlib.nullcontext():
-                return sb3_class(candidate).load(zip_path, env=env, device=device)
+                return cls.load(zip_path, env=env, device=device)
         except Exception as error:  # noqa: BLE001  (SB3 raises many kinds for a zip it cannot open)
             errors.append(f"{candidate}.load: {type(error).__name__}: {error}")
     raise PolicyError(f"{zip_path} could not be opened ({'; '.join(errors)})")

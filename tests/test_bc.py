@@ -157,6 +157,48 @@ def test_bc_for_sac_trains_the_actor_that_sac_load_opens(datasets, tmp_path):
     assert 'SAC.load("model.zip")' in (result.out / "README.md").read_text()
 
 
+@pytest.mark.parametrize("algorithm", ["dqn", "td3"])
+def test_bc_for_the_value_based_algorithms_fits_what_their_load_opens(datasets, tmp_path, algorithm):
+    """DQN's Q network by DQfD's margin loss, TD3's deterministic actor by its squared action error; each saved
+    with its target network equal to it, as fine-tuning starts."""
+    from stable_baselines3 import DQN, TD3
+
+    kind = "discrete" if algorithm == "dqn" else "continuous"
+    fit = FitConfig(n_epochs=60, batch_size=8, patience=60)
+    result = train_bc(
+        BCConfig(
+            dataset=datasets[kind],
+            out=tmp_path / algorithm,
+            algorithm=algorithm,
+            network="mlp",  # fits these few frames in fewer steps than attention
+            fit=fit,
+            progress=False,
+        )
+    )
+    model = (DQN if algorithm == "dqn" else TD3).load(result.out / "model.zip", device="cpu")
+    network, target = (
+        (model.q_net, model.q_net_target) if algorithm == "dqn" else (model.actor, model.actor_target)
+    )
+    assert all(torch.equal(a, b) for a, b in zip(network.state_dict().values(), target.state_dict().values()))
+    demos = load_demonstrations(datasets[kind])
+    actions, _ = model.predict(demos.observations[:4], deterministic=True)
+    assert actions.shape == demos.actions[:4].shape
+    fitted = result.fit.history[-1]
+    if algorithm == "dqn":
+        # Greedy in its Q-values, it takes the expert's actions on the frames it is fitted to (a network that
+        # learned nothing takes the majority action at best: the labels are not all one action).
+        majority = np.bincount(demos.actions).max() / len(demos.actions)
+        assert fitted["train_accuracy"] > max(0.8, majority) and result.fit.val_accuracy is not None
+    else:
+        assert fitted["train_action_mse"] < 0.01 and result.fit.val_action_mse is not None
+    assert f'{algorithm.upper()}.load("model.zip")' in (result.out / "README.md").read_text()
+
+
+def test_distillation_needs_a_policy_with_action_probabilities():
+    with pytest.raises(ValueError, match="--teacher distils action probabilities into PPO's policy: DQN's"):
+        BCConfig(algorithm="dqn", teacher=Path("policies/highway-fast-dagger"))
+
+
 def test_bc_continuous_ppo_fits_the_experts_actions(datasets, tmp_path):
     fit = FitConfig(n_epochs=40, batch_size=32, patience=40)
     result = train_bc(

@@ -17,9 +17,9 @@ import torch
 
 from drive.bc import BCConfig, FitConfig, train_bc
 from drive.collect import CollectConfig, collect
-from drive.envs import ScenarioConfig
+from drive.envs import ScenarioConfig, make_env
 from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _rank, _set_actor_frozen, finetune
-from drive.policies import load_model
+from drive.policies import load_model, new_model
 from drive.seeding import SEED_RANGES
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -44,7 +44,23 @@ def policies(tmp_path_factory) -> dict[str, Path]:
     train_bc(
         BCConfig(dataset=root / "pursuit", out=root / "sac-bc", algorithm="sac", fit=quick, progress=False)
     )
-    return {"bc": root / "bc", "sac-bc": root / "sac-bc", "pursuit": root / "pursuit"}
+    train_bc(
+        BCConfig(dataset=root / "pursuit", out=root / "td3-bc", algorithm="td3", fit=quick, progress=False)
+    )
+    return {
+        "bc": root / "bc",
+        "sac-bc": root / "sac-bc",
+        "td3-bc": root / "td3-bc",
+        "rule": root / "rule",
+        "pursuit": root / "pursuit",
+    }
+
+
+def _drive(*args: str) -> subprocess.CompletedProcess:
+    """`drive ARGS` in a fresh process, as a user runs it."""
+    return subprocess.run(
+        [sys.executable, "-m", "drive", *args], capture_output=True, text=True, env=ENV, check=False
+    )
 
 
 def _small(**changes) -> FinetuneConfig:
@@ -218,26 +234,17 @@ def test_demo_buffer_mixes_at_the_fixed_ratio():
 
 
 def test_a_discrete_policy_into_sac_names_both(policies, tmp_path):
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "drive",
-            "finetune",
-            "sac",
-            "--init",
-            str(policies["bc"]),
-            "--action",
-            "continuous",
-            "--duration",
-            "6",
-            "--out",
-            str(tmp_path / "x"),
-        ],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        check=False,
+    result = _drive(
+        "finetune",
+        "sac",
+        "--init",
+        str(policies["bc"]),
+        "--action",
+        "continuous",
+        "--duration",
+        "6",
+        "--out",
+        str(tmp_path / "x"),
     )
     assert result.returncode == 2, result.stderr
     assert "PPO policy" in result.stderr and "Discrete" in result.stderr and "Box" in result.stderr
@@ -251,26 +258,17 @@ def test_a_missing_demo_dataset_names_where_it_was_looked_for(policies, tmp_path
     card = json.loads((moved / "model_card.json").read_text())
     card["dataset"]["path"] = "datasets/not-here"
     (moved / "model_card.json").write_text(json.dumps(card))
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "drive",
-            "finetune",
-            "sac",
-            "--init",
-            str(moved),
-            "--action",
-            "continuous",
-            "--duration",
-            "6",
-            "--out",
-            str(tmp_path / "x"),
-        ],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        check=False,
+    result = _drive(
+        "finetune",
+        "sac",
+        "--init",
+        str(moved),
+        "--action",
+        "continuous",
+        "--duration",
+        "6",
+        "--out",
+        str(tmp_path / "x"),
     )
     assert result.returncode == 2, result.stderr
     assert "datasets/not-here" in result.stderr and "--demo-dataset" in result.stderr
@@ -361,3 +359,157 @@ def test_sac_takes_as_many_gradient_steps_as_the_update_to_data_ratio_asks(polic
     model = SAC.load(out / "checkpoints" / "step-64" / "model.zip")
     # 16 steps of 4 envs, 2 gradient steps after each; the checkpoint comes before the last step's update.
     assert model.num_timesteps == 64 and model._n_updates == 15 * 2
+
+
+def _networks_equal(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    return all(
+        torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+    )
+
+
+def _greedy_agreement(model, dataset: Path) -> float:
+    from drive.dataset import load_demonstrations
+
+    demos = load_demonstrations(dataset)
+    actions, _ = model.predict(demos.observations, deterministic=True)
+    return float((actions == demos.actions).mean())
+
+
+def test_dqfd_pretrains_on_the_demonstrations_then_fine_tunes_with_them_in_the_replay(policies, tmp_path):
+    from stable_baselines3 import DQN
+
+    out = tmp_path / "dqfd"
+    config = _small(
+        algorithm="dqn",
+        init=None,
+        demo_dataset=policies["rule"],
+        out=out,
+        critic_warmup_steps=None,
+        pretrain_steps=400,
+        network="mlp",
+    )
+    assert config.pretrained_start and config.exploration == 0.02
+    result = finetune(config)
+    start = DQN.load(out / "checkpoints" / "step-0" / "model.zip", device="cpu")
+    # Pretraining alone made a driver of the demonstrations: greedy in its Q-values it takes the expert's
+    # actions (a fresh network agrees with them by chance: under half the frames hold the majority label).
+    fresh = new_model(TINY, "dqn", make_env(TINY), seed=0, network="mlp", for_bc=True)
+    assert _greedy_agreement(start, policies["rule"]) > 0.8 > _greedy_agreement(fresh, policies["rule"])
+    assert _networks_equal(start.q_net, start.q_net_target)  # synced after pretraining
+    assert [row["step"] for row in result.curve][:2] == [0, 64]
+    logged = list(csv.DictReader((out / "logs" / "progress.csv").open()))
+    assert all(logged[-1].get(key) not in (None, "") for key in ("train/margin_loss", "train/n_step_loss"))
+    card = json.loads((out / "model_card.json").read_text())
+    assert card["algorithm"] == "dqn" and card["dataset"]["frames"] > 0  # what DQfD learned from
+    DQN.load(out / "model.zip")
+
+
+def test_dqn_from_scratch_explores_from_epsilon_one_without_demonstrations(policies, tmp_path):
+    config = _small(
+        algorithm="dqn", init=None, demo_ratio=0.0, out=tmp_path / "dqn", critic_warmup_steps=None
+    )
+    assert (config.pretrain_steps, config.pretrained_start, config.exploration) == (0, False, 0.05)
+    finetune(config)
+    from stable_baselines3 import DQN
+
+    model = DQN.load(tmp_path / "dqn" / "checkpoints" / "step-64" / "model.zip")
+    assert model.exploration_initial_eps == 1.0 and model.learning_starts == 1_000
+
+
+def test_td3_bc_keeps_the_bc_actor_through_the_warmup_then_learns_toward_the_demonstrations(
+    policies, tmp_path
+):
+    from stable_baselines3 import TD3
+
+    out = tmp_path / "td3"
+    finetune(
+        _small(
+            algorithm="td3",
+            scenario=TINY.replace(action="continuous"),
+            init=policies["td3-bc"],
+            demo_dataset=policies["pursuit"],
+            out=out,
+            utd_ratio=1.0,
+        )
+    )
+    bc = TD3.load(policies["td3-bc"] / "model.zip", device="cpu")
+    start = TD3.load(out / "checkpoints" / "step-0" / "model.zip", device="cpu")
+    assert _networks_equal(start.actor, bc.actor) and _networks_equal(start.actor_target, bc.actor)
+    after = TD3.load(out / "checkpoints" / "step-64" / "model.zip", device="cpu")
+    assert not _networks_equal(after.actor, bc.actor)  # it moved once the 32 warm-up steps were over
+    logged = list(csv.DictReader((out / "logs" / "progress.csv").open()))
+    bc_losses = [float(row["train/bc_loss"]) for row in logged if row.get("train/bc_loss")]
+    assert bc_losses and all(np.isfinite(bc_losses))
+
+
+def test_a_resumed_dqfd_run_keeps_its_demonstration_losses(policies, tmp_path, monkeypatch):
+    import drive.finetune as module
+
+    real_evaluate_now = module._evaluate_now
+
+    def killed_after_step_64(config, model, state):
+        real_evaluate_now(config, model, state)
+        if model.num_timesteps >= 64:
+            raise RuntimeError("killed")
+
+    config = _small(
+        algorithm="dqn",
+        init=None,
+        demo_dataset=policies["rule"],
+        out=tmp_path / "dqfd",
+        critic_warmup_steps=None,
+        pretrain_steps=50,
+        total_timesteps=160,
+        network="mlp",
+    )
+    monkeypatch.setattr(module, "_evaluate_now", killed_after_step_64)
+    with pytest.raises(RuntimeError, match="killed"):
+        finetune(config)
+    monkeypatch.setattr(module, "_evaluate_now", real_evaluate_now)
+    trained_as = []
+    dqfd = module.TRAINING_CLASSES["dqn"]()
+    real_train = dqfd.train
+
+    def recording_train(self, gradient_steps, batch_size=100):
+        trained_as.append(type(self).__name__)
+        return real_train(self, gradient_steps, batch_size)
+
+    def no_second_pretraining(*args, **kwargs):
+        raise AssertionError("a resumed run pretrained again")
+
+    monkeypatch.setattr(dqfd, "train", recording_train)
+    monkeypatch.setattr(module, "pretrain_dqfd", no_second_pretraining)
+    result = finetune(config)
+    # Resumed from its checkpoint, not pretrained again, and still trained with DQfD's losses.
+    assert trained_as and set(trained_as) == {"DQfD"}
+    assert [row["step"] for row in result.curve][:2] == [0, 64] and result.curve[-1]["step"] >= 160
+
+
+def test_value_based_settings_that_do_not_apply_are_refused():
+    continuous = TINY.replace(action="continuous")
+    with pytest.raises(ValueError, match="pass --pretrain-steps .* instead of --critic-warmup"):
+        FinetuneConfig(algorithm="dqn", scenario=TINY, critic_warmup_steps=100)
+    with pytest.raises(ValueError, match="--pretrain-steps is DQfD's"):
+        FinetuneConfig(algorithm="td3", scenario=continuous, pretrain_steps=100)
+    with pytest.raises(ValueError, match="exploration is 2"):
+        FinetuneConfig(algorithm="dqn", scenario=TINY, exploration=2.0)
+    assert FinetuneConfig(algorithm="td3", scenario=continuous).critic_warmup_steps == 5_000
+    assert FinetuneConfig(algorithm="dqn", scenario=TINY, init=None).pretrain_steps == 5_000
+
+
+def test_discrete_demonstrations_for_td3_name_both_spaces_and_write_nothing(policies, tmp_path):
+    result = _drive(
+        "finetune",
+        "td3",
+        "--init",
+        str(policies["td3-bc"]),
+        "--demo-dataset",
+        str(policies["rule"]),
+        "--duration",
+        "6",
+        "--out",
+        str(tmp_path / "x"),
+    )
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert "holds discrete (meta-action) actions but TD3 acts on Box(-1.0, 1.0, (2,)" in result.stderr
+    assert not (tmp_path / "x").exists()

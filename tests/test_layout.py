@@ -12,6 +12,7 @@ LAYERS = [
     {"rollout"},
     {"policies"},
     {"dataset", "metrics"},
+    {"demo_replay"},
     {"collect", "bc", "report"},
     {"evaluate"},
     {"dagger", "finetune"},

@@ -59,9 +59,29 @@ eval_every = 60
 n_eval_episodes = 2
 n_envs = 1
 
+[dqn]
+enabled = true
+total_timesteps = 64
+pretrain_steps = 32
+batch_size = 32
+eval_every = 64
+n_eval_episodes = 2
+n_envs = 1
+
+[td3]
+enabled = true
+total_timesteps = 60
+critic_warmup_steps = 30
+batch_size = 32
+eval_every = 60
+n_eval_episodes = 2
+n_envs = 1
+
 [scratch]
 ppo = true
 sac = true
+dqn = true
+td3 = true
 
 [eval]
 n_episodes = 3
@@ -110,10 +130,16 @@ def test_the_pipeline_produces_one_report_of_every_policy(pipeline):
         "dagger",
         "ppo-finetuned",
         "ppo-scratch",
+        "bc-dqn",
+        "dqn-finetuned",
+        "dqn-scratch",
         "pursuit",
         "bc-continuous",
         "sac-finetuned",
         "sac-scratch",
+        "bc-td3",
+        "td3-finetuned",
+        "td3-scratch",
     ]
     assert (run_dir / "report" / "report.html").is_file() and (run_dir / "report" / "summary.md").is_file()
     recorded = json.loads((run_dir / "config.json").read_text())
@@ -130,14 +156,21 @@ def test_the_headline_table_names_each_policy_with_what_it_cost(pipeline):
         "dagger",
         "ppo-finetuned",
         "ppo-scratch",
+        "bc-dqn",
+        "dqn-finetuned",
+        "dqn-scratch",
         "pursuit",
         "bc-continuous",
         "sac-finetuned",
         "sac-scratch",
+        "bc-td3",
+        "td3-finetuned",
+        "td3-scratch",
     ]
     assert steps["rule"] == "- (expert)" and steps["bc"].endswith("expert-labelled")
     assert "RL" in steps["ppo-finetuned"] and "expert-labelled" in steps["ppo-finetuned"]
     assert "RL" in steps["sac-scratch"] and "expert-labelled" not in steps["sac-scratch"]
+    assert "RL" in steps["dqn-finetuned"] and "expert-labelled" in steps["td3-finetuned"]
 
 
 def test_the_verdict_judges_each_learned_policy_against_its_expert_and_its_start(pipeline):
@@ -154,14 +187,23 @@ def test_the_verdict_judges_each_learned_policy_against_its_expert_and_its_start
         "dagger",
         "ppo-finetuned",
         "ppo-scratch",
+        "bc-dqn",
+        "dqn-finetuned",
+        "dqn-scratch",
         "bc-continuous",
         "sac-finetuned",
         "sac-scratch",
+        "bc-td3",
+        "td3-finetuned",
+        "td3-scratch",
     ]
     assert (
         sum(" vs bc:" in line for line in lines) == 1
         and sum(" vs bc-continuous:" in line for line in lines) == 1
     )
+    # The value-based family against its own start and against the other family from the same demonstrations.
+    for other in ("bc-dqn", "ppo-finetuned", "bc-td3", "sac-finetuned"):
+        assert sum(f" vs {other}:" in line for line in lines) == 1, other
     # The figures are the report's: DAgger against BC on the same seeds, McNemar's p-value included.
     table = pd.read_parquet(run_dir / "stages" / "eval-discrete" / "report" / "episodes.parquet")
     rows = {
@@ -209,6 +251,8 @@ def test_a_stage_is_keyed_by_its_whole_config_defaults_included(pipeline):
     assert (
         settings("sac-scratch")["demo_ratio"] == 0.0 and settings("sac-scratch")["critic_warmup_steps"] == 0
     )
+    assert settings("dqn-scratch")["pretrain_steps"] == 0 and settings("dqn-finetune")["pretrain_steps"] == 32
+    assert settings("bc-td3")["algorithm"] == "td3" and settings("td3-finetune")["exploration"] == 0.05
     assert settings("bc")["fit"]["learning_rate"] == FitConfig.learning_rate
     assert settings("dagger")["beta"] is not None and "metrics" in settings("eval-discrete")
     # Where a stage reads and writes, and how many workers it has, do not change its result.
