@@ -102,7 +102,7 @@ class FinetuneConfig:
     """What to fine-tune, with which algorithm and guards, for how many environment steps."""
 
     algorithm: Algorithm = "ppo"
-    """ppo (discrete or continuous) or sac (continuous)."""
+    """ppo (discrete or continuous), sac or td3 (continuous), dqn (discrete)."""
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     init: Path | None = Path("policies/highway-fast-bc")
     """Pretrained policy folder (BC or DAgger), or None to train from scratch with the same settings."""
@@ -151,8 +151,8 @@ class FinetuneConfig:
     n_steps: int | None = None
     """PPO: steps per env per rollout; default 32 on the batched core, 256 on the exact cores."""
     batch_size: int | None = None
-    """Minibatch size (PPO) or batch size (SAC); default 1,024 (PPO) or 256 (SAC) on the batched core, 64 on
-    the exact cores."""
+    """Minibatch size (PPO) or batch size (SAC, DQN, TD3); default 1,024 (PPO) or 256 (the others) on the
+    batched core, 64 on the exact cores."""
     utd_ratio: float | None = None
     """SAC, DQN, TD3: gradient steps per environment step (the update-to-data ratio); default one per step of
     all envs, as SB3 does: 1/16 on the batched core, 1/2 on the exact cores."""
