@@ -647,7 +647,7 @@ def headline_table(summary: dict[str, Any], specs: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _versus(rows: dict[str, list[dict[str, Any]]], label: str, other: str) -> str:
+def paired_verdict(rows: dict[str, list[dict[str, Any]]], label: str, other: str) -> str:
     """`label` against `other` on the same seeds, in words: collisions with McNemar's p-value, return with
     the paired bootstrap's."""
     import numpy as np
@@ -694,8 +694,8 @@ def verdict(reports: list[Path], started_from: dict[str, str], rivals: dict[str,
         lines.append(f"{expert} track, {episodes:,} held-out episodes per policy, the same seeds for all:")
         width = max(len(label) for label in labels)
         for label in labels[1:]:
-            lines.append(f"  {label:<{width}}  {_versus(rows, label, expert)}")
+            lines.append(f"  {label:<{width}}  {paired_verdict(rows, label, expert)}")
             for other in (started_from.get(label, ""), (rivals or {}).get(label, "")):
                 if other in rows:
-                    lines.append(f"  {'':<{width}}  {_versus(rows, label, other)}")
+                    lines.append(f"  {'':<{width}}  {paired_verdict(rows, label, other)}")
     return "\n".join(lines) + "\n"

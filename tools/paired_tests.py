@@ -1,0 +1,45 @@
+"""Paired tests between any two policies of one `drive eval` report, as the pipeline's verdict words them.
+
+    python tools/paired_tests.py reports/highway-fast dqfd-0:bc-dqn dqfd-0:ppo-finetuned
+
+For each A:B, on the seeds both drove (counting mode): collision rates with McNemar's exact p-value and mean
+returns with the paired bootstrap's. A report compares every policy with its first one only; this compares
+the pairs asked for.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pandas as pd
+
+from drive.pipeline import paired_verdict
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("report", type=Path, help="a drive eval report folder (with episodes.parquet)")
+    parser.add_argument("pairs", nargs="+", metavar="A:B", help="two policy labels of the report")
+    args = parser.parse_args()
+    episodes = args.report / "episodes.parquet"
+    if not episodes.is_file():
+        parser.error(f"no episodes.parquet in {args.report}: pass a drive eval report folder")
+    table = pd.read_parquet(episodes)
+    table = table[table["mode"] == "counting"]
+    rows = {
+        label: table[table["policy"] == label].to_dict("records") for label in dict.fromkeys(table["policy"])
+    }
+    pairs = [pair.partition(":")[::2] for pair in args.pairs]
+    for pair, labels in zip(args.pairs, pairs, strict=True):
+        unknown = [label for label in labels if label not in rows]
+        if unknown:
+            parser.error(f"{pair}: no policy {', '.join(unknown)} in the report (it has {', '.join(rows)})")
+    for first, second in pairs:
+        print(f"{first} {paired_verdict(rows, first, second)}")
+
+
+if __name__ == "__main__":
+    main()
