@@ -87,7 +87,6 @@ def _n_step_returns(
 
     An episode that ended by its time limit has no known next observation after its last frame, so its steps
     count only up to that frame; a crashed episode's last step counts and ends the return."""
-    frames = np.arange(len(episode))
     last = np.searchsorted(episode, episode, side="right") - 1  # frames are in episode order
     # Steps available from each frame: to the episode's last frame, and the last step itself if it crashed.
     available = last[rows] - rows + terminal[last[rows]].astype(int)
@@ -95,7 +94,7 @@ def _n_step_returns(
     returns = np.zeros(len(rows))
     for k in range(n_step):
         counted = k < steps
-        returns[counted] += gamma**k * rewards[np.minimum(rows + k, len(frames) - 1)][counted]
+        returns[counted] += gamma**k * rewards[np.minimum(rows + k, len(rewards) - 1)][counted]
     done = (rows + steps - 1 == last[rows]) & terminal[last[rows]]
     bootstrap = np.where(done, rows, rows + steps)  # a done row's bootstrap observation is never used
     return {
