@@ -458,11 +458,19 @@ def test_distillation_targets_are_the_teachers_view_of_the_same_world(tmp_path):
 
 
 def test_distillation_refuses_what_it_cannot_replay(datasets, tmp_path):
-    root = Path(__file__).resolve().parents[1]
-    result = subprocess.run(
-        [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(datasets["continuous"]), "--for", "sac",
-         "--teacher", str(root / "policies/highway-fast-dagger"), "--out", str(tmp_path / "s")],
-        capture_output=True, text=True, env=ENV,
-    )  # fmt: skip
-    assert result.returncode == 2 and "discrete actions" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1
+    teacher = Path(__file__).resolve().parents[1] / "policies/highway-fast-dagger"
+
+    def train(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "drive", "train", "bc", "--teacher", str(teacher), "--out", str(tmp_path / "s"),
+             *args],
+            capture_output=True, text=True, env=ENV,
+        )  # fmt: skip
+
+    onto_continuous = train("--dataset", str(datasets["continuous"]))
+    assert onto_continuous.returncode == 2 and "discrete actions" in onto_continuous.stderr
+    into_sac = train("--dataset", str(datasets["discrete"]), "--for", "sac")
+    assert into_sac.returncode == 2 and "SAC's has none" in into_sac.stderr
+    for result in (onto_continuous, into_sac):
+        assert len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()
