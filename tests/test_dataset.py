@@ -14,7 +14,7 @@ from drive.dataset import (
     recover,
     summarize,
 )
-from drive.envs import ScenarioConfig
+from drive.envs import ScenarioConfig, make_env
 from drive.experts.rule import RuleConfig
 
 
@@ -263,7 +263,7 @@ def _disturbed(tmp_path: Path, action: str, noise: float, name: str) -> CollectC
 
 
 def test_disturbed_collection_records_the_expert_labels_beside_what_was_executed(tmp_path):
-    from drive.finetune import _demo_transitions
+    from drive.demo_replay import demo_transitions
 
     config = _disturbed(tmp_path, "continuous", 0.05, "noisy")
     collect(config)
@@ -279,7 +279,9 @@ def test_disturbed_collection_records_the_expert_labels_beside_what_was_executed
         load_demonstrations(clean.out).executed_actions, load_demonstrations(clean.out).actions
     )
     # SAC replays what was executed: the reward and next observation followed it, not the label.
-    replay = _demo_transitions(config.out, config.scenario)
+    env = make_env(config.scenario)
+    replay, _ = demo_transitions(config.out, "sac", env.action_space, gamma=0.8)
+    env.close()
     assert np.isin(replay["actions"][:, 0], demos.executed_actions[:, 0]).all()
     assert not np.isin(replay["actions"][:, 0], demos.actions[:, 0]).all()
     with pytest.raises(DatasetError, match="other settings"):
