@@ -20,7 +20,7 @@ Examples:
     drive finetune sac --init policies/highway-fast-cont-bc --scenario highway-fast --action continuous \\
         --timesteps 100000 --out policies/highway-fast-sac-ft
     drive finetune ppo --init none --timesteps 100000 --out policies/highway-fast-ppo-scratch
-    drive finetune dqn --init none --demo-dataset datasets/highway-fast-rule --timesteps 100000 \\
+    drive finetune dqn --demo-dataset datasets/highway-fast-rule --timesteps 100000 \\
         --out policies/highway-fast-dqfd
     drive finetune td3 --init policies/highway-fast-td3-bc --demo-dataset datasets/highway-fast-pursuit \\
         --action continuous --timesteps 100000 --out policies/highway-fast-td3-bc-ft
@@ -458,14 +458,22 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
 
 def _cmd_finetune(args: argparse.Namespace) -> int:
     from drive.finetune import FinetuneConfig, finetune
-    from drive.policies import policy_kinds
+    from drive.policies import ALGORITHMS, policy_kinds
 
-    init = None if args.init == "none" else Path(args.init)
+    if args.init is None and not (args.demo_dataset and ALGORITHMS[args.algorithm].pull == "demo_margin"):
+        raise ValueError(
+            "--init is required: a pretrained policy folder, or none to train from scratch "
+            "(DQN with --demo-dataset may leave it out: DQfD from the demonstrations alone)"
+        )
+    init = None if args.init in (None, "none") else Path(args.init)
     action, observation = policy_kinds([args.init] if init else [], algorithm=args.algorithm)
     config = FinetuneConfig(
         algorithm=args.algorithm,
         scenario=_scenario_from_args(
-            args, default_action=action, default_observation=observation, policies=(args.init,)
+            args,
+            default_action=action,
+            default_observation=observation,
+            policies=(args.init,) if init else (),
         ),
         init=init,
         out=Path(args.out),
@@ -702,7 +710,10 @@ def build_parser() -> argparse.ArgumentParser:
         "finetune", help="fine-tune a pretrained policy with PPO, SAC, DQN or TD3 (or train from scratch)"
     )
     _option(ft, "algorithm", FinetuneConfig, "algorithm", default=None, default_text="none, name one")
-    _option(ft, "--init", FinetuneConfig, "init", required=True, default_text="none to train from scratch")
+    _option(
+        ft, "--init", FinetuneConfig, "init", default=None,
+        default_text="required; none to train from scratch; DQN with --demo-dataset may leave it out, for DQfD",
+    )  # fmt: skip
     _option(ft, "--out", FinetuneConfig, "out", required=True)
     _option(ft, "--timesteps", FinetuneConfig, "total_timesteps", dest="timesteps")
     _option(ft, "--envs", FinetuneConfig, "n_envs", dest="envs")

@@ -513,3 +513,23 @@ def test_discrete_demonstrations_for_td3_name_both_spaces_and_write_nothing(poli
     assert result.returncode != 0 and "Traceback" not in result.stderr
     assert "holds discrete (meta-action) actions but TD3 acts on Box(-1.0, 1.0, (2,)" in result.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_only_dqfd_may_leave_out_init(policies, tmp_path):
+    for args in (
+        ("ppo",),
+        ("td3", "--action", "continuous", "--demo-dataset", str(policies["rule"])),
+        ("dqn",),
+    ):
+        result = _drive("finetune", *args, "--duration", "6", "--out", str(tmp_path / "x"))
+        assert result.returncode == 2 and "--init is required" in result.stderr, result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+    dqfd = _drive(
+        "finetune", "dqn", "--demo-dataset", str(policies["rule"]), "--duration", "6", "--network", "mlp",
+        "--timesteps", "64", "--envs", "2", "--eval-every", "64", "--eval-episodes", "1", "--pretrain-steps", "10",
+        "--no-progress", "--out", str(tmp_path / "dqfd"),
+    )  # fmt: skip
+    assert dqfd.returncode == 0, dqfd.stderr
+    card = json.loads((tmp_path / "dqfd" / "model_card.json").read_text())
+    assert card["init"] is None and card["dataset"]["frames"] > 0
