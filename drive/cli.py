@@ -460,7 +460,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     from drive.finetune import FinetuneConfig, finetune
     from drive.policies import ALGORITHMS, policy_kinds
 
-    if args.init is None and not (args.demo_dataset and ALGORITHMS[args.algorithm].pull == "demo_margin"):
+    if args.init is None and not (args.demo_dataset and ALGORITHMS[args.algorithm].dqfd):
         raise ValueError(
             "--init is required: a pretrained policy folder, or none to train from scratch "
             "(DQN with --demo-dataset may leave it out: DQfD from the demonstrations alone)"

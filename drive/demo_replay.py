@@ -144,6 +144,11 @@ def demo_mix_replay_buffer_class() -> type:
             joined: list[Any] = [None if a is None else torch.cat([a, b]) for a, b in pairs]
             return ReplayBufferSamples(*joined)
 
+        @property
+        def n_demo(self) -> int:
+            """How many demonstration rows the last batch began with."""
+            return 0 if self.demo_index is None else len(self.demo_index)
+
         def demo_tensor(self, key: str) -> torch.Tensor:
             """Field `key` of the demonstrations for the last batch's demonstration rows."""
             assert self.demos is not None and self.demo_index is not None
@@ -196,7 +201,7 @@ def dqfd_class() -> type:
                 taken = q_values.gather(1, batch.actions.long())
                 td = F.smooth_l1_loss(taken, target)
                 loss = td
-                n_demo = 0 if buffer.demo_index is None else len(buffer.demo_index)
+                n_demo = buffer.n_demo
                 if n_demo:
                     with torch.no_grad():
                         bootstrap = (
@@ -295,7 +300,7 @@ def td3_bc_class() -> type:
                     q = self.critic.q1_forward(batch.observations, actions)
                     scale = TD3_BC_ALPHA / q.abs().mean().detach().clamp(min=1e-6)
                     actor_loss = -scale * q.mean()
-                    n_demo = 0 if buffer.demo_index is None else len(buffer.demo_index)
+                    n_demo = buffer.n_demo
                     if n_demo and self.demo_weight > 0:
                         bc = F.mse_loss(actions[:n_demo], batch.actions[:n_demo])
                         actor_loss = actor_loss + self.demo_weight * bc

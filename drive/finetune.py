@@ -187,7 +187,7 @@ class FinetuneConfig:
             pretrained = self.init is not None and not value_based
             warmup = min(DEFAULT_CRITIC_WARMUP, self.total_timesteps // 2) if pretrained else 0
             object.__setattr__(self, "critic_warmup_steps", warmup)
-        dqfd = ALGORITHMS[self.algorithm].pull == "demo_margin"
+        dqfd = ALGORITHMS[self.algorithm].dqfd
         if not dqfd and self.pretrain_steps:
             raise ValueError("--pretrain-steps is DQfD's, for DQN: warm up the critic with --critic-warmup")
         if self.pretrain_steps and not self.demo_ratio > 0:
@@ -482,7 +482,7 @@ def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
     model.env.seed(SEED_RANGES["rl"].start + 1_000 * config.seed + offset)
 
 
-def _ppo_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+def _ppo_kwargs(config: FinetuneConfig, action_space: Any) -> dict[str, Any]:
     return {
         "learning_rate": config.learning_rate,
         "gamma": config.gamma,
@@ -508,11 +508,11 @@ def _off_policy_kwargs(config: FinetuneConfig) -> dict[str, Any]:
     }
 
 
-def _sac_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+def _sac_kwargs(config: FinetuneConfig, action_space: Any) -> dict[str, Any]:
     return {**_off_policy_kwargs(config), "ent_coef": "auto_0.01" if config.init is not None else "auto"}
 
 
-def _dqn_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+def _dqn_kwargs(config: FinetuneConfig, action_space: Any) -> dict[str, Any]:
     epsilon = config.exploration
     return {
         **_off_policy_kwargs(config),
@@ -525,18 +525,19 @@ def _dqn_kwargs(config: FinetuneConfig) -> dict[str, Any]:
     }
 
 
-def _td3_kwargs(config: FinetuneConfig) -> dict[str, Any]:
+def _td3_kwargs(config: FinetuneConfig, action_space: Any) -> dict[str, Any]:
     from stable_baselines3.common.noise import NormalActionNoise
 
-    n_actions = 2  # acceleration and steering
+    shape = action_space.shape
     return {
         **_off_policy_kwargs(config),
-        "action_noise": NormalActionNoise(np.zeros(n_actions), np.full(n_actions, config.exploration)),
+        "action_noise": NormalActionNoise(np.zeros(shape), np.full(shape, config.exploration)),
     }
 
 
-# Each algorithm's SB3 settings for fine-tuning (the rest of what it is lives in drive.policies.ALGORITHMS).
-ALGORITHM_KWARGS: dict[str, Callable[[FinetuneConfig], dict[str, Any]]] = {
+# Each algorithm's SB3 settings for fine-tuning, from the config and the env's action space (the rest of what it
+# is lives in drive.policies.ALGORITHMS).
+ALGORITHM_KWARGS: dict[str, Callable[[FinetuneConfig, Any], dict[str, Any]]] = {
     "ppo": _ppo_kwargs,
     "sac": _sac_kwargs,
     "dqn": _dqn_kwargs,
@@ -569,7 +570,7 @@ def _demonstrations(
         raise DatasetError(
             f"the demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0"
         )
-    n_step = N_STEP if ALGORITHMS[config.algorithm].pull == "demo_margin" else 1
+    n_step = N_STEP if ALGORITHMS[config.algorithm].dqfd else 1
     return demo_transitions(Path(source), config.algorithm, action_space, config.gamma, n_step)
 
 
@@ -599,7 +600,7 @@ def _resume_or_build(
         network=_network(config, init_card),
         device=resolve_device(config.device),
         model_class=model_class,
-        **ALGORITHM_KWARGS[config.algorithm](config),
+        **ALGORITHM_KWARGS[config.algorithm](config, env.action_space),
     )
     if pretrained is not None:
         load_actor(model, config.algorithm, actor_network(pretrained, config.algorithm).state_dict())

@@ -63,6 +63,11 @@ class AlgorithmSpec:
     targets: tuple[tuple[str, str], ...] = ()
     """(network, its target network) attribute pairs, set equal when pretrained weights are loaded."""
 
+    @property
+    def dqfd(self) -> bool:
+        """Learns DQfD's way: pretraining on the demonstrations, n-step returns and the margin loss."""
+        return self.pull == "demo_margin"
+
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     "ppo": AlgorithmSpec(
