@@ -493,6 +493,10 @@ def test_value_based_settings_that_do_not_apply_are_refused():
         FinetuneConfig(algorithm="td3", scenario=continuous, pretrain_steps=100)
     with pytest.raises(ValueError, match="exploration is 2"):
         FinetuneConfig(algorithm="dqn", scenario=TINY, exploration=2.0)
+    with pytest.raises(ValueError, match="pretraining learning rate is 0"):
+        FinetuneConfig(algorithm="dqn", scenario=TINY, pretrain_learning_rate=0.0)
+    with pytest.raises(ValueError, match="pretrain steps is -1"):
+        FinetuneConfig(algorithm="dqn", scenario=TINY, pretrain_steps=-1)
     assert FinetuneConfig(algorithm="td3", scenario=continuous).critic_warmup_steps == 5_000
     assert FinetuneConfig(algorithm="dqn", scenario=TINY, init=None).pretrain_steps == 5_000
 
