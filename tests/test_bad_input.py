@@ -378,25 +378,31 @@ def test_a_killed_bc_is_refused_without_resume_and_resumes_with_the_whole_log(da
         "--out",
         out,
         "--epochs",
-        "40",
+        "300",
         "--patience",
-        "40",
+        "300",
         "--no-progress",
     ]
+    log = out / "logs" / "progress.csv"
     process = start(*args)
-    wait_for(lambda: (out / "bc-checkpoint.pt").is_file())
-    time.sleep(1.0)
+    # Kill as soon as a few epochs are logged and checkpointed: an epoch of this tiny dataset takes tens of
+    # milliseconds, so a fixed sleep lets a fast machine finish all of them first.
+    wait_for(
+        lambda: (
+            (out / "bc-checkpoint.pt").is_file() and log.is_file() and len(log.read_text().splitlines()) > 3
+        )
+    )
     process.send_signal(signal.SIGKILL)
-    process.wait()
+    assert process.wait() == -signal.SIGKILL, "the run finished before it was killed"
     refused = drive(*args)
     assert refused.returncode == 2 and "--resume" in one_line(refused) and "--overwrite" in one_line(refused)
     assert drive(*args, "--resume").returncode == 0
-    rows = (out / "logs" / "progress.csv").read_text().splitlines()
+    rows = log.read_text().splitlines()
     header = rows[0].split(",")
     epochs = [int(float(r.split(",")[header.index("bc/epoch")])) for r in rows[1:]]
     # Every epoch of the run, in order; the epoch the kill interrupted after its row was written (but before
     # its checkpoint) ran twice, and the log says so.
-    assert sorted(set(epochs)) == list(range(1, 41)) and epochs == sorted(epochs) and len(epochs) <= 41, (
+    assert sorted(set(epochs)) == list(range(1, 301)) and epochs == sorted(epochs) and len(epochs) <= 301, (
         epochs
     )
 
