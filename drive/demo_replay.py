@@ -13,13 +13,14 @@ The two subclasses change only `train`; the zips they save are SB3's own, which 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 
-from drive.dataset import DatasetError, load_demonstrations, provenance_of
+from drive.dataset import DatasetError, Demonstrations, load_demonstrations, provenance_of
 
 if TYPE_CHECKING:
     import torch
@@ -33,11 +34,17 @@ TD3_BC_ALPHA = 2.5
 
 
 def demo_transitions(
-    path: Path, algorithm: str, action_space: gym.Space, gamma: float, n_step: int = 1
+    path: Path,
+    algorithm: str,
+    action_space: gym.Space,
+    gamma: float,
+    n_step: int = 1,
+    relabel: Callable[[Demonstrations], np.ndarray] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(obs, action, reward, next_obs, done) of every demonstration step whose next observation is known, and
     with `n_step` > 1 each step's n-step return, the observation it bootstraps from, its done flag and discount;
-    and what a model card records of the demonstrations.
+    and what a model card records of the demonstrations. `relabel` gives each frame's reward in place of the
+    recorded one (the reward RL optimises, when it is not highway-env's).
 
     The action is the one executed, which the reward and next observation followed; a DAgger or DART dataset's
     label (what the expert would have done) can differ from it. Actions are (N, 1) int64 for discrete action
@@ -54,6 +61,7 @@ def demo_transitions(
         raise DatasetError(
             f"{path} holds {held} actions but {algorithm.upper()} acts on {action_space}: {advice}"
         )
+    rewards = demos.rewards if relabel is None else relabel(demos)
     episode = demos.episode_index
     # Steps followed by another step of their episode, then the terminal steps of crashed episodes (no bootstrap).
     keep = np.flatnonzero(episode[1:] == episode[:-1])
@@ -65,11 +73,11 @@ def demo_transitions(
         "observations": demos.observations[rows],
         "next_observations": demos.observations[next_rows],
         "actions": actions.reshape(-1, 1).astype(np.int64) if discrete else actions.astype(np.float32),
-        "rewards": demos.rewards[rows].astype(np.float32),
+        "rewards": rewards[rows].astype(np.float32),
         "dones": np.concatenate([np.zeros(len(keep)), np.ones(len(terminal))]).astype(np.float32),
     }
     if n_step > 1:
-        out.update(_n_step_returns(demos.rewards, episode, demos.crashed & demos.dones, rows, gamma, n_step))
+        out.update(_n_step_returns(rewards, episode, demos.crashed & demos.dones, rows, gamma, n_step))
         out["nstep_observations"] = demos.observations[out.pop("bootstrap_rows")]
     return out, provenance_of(demos, path)
 

@@ -59,6 +59,7 @@ from drive.policies import (
     save_replay_buffer,
     set_training_threads,
 )
+from drive.rewards import RewardName, check_reward_fits, score_reward_vec_env, score_rewards_of
 from drive.runs import Progress, Run, identity, open_run, write_csv
 from drive.seeding import SEED_RANGES
 
@@ -121,6 +122,11 @@ class FinetuneConfig:
     """Adam step size for actor and critic."""
     gamma: float = 0.8
     """Discount factor (highway-env's examples use 0.8: rewards are dense and the horizon short)."""
+    reward: RewardName = "highway"
+    """What RL optimises: highway (highway-env's reward, comparable with published results) or score (drive's
+    score per decision: progress, scaled down by TTC, speeding and, for continuous actions, comfort infractions;
+    drive.rewards). Demonstrations in the replay are paid the same reward. Evaluations report highway-env's
+    return either way."""
     critic_warmup_steps: int | None = None
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off);
     default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch and for DQN, whose Q
@@ -176,6 +182,7 @@ class FinetuneConfig:
 
     def __post_init__(self) -> None:
         check_algorithm_fits(self.algorithm, self.scenario)
+        check_reward_fits(self.reward, self.scenario)
         warmup = self.critic_warmup_steps
         value_based = ALGORITHMS[self.algorithm].critic_head is None
         if warmup and value_based:
@@ -460,13 +467,18 @@ def _vec_env(config: FinetuneConfig) -> Any:
     n_envs = config.n_envs
     assert n_envs is not None  # settled by the config
     if config.scenario.sim == "batch":  # all envs in lockstep in this process; the same episodes
-        return VecMonitor(make_sb3_vec_env(config.scenario, n_envs))
-    return make_vec_env(
-        functools.partial(make_env, config.scenario),
-        n_envs=n_envs,
-        vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
-        vec_env_kwargs={"start_method": "spawn"} if n_envs > 1 else None,
-    )
+        venv = make_sb3_vec_env(config.scenario, n_envs)
+    else:
+        venv = make_vec_env(
+            functools.partial(make_env, config.scenario),
+            n_envs=n_envs,
+            vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
+            vec_env_kwargs={"start_method": "spawn"} if n_envs > 1 else None,
+        )
+    if config.reward == "score":
+        venv = score_reward_vec_env(venv, config.scenario)
+    # SB3 logs the episodes' returns in the reward RL optimises (make_vec_env's Monitors: highway-env's).
+    return VecMonitor(venv) if config.scenario.sim == "batch" or config.reward == "score" else venv
 
 
 def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
@@ -571,7 +583,10 @@ def _demonstrations(
             f"the demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0"
         )
     n_step = N_STEP if ALGORITHMS[config.algorithm].dqfd else 1
-    return demo_transitions(Path(source), config.algorithm, action_space, config.gamma, n_step)
+    relabel = (
+        functools.partial(score_rewards_of, scenario=config.scenario) if config.reward == "score" else None
+    )
+    return demo_transitions(Path(source), config.algorithm, action_space, config.gamma, n_step, relabel)
 
 
 def _network(config: FinetuneConfig, init_card: dict[str, Any]) -> Network:

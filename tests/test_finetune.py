@@ -1,6 +1,7 @@
 """Fine-tuning: BC weights in, the guards, the demo buffer, periodic evaluation, bad input."""
 
 import csv
+import dataclasses
 import json
 import os
 import pickle
@@ -537,3 +538,29 @@ def test_only_dqfd_may_leave_out_init(policies, tmp_path):
     assert dqfd.returncode == 0, dqfd.stderr
     card = json.loads((tmp_path / "dqfd" / "model_card.json").read_text())
     assert card["init"] is None and card["dataset"]["frames"] > 0
+
+
+def test_the_score_reward_pays_the_training_envs_and_the_demonstrations(policies):
+    import drive.finetune as module
+    from drive.dataset import load_demonstrations
+    from drive.rewards import ScoreReward, score_rewards_of
+
+    config = _small(algorithm="sac", scenario=TINY.replace(action="continuous"), init=policies["sac-bc"])
+    scored = dataclasses.replace(config, reward="score")
+    venv = module._vec_env(scored)
+    first = venv.reset()
+    expected = ScoreReward(scored.scenario, 1)
+    expected.begin(np.array([0]), first)
+    observations, rewards, _, _ = venv.step(np.zeros((1, 2), dtype=np.float32))
+    assert rewards[0] == pytest.approx(expected.step(observations, np.array([False]))[0])
+    # The replayed demonstrations are paid the same reward; highway-env's stays the default.
+    recorded, _ = module._demonstrations(config, venv.action_space)
+    relabelled, _ = module._demonstrations(scored, venv.action_space)
+    demos = load_demonstrations(policies["pursuit"])
+    episode = demos.episode_index
+    rows = np.concatenate(
+        [np.flatnonzero(episode[1:] == episode[:-1]), np.flatnonzero(demos.crashed & demos.dones)]
+    )
+    np.testing.assert_array_equal(relabelled["rewards"], score_rewards_of(demos, scored.scenario)[rows])
+    np.testing.assert_array_equal(recorded["rewards"], demos.rewards[rows].astype(np.float32))
+    assert not np.allclose(recorded["rewards"], relabelled["rewards"])

@@ -12,7 +12,7 @@ LAYERS = [
     {"rollout"},
     {"policies"},
     {"dataset", "metrics"},
-    {"demo_replay"},
+    {"demo_replay", "rewards"},
     {"collect", "bc", "report"},
     {"evaluate"},
     {"dagger", "finetune"},

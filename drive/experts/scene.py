@@ -17,7 +17,7 @@ VEHICLE_LENGTH_M = 5.0  # highway-env's Vehicle.LENGTH
 _COL = {name: i for i, name in enumerate(KINEMATICS_FEATURES)}
 # A vehicle occupies every lane whose centre is within half a lane plus half a car width (2 m wide),
 # less a margin: a car straddling a lane line blocks both lanes.
-_OCCUPANCY_M = 0.5 * LANE_WIDTH_M + 0.8
+OCCUPANCY_M = 0.5 * LANE_WIDTH_M + 0.8
 
 
 def _decode(column: np.ndarray, feature: str) -> np.ndarray:
@@ -100,8 +100,8 @@ class Scene:
         y_now = self.others[:, 1]
         y_then = y_now + self.others[:, 3] * horizon_s
         centre = lane * LANE_WIDTH_M
-        return (np.minimum(y_now, y_then) < centre + _OCCUPANCY_M) & (
-            np.maximum(y_now, y_then) > centre - _OCCUPANCY_M
+        return (np.minimum(y_now, y_then) < centre + OCCUPANCY_M) & (
+            np.maximum(y_now, y_then) > centre - OCCUPANCY_M
         )
 
     def leader(self, lane: int, horizon_s: float = 0.0) -> Neighbour | None:

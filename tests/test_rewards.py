@@ -1,0 +1,121 @@
+"""drive's score reward (drive.rewards) against hand-worked values, and live envs against recorded demonstrations."""
+
+import numpy as np
+import pytest
+
+from drive.collect import CollectConfig, collect
+from drive.dataset import load_demonstrations
+from drive.envs import KINEMATICS_FEATURES, KINEMATICS_RANGES, ScenarioConfig, make_sb3_vec_env
+from drive.rewards import ScoreReward, check_reward_fits, score_reward_vec_env, score_rewards_of
+
+SCENARIO = ScenarioConfig(name="highway-fast")  # 3 lanes, discrete, 1 decision/s
+CONTINUOUS = SCENARIO.replace(action="continuous")  # 5 decisions/s
+COLUMN = {name: i for i, name in enumerate(KINEMATICS_FEATURES)}
+
+
+def _encode(value: float, feature: str) -> float:
+    low, high = KINEMATICS_RANGES[feature]
+    return 2 * (value - low) / (high - low) - 1
+
+
+def observation(speed: float, y: float = 4.0, heading: float = 0.0, others=()) -> np.ndarray:
+    """A kinematics observation: the ego at `speed` m/s and lateral position `y`, and `others` as (dx, dy, dvx)
+    relative to it."""
+    obs = np.zeros((15, len(KINEMATICS_FEATURES)), dtype=np.float32)
+    obs[0, COLUMN["presence"]] = 1
+    obs[0, COLUMN["y"]] = _encode(y, "y")
+    obs[0, COLUMN["vx"]] = _encode(speed * np.cos(heading), "vx")
+    obs[0, COLUMN["vy"]] = _encode(speed * np.sin(heading), "vy")
+    obs[0, COLUMN["cos_h"]], obs[0, COLUMN["sin_h"]] = np.cos(heading), np.sin(heading)
+    for row, (dx, dy, dvx) in enumerate(others, start=1):
+        obs[row, COLUMN["presence"]] = 1
+        obs[row, COLUMN["x"]] = _encode(dx, "x")
+        obs[row, COLUMN["y"]] = _encode(dy, "y")
+        obs[row, COLUMN["vx"]] = _encode(dvx, "vx")
+    return obs
+
+
+def reward_of(scenario: ScenarioConfig, start: np.ndarray, then: np.ndarray, crashed: bool = False) -> float:
+    score = ScoreReward(scenario, 1)
+    score.begin(np.array([0]), start[None])
+    return float(score.step(then[None], np.array([crashed]))[0])
+
+
+def test_a_free_road_pays_forward_speed_over_thirty():
+    assert reward_of(SCENARIO, observation(24), observation(24)) == pytest.approx(0.8, abs=1e-5)
+    # A faster leader, a slower one far ahead and a slower one in the next lane charge nothing.
+    others = [(20, 0, 5), (150, 0, -10), (12, 4, -14)]
+    assert reward_of(SCENARIO, observation(24), observation(24, others=others)) == pytest.approx(
+        0.8, abs=1e-5
+    )
+
+
+def test_a_leader_closer_than_the_scores_ttc_takes_five_sixteenths():
+    # Centres 15 m apart: a 10 m gap, closed at 14 m/s in 0.71 s.
+    close = observation(24, others=[(15, 0, -14)])
+    assert reward_of(SCENARIO, observation(24), close) == pytest.approx(0.8 * 11 / 16, abs=1e-5)
+    # Half-way into the next lane, its leader counts too.
+    changing = observation(24, y=6.0, others=[(15, 2, -14)])
+    assert reward_of(SCENARIO, observation(24, y=6.0), changing) == pytest.approx(0.8 * 11 / 16, abs=1e-5)
+
+
+def test_speeding_collisions_and_leaving_the_road():
+    # 1.115 m/s over the 30 m/s limit: half of nuPlan's 2.23 m/s tolerance; progress is capped at 1.
+    assert reward_of(SCENARIO, observation(31.115), observation(31.115)) == pytest.approx(
+        1 - 0.5 * 4 / 16, abs=1e-4
+    )
+    assert reward_of(SCENARIO, observation(24), observation(24), crashed=True) == 0.0
+    assert reward_of(SCENARIO, observation(24), observation(24, y=-2.5)) == 0.0
+    assert reward_of(SCENARIO, observation(24), observation(24, y=10.5)) == 0.0
+    assert reward_of(SCENARIO, observation(24), observation(24, y=9.5)) == pytest.approx(0.8, abs=1e-5)
+
+
+def test_discomfort_is_charged_on_the_continuous_track_only():
+    # 25 -> 23 m/s in one decision: -10 m/s^2 at 5 Hz (beyond nuPlan's -4.05), -2 m/s^2 at 1 Hz.
+    braking = reward_of(CONTINUOUS, observation(25), observation(23))
+    assert braking == pytest.approx(23 / 30 * 14 / 16, abs=1e-5)
+    assert reward_of(SCENARIO, observation(25), observation(23)) == pytest.approx(23 / 30, abs=1e-5)
+    # A gentle change is comfortable; so is the first decision, with no speed before it to differ from.
+    assert reward_of(CONTINUOUS, observation(25), observation(24.8)) == pytest.approx(24.8 / 30, abs=1e-5)
+    first = ScoreReward(CONTINUOUS, 1)
+    assert first.step(observation(23)[None], np.array([False]))[0] == pytest.approx(23 / 30, abs=1e-5)
+    # A jerk: braking at -1 m/s^2, then at -3.5 within 0.2 s, is 12.5 m/s^3 (bound 4.13).
+    score = ScoreReward(CONTINUOUS, 1)
+    score.begin(np.array([0]), observation(25)[None])
+    score.step(observation(24.8)[None], np.array([False]))
+    assert score.step(observation(24.1)[None], np.array([False]))[0] == pytest.approx(
+        24.1 / 30 * 14 / 16, abs=1e-5
+    )
+
+
+def test_the_score_reward_refuses_what_it_cannot_read():
+    with pytest.raises(ValueError, match="use --observation kinematics"):
+        check_reward_fits("score", SCENARIO.replace(observation="image", sim="fast"))
+    with pytest.raises(ValueError, match="straight highway roads, not merge"):
+        check_reward_fits("score", ScenarioConfig(name="merge"))
+    with pytest.raises(ValueError, match="choose one of highway, score"):
+        check_reward_fits("progress", SCENARIO)
+    check_reward_fits("highway", ScenarioConfig(name="merge"))
+
+
+@pytest.mark.parametrize("action,expert", [("discrete", "rule"), ("continuous", "pursuit")])
+def test_a_live_env_pays_what_the_recorded_demonstrations_are_paid(action, expert, tmp_path):
+    scenario = SCENARIO.replace(action=action, duration_s=8, sim="batch")
+    collect(CollectConfig(scenario=scenario, expert=expert, n_episodes=3, out=tmp_path / "d", progress=False))
+    demos = load_demonstrations(tmp_path / "d")
+    relabelled = score_rewards_of(demos, scenario)
+    for episode in np.unique(demos.episode_index):
+        rows = np.flatnonzero(demos.episode_index == episode)
+        venv = score_reward_vec_env(make_sb3_vec_env(scenario, 1), scenario)
+        venv.seed(int(demos.seeds[rows[0]]))
+        first = venv.reset()
+        np.testing.assert_array_equal(first[0], demos.observations[rows[0]])
+        live = []
+        for row in rows:
+            action_taken = demos.executed_actions[row]
+            _, reward, _, _ = venv.step(np.asarray([action_taken]))
+            live.append(float(reward[0]))
+        # Every frame but a truncated episode's last (no observation follows it in the dataset).
+        kept = len(rows) if demos.crashed[rows[-1]] else len(rows) - 1
+        np.testing.assert_allclose(live[:kept], relabelled[rows[:kept]], atol=1e-6)
+        assert all(0.0 <= r <= 1.0 for r in live) and max(live) > 0.5
