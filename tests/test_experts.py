@@ -96,6 +96,21 @@ def test_stuck_at_the_floor_the_rule_merges_behind_a_car_that_pulls_away():
     assert RuleExpert(3, ts, RuleConfig.brisk()).act(obs) == 4  # the 5 m floor of the usual margins: SLOWER
 
 
+def test_deciding_faster_than_a_lane_change_the_rule_waits_for_it_to_settle():
+    # The case above, the ego 0.8 m into its change towards lane 1 and heading 0.05 rad to the right.
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :7] = [1, 0, 0.8 / 20, 20 / 80, 0, np.cos(0.05), np.sin(0.05)]
+    obs[1, :6] = [1, 13 / 200, -0.8 / 20, -3 / 80, 0, 1]
+    obs[2, :6] = [1, 7 / 200, 3.2 / 20, 2 / 80, 0, 1]
+    ts = np.array([20.0, 25.0, 30.0])
+    assert RuleExpert(3, ts).act(obs) == 2  # at 1 Hz: LANE_RIGHT again, which highway-env reads as lane 2
+    assert RuleExpert(3, ts, decision_period_s=0.2).act(obs) == 1  # at 5 Hz: IDLE until the change settles
+    settled = obs.copy()
+    settled[0, 2], settled[0, 5], settled[0, 6] = 0, 1, 0
+    settled[1, 2], settled[2, 2] = 0, 4 / 20
+    assert RuleExpert(3, ts, decision_period_s=0.2).act(settled) == 2
+
+
 def test_kinematic_follower_check_accepts_a_follower_that_can_brake_in_time():
     obs = np.zeros((15, 9), dtype=np.float32)
     obs[0, :6] = [1, 0, 0, 20 / 80, 0, 1]  # lane 0 at 20 m/s

@@ -115,7 +115,7 @@ def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.ra
 
         config = expert_config(name, scenario)
         expert = (
-            RuleExpert(lanes, scenario.target_speeds, config)
+            RuleExpert(lanes, scenario.target_speeds, config, scenario.policy_dt_s)
             if name == "rule"
             else PursuitExpert(lanes, scenario.policy_dt_s, config)
         )
@@ -126,7 +126,7 @@ def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.ra
 
         return PlannerExpert(
             env,
-            RuleExpert(lanes, scenario.target_speeds, expert_config("rule", scenario)),
+            RuleExpert(lanes, scenario.target_speeds, expert_config("rule", scenario), scenario.policy_dt_s),
             expert_config(name, scenario),
         )
     if name == "vi":

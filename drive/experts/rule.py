@@ -10,12 +10,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from drive.envs import LANE_WIDTH_M
 from drive.experts.lane_choice import LaneChoiceConfig, choose_lane, lane_change_is_safe
 from drive.experts.scene import Scene, time_to_collision_s
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
 # A slowest set-point at or above this cannot follow highway-fast's traffic (about 20.5 m/s on average).
 BRISK_BELOW_MPS = 20.0
+# A lane change is under way while the ego is this far from its lane's centre, or heading this far off the road.
+SETTLED_OFFSET_M = 0.3
+SETTLED_HEADING_RAD = 0.02
 
 
 @dataclass(frozen=True)
@@ -102,15 +106,36 @@ class RuleConfig:
 class RuleExpert:
     """Meta-action driver (discrete actions) built on IDM and MOBIL; see the module docstring."""
 
-    def __init__(self, lanes_count: int, target_speeds_mps: np.ndarray, config: RuleConfig | None = None):
+    def __init__(
+        self,
+        lanes_count: int,
+        target_speeds_mps: np.ndarray,
+        config: RuleConfig | None = None,
+        decision_period_s: float = 1.0,
+    ):
         self.lanes_count = lanes_count
         self.target_speeds_mps = np.asarray(target_speeds_mps, dtype=float)
         self.floor_mps = float(self.target_speeds_mps.min())
         self.config = config or RuleConfig.for_set_points(self.target_speeds_mps)
+        # highway-env moves a lane change's target from the lane being driven to, so a driver without memory that
+        # decides again before a lane change is over asks for a second lane. Deciding faster than once a second,
+        # it waits for the first to settle: at 5 Hz in dense traffic, 15% collisions without it, 0.6% with it
+        # (docs/RESULTS.md). At highway-env's 1 Hz the rule keeps its tuned behaviour.
+        self.hold_lane_changes = decision_period_s < 1.0
+
+    def _changing_lane(self, scene: Scene) -> bool:
+        offset = abs(scene.y_m - scene.lane * LANE_WIDTH_M)
+        return offset > SETTLED_OFFSET_M or abs(scene.heading_rad) > SETTLED_HEADING_RAD
 
     def act(self, obs: np.ndarray) -> int:
         """One meta-action index for one (rows, features) kinematics observation."""
         scene = Scene.from_observation(obs, self.lanes_count)
+        action = self._decide(scene)
+        if action in (LANE_LEFT, LANE_RIGHT) and self.hold_lane_changes and self._changing_lane(scene):
+            return IDLE
+        return action
+
+    def _decide(self, scene: Scene) -> int:
         cfg = self.config
         v = scene.speed_mps
         leader = scene.leader(scene.lane)
