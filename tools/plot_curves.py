@@ -1,12 +1,13 @@
-"""Learning curves of fine-tuning runs: return and collision rate against environment steps.
+"""Learning curves of fine-tuning runs: return, collision rate and score against environment steps.
 
     python tools/plot_curves.py --run "PPO from DAgger=policies/highway-fast-ppo-ft" \
         --run "PPO from scratch=policies/highway-fast-ppo-scratch" --line "rule expert=22.70/1" \
         --line "BC=22.53/5" --out docs/finetune-curves.png
 
-Each run is LABEL=FOLDER with the curve.csv `drive finetune` writes; each line is LABEL=RETURN or
-LABEL=RETURN/COLLISION%, drawn horizontally on the return panel and, given a collision rate, on that one
-too (say where its figures were measured: runs evaluate on validation seeds).
+Each run is LABEL=FOLDER with the curve.csv `drive finetune` writes; each line is LABEL=RETURN,
+LABEL=RETURN/COLLISION% or LABEL=RETURN/COLLISION%/SCORE, drawn horizontally on the return panel and, given
+a collision rate or a score, on those too (say where its figures were measured: runs evaluate on validation
+seeds).
 """
 
 from __future__ import annotations
@@ -27,11 +28,14 @@ def main() -> None:
     )
     parser.add_argument("--run", action="append", required=True, help="LABEL=FOLDER holding curve.csv")
     parser.add_argument(
-        "--line", action="append", default=[], help="LABEL=RETURN[/COLLISION%%], a horizontal reference"
+        "--line",
+        action="append",
+        default=[],
+        help="LABEL=RETURN[/COLLISION%%[/SCORE]], a horizontal reference",
     )
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
-    figure, (returns, collisions) = plt.subplots(1, 2, figsize=(11, 3.6))
+    figure, (returns, collisions, scores) = plt.subplots(1, 3, figsize=(15, 3.6))
     for item in args.run:
         label, _, folder = item.partition("=")
         if not (Path(folder) / "curve.csv").is_file():
@@ -48,20 +52,22 @@ def main() -> None:
             alpha=0.15,
         )
         collisions.plot(steps, [100 * float(r["collision_rate"]) for r in rows], marker="o", label=label)
+        if rows and "score" in rows[0]:  # curves written before the score was evaluated have none
+            scores.plot(steps, [float(r["score"]) for r in rows], marker="o", label=label)
     for item in args.line:
         label, _, values = item.partition("=")
-        value, _, collision = values.partition("/")
         try:
-            float(value), float(collision or 0)
+            references = [float(v) for v in values.split("/")]
         except ValueError:
-            parser.error(f'--line {item!r}: write LABEL=RETURN or LABEL=RETURN/COLLISION%, e.g. "BC=22.53/5"')
-        returns.axhline(float(value), linestyle="--", linewidth=1, color="gray")
-        returns.annotate(label, (0, float(value)), fontsize=7, color="gray", va="bottom")
-        if collision:
-            collisions.axhline(float(collision), linestyle="--", linewidth=1, color="gray")
-            collisions.annotate(label, (0, float(collision)), fontsize=7, color="gray", va="bottom")
+            references = []
+        if not 1 <= len(references) <= 3:
+            parser.error(f'--line {item!r}: write LABEL=RETURN[/COLLISION%[/SCORE]], e.g. "BC=22.53/5/0.77"')
+        for axis, value in zip((returns, collisions, scores), references):
+            axis.axhline(value, linestyle="--", linewidth=1, color="gray")
+            axis.annotate(label, (0, value), fontsize=7, color="gray", va="bottom")
     returns.set(xlabel="environment steps", ylabel="return (evaluations during training)")
     collisions.set(xlabel="environment steps", ylabel="collision rate (%)")
+    scores.set(xlabel="environment steps", ylabel="highway score")
     returns.legend(fontsize=7)
     figure.tight_layout()
     figure.savefig(args.out, dpi=90)
