@@ -387,7 +387,13 @@ def test_html_report_renders_in_a_real_browser(report):
 
 
 @pytest.mark.parametrize(
-    "policy", ["policies/highway-fast-bc", "policies/highway-fast-dagger", "policies/highway-fast-ppo-ft"]
+    "policy",
+    [
+        "policies/highway-fast-bc",
+        "policies/highway-fast-dagger",
+        "policies/highway-fast-ppo-ft",
+        "policies/highway-fast-sac-ft",
+    ],
 )
 def test_reference_policies_evaluate_after_install(policy, tmp_path):
     root = Path(__file__).resolve().parents[1]
