@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from drive.envs import ScenarioConfig, make_env
-from drive.experts import check_expert_fits, make_expert
+from drive.experts import check_expert_fits, expert_settings, make_expert
 from drive.experts.lane_choice import LaneChoiceConfig, lane_change_is_safe
 from drive.experts.pursuit import ACCEL_RANGE_MPS2, STEER_RANGE_RAD
 from drive.experts.rule import RuleConfig, RuleExpert
@@ -109,6 +109,9 @@ def test_deciding_faster_than_a_lane_change_the_rule_waits_for_it_to_settle():
     settled[0, 2], settled[0, 5], settled[0, 6] = 0, 1, 0
     settled[1, 2], settled[2, 2] = 0, 4 / 20
     assert RuleExpert(3, ts, decision_period_s=0.2).act(settled) == 2
+    # Datasets and pipeline stages record it where it acts, and only there.
+    assert expert_settings("rule", ScenarioConfig(policy_frequency_hz=5))["hold_lane_changes"] is True
+    assert "hold_lane_changes" not in expert_settings("rule", ScenarioConfig())
 
 
 def test_kinematic_follower_check_accepts_a_follower_that_can_brake_in_time():

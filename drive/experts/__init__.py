@@ -99,6 +99,13 @@ def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | Non
     if config is None:
         return None
     settings = asdict(config)
+    if name == "rule":
+        from drive.experts.rule import holds_lane_changes
+
+        if holds_lane_changes(
+            scenario.policy_dt_s
+        ):  # recorded only where it acts, so 1 Hz records stay as they were
+            settings["hold_lane_changes"] = True
     if name == "planner":
         settings["rollout"] = expert_settings("rule", scenario)
     return json.loads(json.dumps(settings))

@@ -22,6 +22,16 @@ SETTLED_OFFSET_M = 0.3
 SETTLED_HEADING_RAD = 0.02
 
 
+def holds_lane_changes(decision_period_s: float) -> bool:
+    """Whether the rule lets a lane change settle before it asks for another.
+
+    highway-env moves a lane change's target from the lane being driven to, so a driver without memory that
+    decides again before a lane change is over asks for a second lane. Deciding faster than once a second, the
+    rule waits for the first to settle: at 5 Hz in dense traffic, 15% collisions without it, 0.6% with it
+    (docs/RESULTS.md). At highway-env's 1 Hz it keeps its tuned behaviour."""
+    return decision_period_s < 1.0
+
+
 @dataclass(frozen=True)
 class RuleConfig:
     """Thresholds of the rule driver. The defaults are the cautious set; `brisk()` the one for set-points
@@ -117,11 +127,7 @@ class RuleExpert:
         self.target_speeds_mps = np.asarray(target_speeds_mps, dtype=float)
         self.floor_mps = float(self.target_speeds_mps.min())
         self.config = config or RuleConfig.for_set_points(self.target_speeds_mps)
-        # highway-env moves a lane change's target from the lane being driven to, so a driver without memory that
-        # decides again before a lane change is over asks for a second lane. Deciding faster than once a second,
-        # it waits for the first to settle: at 5 Hz in dense traffic, 15% collisions without it, 0.6% with it
-        # (docs/RESULTS.md). At highway-env's 1 Hz the rule keeps its tuned behaviour.
-        self.hold_lane_changes = decision_period_s < 1.0
+        self.hold_lane_changes = holds_lane_changes(decision_period_s)
 
     def _changing_lane(self, scene: Scene) -> bool:
         offset = abs(scene.y_m - scene.lane * LANE_WIDTH_M)
