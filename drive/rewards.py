@@ -24,12 +24,13 @@ the same reward for the same decision.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 
 from drive.envs import LANE_WIDTH_M, ScenarioConfig
-from drive.experts.scene import OCCUPANCY_M, Scene
+from drive.experts.scene import OCCUPANCY_M, Scene, time_to_collision_s
 from drive.metrics import MetricsConfig
 
 if TYPE_CHECKING:
@@ -120,17 +121,12 @@ class ScoreReward:
         lanes = [k for k in range(self.lanes) if abs(scene.y_m - k * LANE_WIDTH_M) < OCCUPANCY_M] or [
             scene.lane
         ]
-        ttc = np.inf
-        for lane in lanes:
-            leader = scene.leader(lane)
-            if leader is None:
-                continue
-            if leader.gap_m <= 0.0:
-                return 0.0
-            closing = scene.speed_mps - leader.speed_mps
-            if closing > 0:
-                ttc = min(ttc, leader.gap_m / closing)
-        return ttc
+        leaders = [leader for lane in lanes if (leader := scene.leader(lane)) is not None]
+        if any(
+            leader.gap_m <= 0.0 for leader in leaders
+        ):  # touching counts as a collision now, closing or not
+            return 0.0
+        return min((time_to_collision_s(scene.speed_mps, leader) for leader in leaders), default=math.inf)
 
 
 def _wrap(angle: float) -> float:
