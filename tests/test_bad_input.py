@@ -322,6 +322,10 @@ def test_a_file_where_a_folder_belongs_and_a_folder_where_a_file_belongs(tmp_pat
         ("[collect]\nepisodes = 2\n[bc]\nn_epochs = 2.5", "[bc] n_epochs = 2.5 is not a whole number"),
         ("[collect]\nepisodes = -3", "episodes is -3"),
         ("[collect]\nepisodes = 2\n[ppo]\ngamma = 1.5", "gamma is 1.5"),
+        (
+            '[collect]\nepisodes = 2\n[ppo]\nreward = "fast"',
+            "[ppo] reward = 'fast' is not one of 'highway', 'score'",
+        ),
         ("[collect]\nepisodes = 2\n[scenario.x]\n", "unknown key x in [scenario]"),
     ],
 )
@@ -361,11 +365,30 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
         ),
         (["train", "dagger", "--init", tmp_path / "missing", "--out", tmp_path / "d", *TINY], "no policy at"),
         (["train", "dagger", "--init", data["dataset"], "--out", tmp_path / "d", *TINY], "no policy at"),
+        (
+            [
+                "finetune",
+                "ppo",
+                "--init",
+                data["policy"],
+                "--out",
+                tmp_path / "ft",
+                "--reward",
+                "score",
+                "--scenario",
+                "merge",
+            ],
+            "--reward score models the straight highway roads, not merge",
+        ),
     ]
     for command, message in cases:
         result = drive(*command)
         assert result.returncode == 2 and message in one_line(result), (command, result.stderr)
-    assert not (tmp_path / "new").exists() and not (tmp_path / "merged").exists()
+    assert (
+        not (tmp_path / "new").exists()
+        and not (tmp_path / "merged").exists()
+        and not (tmp_path / "ft").exists()
+    )
 
 
 def test_a_killed_bc_is_refused_without_resume_and_resumes_with_the_whole_log(data, tmp_path):
