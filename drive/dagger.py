@@ -210,6 +210,28 @@ def _dataset_spec(path: Path) -> DatasetSpec:
     )
 
 
+def _initial_demonstrations(config: DAggerConfig) -> Path:
+    """The dataset round 0 copies: --dataset, else the one the init policy's card names; checked against the
+    scenario."""
+    source = Path(config.dataset) if config.dataset else None
+    if source is None:
+        recorded = read_card(Path(config.init)).get("dataset", {}).get("path")
+        source = Path(recorded) if recorded else None
+    if source is None or not (source / "meta").is_dir():
+        if config.dataset:
+            raise DatasetError(f"--dataset {source} holds no dataset: give one that drive collect wrote")
+        raise DatasetError(
+            f"no initial demonstrations: the init policy's card names {source or 'none'}; pass --dataset"
+        )
+    scenario = ScenarioConfig.from_dict(read_metadata(source)["scenario"])
+    if scenario != config.scenario:
+        raise DatasetError(
+            f"{source} was recorded on other scenario settings than --scenario asks: "
+            f"{scenario.to_dict()} vs {config.scenario.to_dict()}"
+        )
+    return source
+
+
 def _start(config: DAggerConfig) -> tuple[Run, Path]:
     """Create or resume the run folder; returns the run and the aggregate dataset's path."""
     model_path(config.init)  # a one-line error now if --init holds no policy
@@ -227,20 +249,11 @@ def _start(config: DAggerConfig) -> tuple[Run, Path]:
         logger.info("resuming %s after round %d", run.out, run.state["completed_round"])
         recover(dataset)  # a commit of the round that the killed run was writing
         return run, dataset
-    source = Path(config.dataset) if config.dataset else None
-    if source is None:
-        recorded = read_card(Path(config.init)).get("dataset", {}).get("path")
-        source = Path(recorded) if recorded else None
-    if source is None or not (source / "meta").is_dir():
-        raise DatasetError(
-            f"no initial demonstrations: the init policy's card names {source or 'none'}; pass --dataset"
-        )
-    scenario = ScenarioConfig.from_dict(read_metadata(source)["scenario"])
-    if scenario != config.scenario:
-        raise DatasetError(
-            f"{source} was recorded on other scenario settings than --scenario asks: "
-            f"{scenario.to_dict()} vs {config.scenario.to_dict()}"
-        )
+    try:
+        source = _initial_demonstrations(config)
+    except DatasetError:
+        run.abandon()  # nothing of the run was written yet: a refused start leaves no state behind
+        raise
     # Round 0: the demonstrations, copied so the source stays untouched (replacing a copy that a run killed
     # before it recorded round 0 left).
     copy_tree(source, dataset)

@@ -256,6 +256,14 @@ class Run:
             self.state_file = self.out / self.state_file.name
         self.release()
 
+    def abandon(self) -> None:
+        """Undo the opening of a run that had not started, when an input it reads only then turns out wrong: the
+        state file goes, and the folder too if that empties it, so the refused command leaves nothing behind."""
+        self.state_file.unlink(missing_ok=True)
+        if self.work.is_dir() and not any(self.work.iterdir()):
+            self.work.rmdir()
+        self.release()
+
     def release(self) -> None:
         """Let another process write the folder (also done when the process ends)."""
         if self.lock is not None:

@@ -178,3 +178,16 @@ def test_dagger_rejects_a_reference_policy_as_expert(bc_policy, tmp_path):
         "train", "dagger", "--init", str(bc_policy), "--expert", "idle", "--out", str(tmp_path / "x"), rc=2
     )
     assert "not an expert" in result.stderr
+
+
+def test_a_dagger_start_without_demonstrations_writes_nothing_and_the_fixed_command_runs(bc_policy, tmp_path):
+    out = tmp_path / "dagger"
+    missing = str(tmp_path / "none")
+    result = run(
+        "train", "dagger", "--init", str(bc_policy), "--dataset", missing, *DAGGER, "--out", str(out), rc=2
+    )
+    assert "holds no dataset" in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()
+    demos = str(bc_policy.parent / "demos")
+    run("train", "dagger", "--init", str(bc_policy), "--dataset", demos, *DAGGER, "--out", str(out))
+    assert (out / "model.zip").is_file()
