@@ -116,6 +116,14 @@ class PipelineConfig:
             raise ValueError(f"{path}: {error}") from None
         return config
 
+    def dagger_settings(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """[dagger]'s own keys, and the fitting keys (FitConfig's) that override [bc]'s for DAgger's refits:
+        an aggregate ten times BC's dataset fits at a larger batch in the same time."""
+        from drive.bc import FitConfig
+
+        own = {k: v for k, v in self.dagger.items() if k not in FitConfig.__dataclass_fields__}
+        return own, {k: v for k, v in self.dagger.items() if k not in own}
+
     def stage_configs(self) -> list[Any]:
         """The configs of every stage, with placeholder paths: building them runs their checks."""
         from drive.bc import FitConfig
@@ -135,6 +143,7 @@ class PipelineConfig:
                 f'[ppo] init = {self.ppo["init"]!r}: use "bc" or "dagger", the policy PPO starts from'
             )
         here = Path(".")
+        dagger, dagger_fit = self.dagger_settings()
         configs = [
             CollectConfig(
                 scenario=scenario,
@@ -149,9 +158,9 @@ class PipelineConfig:
                 expert=teacher,
                 init=here,
                 out=here,
-                fit=FitConfig(seed=self.seed, **{"class_balance": CLASS_BALANCE, **self.bc}),
+                fit=FitConfig(seed=self.seed, **{"class_balance": CLASS_BALANCE, **self.bc, **dagger_fit}),
                 n_workers=self.workers,
-                **self.dagger,
+                **dagger,
             ),
             FinetuneConfig(algorithm="ppo", scenario=scenario, init=here, out=here, seed=self.seed, **ppo),
             EvalConfig(scenario=scenario, n_workers=self.workers, **self.eval),
@@ -259,7 +268,8 @@ def _section_keys() -> dict[str, set[str]]:
             "n_workers",
             "overwrite",
             "progress",
-        ),
+        )
+        | fields(FitConfig, "seed"),  # fitting keys: DAgger's own, over [bc]'s
         "ppo": tuning | {"init"},
         "continuous": {"enabled", "expert", "episodes", "action_noise"},
         "sac": tuning,
@@ -300,7 +310,7 @@ def _field_types() -> dict[str, dict[str, Any]]:
         "scenario": get_type_hints(ScenarioConfig),
         "collect": collect,
         "bc": hints[FitConfig],
-        "dagger": hints[DAggerConfig],
+        "dagger": {**hints[DAggerConfig], **hints[FitConfig]},
         "ppo": {**hints[FinetuneConfig], "init": str},
         "continuous": {**collect, "enabled": bool},
         "sac": hints[FinetuneConfig],
@@ -480,15 +490,16 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     teacher = config.collect.get("expert", "rule")
     collect_stage("collect", teacher, scenario, config.collect)
     bc = bc_stage("bc", "collect", "ppo")
+    dagger_settings, dagger_fit = config.dagger_settings()
     aggregation = DAggerConfig(
         scenario=scenario,
         expert=teacher,
         init=bc / "policy",
         out=runner.folder("dagger") / "policy",
-        fit=fit({"class_balance": CLASS_BALANCE, **config.bc}),
+        fit=fit({"class_balance": CLASS_BALANCE, **config.bc, **dagger_fit}),
         n_workers=workers,
         progress=progress,
-        **config.dagger,
+        **dagger_settings,
     )
     # The labeller's thresholds are part of the key: a retuned expert relabels.
     dagger = runner.stage(

@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from drive.bc import FitConfig
+from drive.dagger import CLASS_BALANCE, DAggerConfig
 from drive.dataset import read_metadata
 from drive.finetune import FinetuneConfig
+from drive.pipeline import PipelineConfig
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
 
@@ -269,6 +271,21 @@ def test_a_changed_setting_reruns_its_stage_and_those_downstream(pipeline, tmp_p
     stages = json.loads((run_dir / "pipeline.json").read_text())
     assert "eval-discrete" not in stages["skipped"] and "eval-continuous" not in stages["skipped"]
     assert {"collect", "bc", "dagger", "ppo-finetune", "sac-finetune"} <= set(stages["skipped"])
+
+
+def test_dagger_fitting_keys_override_bcs_for_the_refits_only(tmp_path):
+    path = tmp_path / "dagger.toml"
+    path.write_text(
+        TINY.replace("n_eval_episodes = 2\n", "n_eval_episodes = 2\nbatch_size = 256\npatience = 5\n", 1)
+    )
+    config = PipelineConfig.from_toml(path)
+    aggregation = next(c for c in config.stage_configs() if isinstance(c, DAggerConfig))
+    assert (aggregation.fit.batch_size, aggregation.fit.patience, aggregation.n_rounds) == (256, 5, 1)
+    assert aggregation.fit.class_balance == CLASS_BALANCE  # what [dagger] leaves is still [bc]'s or DAgger's
+    assert "batch_size" not in config.bc
+    path.write_text(TINY.replace("n_eval_episodes = 2\n", 'n_eval_episodes = 2\npatience = "5"\n', 1))
+    result = run(path, tmp_path / "run", rc=2)
+    assert "patience" in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
 
 def test_a_bad_config_is_one_line(tmp_path):
