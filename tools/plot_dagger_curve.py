@@ -42,11 +42,8 @@ def main() -> None:
         label, _, folder = item.partition("=")
         rounds = list(csv.DictReader((Path(folder) / "rounds.csv").open()))
         prefix = "" if len(args.run) == 1 else f"{label}:"
-        points = [
-            (int(r["dataset_frames"]), policies[f"{prefix}r{r['round']}"])
-            for r in rounds
-            if f"{prefix}r{r['round']}" in policies
-        ]
+        named = {f"{prefix}r{r['round']}": int(r["dataset_frames"]) for r in rounds}
+        points = [(frames, policies[name]) for name, frames in named.items() if name in policies]
         if not points:
             raise SystemExit(f"{args.report} holds none of {label}'s rounds (policies named like {prefix}r1)")
         frames = [f for f, _ in points]
