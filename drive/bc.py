@@ -13,6 +13,7 @@ import functools
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,6 +23,7 @@ import numpy as np
 from drive.dataset import DatasetError, Demonstrations, load_demonstrations, provenance_of
 from drive.demo_replay import margin_loss
 from drive.envs import ScenarioConfig, make_env
+from drive.experts.scene import AFFORDANCES, Scene
 from drive.policies import (
     ALGORITHMS,
     MODEL_FILE,
@@ -79,6 +81,10 @@ class FitConfig:
     """Epochs without a better validation loss before stopping; the best weights are kept."""
     augment: bool = True
     """Image observations only: random shifts of up to 4 pixels and brightness jitter."""
+    affordance_weight: float = 0.0
+    """Image observations only: weight of an auxiliary loss that teaches the image features to read each lane's
+    leader and follower gaps and closing speeds (`drive.experts.scene.AFFORDANCES`, from the kinematics view of
+    every frame); labels alone leave PilotNet on the majority action for tens of epochs (docs/RESULTS.md)."""
     seed: int = 0
     """Seed of the initial weights, the split, the shuffling and the augmentation."""
 
@@ -91,8 +97,8 @@ class FitConfig:
             raise ValueError(
                 f"class balance is {self.class_balance}: use a value from 0 (off) to 1 (fully balanced)"
             )
-        if self.ent_weight < 0 or self.l2_weight < 0:
-            raise ValueError("entropy and L2 weights must be >= 0")
+        if self.ent_weight < 0 or self.l2_weight < 0 or self.affordance_weight < 0:
+            raise ValueError("entropy, L2 and affordance weights must be >= 0")
         if self.learning_rate <= 0:
             raise ValueError(f"learning rate is {self.learning_rate}: use a positive value, e.g. 1e-3")
 
@@ -277,39 +283,101 @@ def _soft_nll_terms(
     return (targets * distribution.logits).sum(dim=1), distribution.entropy()
 
 
-def teacher_targets(demos: Demonstrations, scenario: ScenarioConfig, teacher: Path) -> np.ndarray:
-    """(N, actions) probabilities of the teacher's actions at every recorded frame, on the kinematics view of the
-    same world: each episode is replayed from its seed with its executed actions (the simulation is
-    deterministic, whatever the observation) and must give back its recorded rewards."""
-    import torch
-
-    if scenario.action != "discrete":
-        raise PolicyError("--teacher distils onto discrete actions: the dataset holds continuous ones")
-    kinematics = scenario.with_kinematics(sim="auto")
-    model = load_model(teacher)
-    env = make_env(kinematics)
+def _replayed_kinematics(
+    demos: Demonstrations, scenario: ScenarioConfig
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Each episode's frame indices and the kinematics observations at those frames: the episode is replayed from
+    its seed with its executed actions (the simulation is deterministic, whatever the observation) and must give
+    back its recorded rewards."""
+    env = make_env(scenario.with_kinematics(sim="auto"))
     try:
-        check_fits(model, env, str(teacher), "distil from a discrete kinematics policy of this scenario")
-        targets = np.empty((len(demos.actions), int(model.action_space.n)), dtype=np.float32)
-        policy = actor_network(model, "ppo")
         for episode in np.unique(demos.episode_index):
             frames = np.flatnonzero(demos.episode_index == episode)
             obs, _ = env.reset(seed=int(demos.seeds[frames[0]]))
             views = []
             for t in frames:
                 views.append(obs)
-                obs, reward, *_ = env.step(int(demos.executed_actions[t]))
+                action = demos.executed_actions[t]
+                obs, reward, *_ = env.step(int(action) if action.ndim == 0 else action)
                 if not np.isclose(float(reward), float(demos.rewards[t]), rtol=1e-5, atol=1e-6):
                     raise DatasetError(
                         f"episode {episode} (seed {demos.seeds[t]}) does not replay as recorded at frame {t}: "
                         "the dataset's scenario settings are not those it was collected with"
                     )
-            with torch.no_grad():
-                batch = torch.as_tensor(np.stack(views), device=model.device)
-                targets[frames] = policy.get_distribution(batch).distribution.probs.cpu().numpy()
+            yield frames, np.stack(views)
     finally:
         env.close()
+
+
+def teacher_targets(demos: Demonstrations, scenario: ScenarioConfig, teacher: Path) -> np.ndarray:
+    """(N, actions) probabilities of the teacher's actions at every recorded frame, on the kinematics view of the
+    same world."""
+    import torch
+
+    if scenario.action != "discrete":
+        raise PolicyError("--teacher distils onto discrete actions: the dataset holds continuous ones")
+    model = load_model(teacher)
+    env = make_env(scenario.with_kinematics(sim="auto"))
+    try:
+        check_fits(model, env, str(teacher), "distil from a discrete kinematics policy of this scenario")
+    finally:
+        env.close()
+    targets = np.empty((len(demos.actions), int(model.action_space.n)), dtype=np.float32)
+    policy = actor_network(model, "ppo")
+    for frames, views in _replayed_kinematics(demos, scenario):
+        with torch.no_grad():
+            batch = torch.as_tensor(views, device=model.device)
+            targets[frames] = policy.get_distribution(batch).distribution.probs.cpu().numpy()
     return targets
+
+
+def affordance_targets(demos: Demonstrations, scenario: ScenarioConfig) -> np.ndarray:
+    """(N, len(AFFORDANCES)) what the kinematics view of each recorded frame says of the lanes around the ego."""
+    lanes = scenario.effective_lanes_count
+    targets = np.empty((len(demos.actions), len(AFFORDANCES)), dtype=np.float32)
+    for frames, views in _replayed_kinematics(demos, scenario):
+        targets[frames] = [Scene.from_observation(view, lanes).affordances() for view in views]
+    return targets
+
+
+def fit_affordances(demos: Demonstrations, scenario: ScenarioConfig, fit: FitConfig) -> np.ndarray | None:
+    """The affordance targets `fit` asks for, or None; PolicyError where the observation is no image."""
+    if not fit.affordance_weight:
+        return None
+    if scenario.observation != "image":
+        raise PolicyError(
+            "--affordance-weight teaches image features to read the lanes, and this dataset holds kinematics, "
+            "which state them already: drop --affordance-weight"
+        )
+    return affordance_targets(demos, scenario)
+
+
+class _AffordanceHead:
+    """A linear read-out of the affordances from the features the policy's extractor computed in the same forward
+    pass (a hook keeps them), trained beside the policy and not part of it: the saved policy is SB3's own."""
+
+    def __init__(self, network: Any, targets: np.ndarray, train_idx: np.ndarray) -> None:
+        import torch
+
+        extractor = network.features_extractor
+        self.linear = torch.nn.Linear(extractor.features_dim, targets.shape[1]).to(network.device)
+        self.targets = torch.as_tensor(targets)
+        # Each affordance weighs alike, whatever its spread on the training frames.
+        self.variance = self.targets[train_idx].var(dim=0).clamp_min(1e-3)
+        self._features: torch.Tensor | None = None
+        self._hook = extractor.register_forward_hook(self._keep)
+
+    def _keep(self, module: Any, inputs: Any, output: torch.Tensor) -> None:
+        self._features = output
+
+    def squared_errors(self, batch: np.ndarray) -> torch.Tensor:
+        """(batch, affordances) squared errors of the last forward pass, each divided by its training variance."""
+        assert self._features is not None, "the policy has not seen this batch"
+        target = self.targets[batch].to(self._features.device)
+        return (self.linear(self._features) - target) ** 2 / self.variance.to(target.device)
+
+    def close(self) -> None:
+        self._hook.remove()
 
 
 def _deterministic_actions(model: Any, algorithm: Algorithm, obs: torch.Tensor) -> torch.Tensor:
@@ -342,6 +410,7 @@ def fit_policy(
     checkpoint: Path | None = None,
     progress: bool = True,
     targets: np.ndarray | None = None,
+    affordances: np.ndarray | None = None,
 ) -> FitResult:
     """Fit the model's policy to the actions by maximum likelihood, with early stopping on held-out episodes.
 
@@ -353,6 +422,8 @@ def fit_policy(
         checkpoint: file to save after every epoch and to resume from, if it exists.
         targets: (N, actions) action distributions to fit instead of the labels (distillation, discrete actions);
             accuracy is still measured against `actions`.
+        affordances: (N, len(AFFORDANCES)) from `affordance_targets`, for `config.affordance_weight`; the
+            validation figures then include how much of their variance the features explain (R^2).
     """
     import torch
 
@@ -361,7 +432,13 @@ def fit_policy(
     torch.manual_seed(config.seed)
     train_idx, val_idx = _split(episode_index, config.val_fraction, rng)
     network = actor_network(model, algorithm)
-    optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
+    head = (
+        _AffordanceHead(network, affordances, train_idx)
+        if affordances is not None and config.affordance_weight > 0
+        else None
+    )
+    trained = list(network.parameters()) + ([] if head is None else list(head.linear.parameters()))
+    optimizer = torch.optim.Adam(trained, lr=config.learning_rate)
     image = observations.dtype == np.uint8
     device = model.device  # the data stays on the CPU; each batch goes to the model's device
     obs_all = torch.as_tensor(observations)
@@ -388,6 +465,8 @@ def fit_policy(
     if checkpoint is not None and checkpoint.is_file():
         saved = torch.load(checkpoint, weights_only=False, map_location=device)
         network.load_state_dict(saved["network"])
+        if head is not None:
+            head.linear.load_state_dict(saved["affordance_head"])
         optimizer.load_state_dict(saved["optimizer"])
         state = saved["state"]
         logger.info("resuming from epoch %d (%s)", state["epoch"], checkpoint)
@@ -400,6 +479,7 @@ def fit_policy(
     def evaluate(indices: np.ndarray) -> dict[str, float]:
         network.eval()
         totals = {"loss": 0.0, "nll": 0.0, "correct": 0.0, "sq_error": 0.0}
+        affordance_error = torch.zeros(len(AFFORDANCES))
         with torch.no_grad():
             for start in range(0, len(indices), chunk):
                 batch = indices[start : start + chunk]
@@ -409,6 +489,8 @@ def fit_policy(
                     sample_weight[batch].to(device),
                 )
                 log_prob, entropy = likelihood_terms(batch, obs)
+                if head is not None:
+                    affordance_error = affordance_error + head.squared_errors(batch).sum(dim=0)
                 totals["nll"] += float(-log_prob.sum())
                 totals["loss"] += float((-log_prob * weight - config.ent_weight * entropy).sum())
                 predicted = _deterministic_actions(model, algorithm, obs)
@@ -422,6 +504,9 @@ def fit_policy(
         out["accuracy" if discrete else "action_mse"] = (
             totals["correct"] if discrete else totals["sq_error"]
         ) / n
+        if head is not None:  # errors are in units of the training variance; R^2 against these frames' own
+            spread = head.targets[indices].var(dim=0).clamp_min(1e-6) / head.variance
+            out["affordance_r2"] = float((1.0 - affordance_error / n / spread).mean())
         return out
 
     bar = Progress(
@@ -447,6 +532,8 @@ def fit_policy(
             obs, weight = obs.to(device), sample_weight[batch].to(device)
             log_prob, entropy = likelihood_terms(batch, obs, for_training=True)
             loss = -(log_prob * weight).mean() - config.ent_weight * entropy.mean()
+            if head is not None:
+                loss = loss + config.affordance_weight * head.squared_errors(batch).mean()
             if config.l2_weight:
                 loss = loss + config.l2_weight * sum((p**2).sum() for p in network.parameters())
             if not torch.isfinite(loss):
@@ -484,11 +571,14 @@ def fit_policy(
         if checkpoint is not None:
             saved = {
                 "network": network.state_dict(),
+                **({} if head is None else {"affordance_head": head.linear.state_dict()}),
                 "optimizer": optimizer.state_dict(),
                 "state": {**state, "seconds": elapsed},
             }
             write_atomically(checkpoint, functools.partial(_save_checkpoint, saved))
     bar.close()
+    if head is not None:
+        head.close()
     seconds = state["seconds"] + time.perf_counter() - start
     load_actor(model, algorithm, state["best"])  # its target network too, where it has one
     best = state["history"][state["best_epoch"] - 1]
@@ -521,6 +611,7 @@ def train_bc(config: BCConfig) -> BCResult:
     try:
         check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))
         targets = None if config.teacher is None else teacher_targets(demos, scenario, Path(config.teacher))
+        affordances = fit_affordances(demos, scenario, config.fit)
         run = open_run(
             config.out,
             "bc",
@@ -553,6 +644,7 @@ def train_bc(config: BCConfig) -> BCResult:
             checkpoint=checkpoint,
             progress=config.progress,
             targets=targets,
+            affordances=affordances,
         )
     finally:
         env.close()

@@ -369,6 +369,7 @@ def _add_fit_options(parser: argparse.ArgumentParser, class_balance: float | Non
     _option(group, "--val-fraction", FitConfig, "val_fraction")
     _option(group, "--patience", FitConfig, "patience")
     group.add_argument("--no-augment", action="store_true", help="turn off image augmentation")
+    _option(group, "--affordance-weight", FitConfig, "affordance_weight")
     _option(group, "--seed", FitConfig, "seed")
 
 
@@ -385,6 +386,7 @@ def _fit_from_args(args: argparse.Namespace):
         val_fraction=args.val_fraction,
         patience=args.patience,
         augment=not args.no_augment,
+        affordance_weight=args.affordance_weight,
         seed=args.seed,
     )
 

@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from drive.bc import FitConfig, check_demonstrations, fit_policy
+from drive.bc import FitConfig, check_demonstrations, fit_affordances, fit_policy
 from drive.dataset import (
     DatasetError,
     DatasetSpec,
@@ -125,6 +125,11 @@ class DAggerConfig:
                 )
         if not 0.0 <= self.beta_value <= 1.0:
             raise ValueError(f"beta value is {self.beta_value}: use a probability in [0, 1]")
+        if self.fit.affordance_weight and self.scenario.observation != "image":
+            raise ValueError(
+                "--affordance-weight teaches image features to read the lanes, and kinematics state them already: "
+                "drop it, or pass --observation image"
+            )
         check_device(self.device)
 
     def identity(self) -> dict[str, Any]:
@@ -329,6 +334,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             sb3_logger=sb3_logger,
             log_prefix=f"dagger/round_{round_number}",
             progress=False,
+            affordances=fit_affordances(demos, config.scenario, config.fit),
         )
         round_dir = out / "rounds" / f"round-{round_number}"
         card = model_card(

@@ -1,5 +1,6 @@
 """Behavioural cloning: SB3 policies that PPO.load / SAC.load open, determinism, resume, bad input."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -455,6 +456,63 @@ def test_distillation_targets_are_the_teachers_view_of_the_same_world(tmp_path):
                                progress=False))  # fmt: skip
     card = json.loads((result.out / "model_card.json").read_text())
     assert card["dataset"]["teacher"] == str(teacher) and card["network"] == "pilotnet"
+
+
+def test_affordances_are_what_the_kinematics_of_the_same_world_say(tmp_path):
+    """An image dataset's affordance targets are the Scene's affordances of the frames a kinematics dataset of the
+    same seeds holds; a fit with them reports how well the image features read them, and resumes with its head."""
+    from drive.bc import affordance_targets
+    from drive.experts.scene import AFFORDANCES, Scene
+
+    tiny = ScenarioConfig(name="highway-fast", duration_s=6)
+    kinematics = load_demonstrations(_dataset(tmp_path, "kin", tiny, "rule", n=3))
+    image_path = _dataset(
+        tmp_path, "img", tiny.replace(observation="image", image_size_px=(96, 64)), "rule", n=3
+    )
+    images = load_demonstrations(image_path)
+    targets = affordance_targets(images, ScenarioConfig.from_dict(images.metadata["scenario"]))
+    lanes = tiny.effective_lanes_count
+    expected = np.stack([Scene.from_observation(obs, lanes).affordances() for obs in kinematics.observations])
+    assert targets.shape == (len(images.actions), len(AFFORDANCES))
+    np.testing.assert_allclose(targets, expected, rtol=1e-6)
+    assert np.ptp(targets, axis=0)[:12].max() > 0.1  # the traffic moves in these episodes
+
+    fit = FitConfig(n_epochs=2, batch_size=32, patience=2, affordance_weight=1.0)
+    result = train_bc(BCConfig(dataset=image_path, out=tmp_path / "bc", fit=fit, progress=False))
+    assert all(np.isfinite(row["val_affordance_r2"]) for row in result.fit.history)
+    card = json.loads((result.out / "model_card.json").read_text())
+    assert card["training"]["affordance_weight"] == 1.0
+    model, _ = _weights(result.out)  # a plain SB3 policy: the read-out head is not part of it
+    assert not any(hook for module in model.policy.modules() for hook in module._forward_hooks.values())
+
+    # Killed after its first epoch and resumed: the same weights as one uninterrupted run.
+    from stable_baselines3.common.logger import Logger
+
+    scenario = ScenarioConfig.from_dict(images.metadata["scenario"])
+    env = make_env(scenario)
+
+    def fitted(n_epochs: int, checkpoint: Path | None):
+        model = new_model(scenario, "ppo", env, seed=0)
+        fit_policy(model, "ppo", images.observations, images.actions, images.episode_index,
+                   dataclasses.replace(fit, n_epochs=n_epochs), sb3_logger=Logger(None, []), checkpoint=checkpoint,
+                   progress=False, affordances=targets)  # fmt: skip
+        return model.policy.state_dict()
+
+    straight = fitted(2, None)
+    fitted(1, tmp_path / "ckpt.pt")
+    resumed = fitted(2, tmp_path / "ckpt.pt")
+    assert all(torch.equal(straight[k], resumed[k]) for k in straight)
+
+
+def test_affordances_are_refused_on_kinematics(datasets, tmp_path):
+    out = tmp_path / "bc"
+    done = subprocess.run(
+        [sys.executable, "-m", "drive", "train", "bc", "--dataset", str(datasets["discrete"]), "--out", str(out),
+         "--affordance-weight", "1", "--no-progress"],
+        capture_output=True, text=True, env=ENV,
+    )  # fmt: skip
+    assert done.returncode != 0 and "drop --affordance-weight" in done.stderr
+    assert "Traceback" not in done.stderr and not out.exists()
 
 
 def test_distillation_refuses_what_it_cannot_replay(datasets, tmp_path):

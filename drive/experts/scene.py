@@ -19,6 +19,17 @@ _COL = {name: i for i, name in enumerate(KINEMATICS_FEATURES)}
 # less a margin: a car straddling a lane line blocks both lanes.
 OCCUPANCY_M = 0.5 * LANE_WIDTH_M + 0.8
 
+# The scene as a fixed vector of what decides a lane's use, DeepDriving's "affordances" (Chen et al. 2015): for
+# the lane left of the ego, its own and the one right of it, the gap to the leader and follower and how fast each
+# closes in, then whether the lanes beside exist. Gaps are clipped where the rule stops looking, and every value
+# is scaled to about [-1, 1], so an image network can be taught to read them (drive train bc --affordance-weight).
+AFFORDANCES: tuple[str, ...] = tuple(
+    f"{lane}_{what}"
+    for lane in ("left", "own", "right")
+    for what in ("leader_gap", "leader_closing", "follower_gap", "follower_closing")
+) + ("left_lane", "right_lane")
+_LEADER_GAP_M, _FOLLOWER_GAP_M, _CLOSING_MPS = 80.0, 30.0, 10.0
+
 
 def _decode(column: np.ndarray, feature: str) -> np.ndarray:
     lo, hi = KINEMATICS_RANGES[feature]
@@ -126,6 +137,22 @@ class Scene:
             return None
         i = int(np.argmax(np.where(mask, self.others[:, 0], -np.inf)))
         return Neighbour(max(-self.others[i, 0] - VEHICLE_LENGTH_M, 0.0), float(self.others[i, 2]))
+
+    def affordances(self) -> np.ndarray:
+        """(len(AFFORDANCES),) float32: an absent leader or follower reads as the largest gap, closing at 0."""
+        values = []
+        for lane in (self.lane - 1, self.lane, self.lane + 1):
+            exists = 0 <= lane < self.lanes_count
+            leader = self.leader(lane) if exists else None
+            follower = self.follower(lane) if exists else None
+            values += [
+                min(leader.gap_m, _LEADER_GAP_M) / _LEADER_GAP_M if leader else 1.0,
+                (self.speed_mps - leader.speed_mps) / _CLOSING_MPS if leader else 0.0,
+                min(follower.gap_m, _FOLLOWER_GAP_M) / _FOLLOWER_GAP_M if follower else 1.0,
+                (follower.speed_mps - self.speed_mps) / _CLOSING_MPS if follower else 0.0,
+            ]
+        values += [float(self.lane > 0), float(self.lane < self.lanes_count - 1)]
+        return np.asarray(values, dtype=np.float32)
 
 
 def idm_acceleration(
