@@ -221,25 +221,34 @@ def _add_engine_options(parser: argparse.ArgumentParser) -> None:
     _option(group, "--ray-address", CollectConfig, "ray_address")
 
 
-def _camera_from_args(
+def _trained_settings_from_args(
     args: argparse.Namespace, policies: tuple[str, ...], observation: str
 ) -> dict[str, Any]:
-    """The image settings given; on images, the others those of the first image policy in `policies` (or the
-    defaults)."""
-    from drive.policies import policy_camera
+    """The decision rate, set-points and image settings given; those left unset are the policies' own (the first
+    policy's decision settings, on images the first image policy's camera), or the defaults."""
+    from drive.policies import policy_settings
 
-    camera = policy_camera(list(policies)) if observation == "image" else {}
+    settings = policy_settings(list(policies), observation)
+    if args.target_speeds_mps:
+        try:
+            settings["target_speeds_mps"] = tuple(float(s) for s in args.target_speeds_mps.split(","))
+        except ValueError:
+            raise ValueError(
+                f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers"
+            ) from None
+    if args.policy_frequency_hz is not None:
+        settings["policy_frequency_hz"] = args.policy_frequency_hz
     if args.image_size_px:
         width, _, height = args.image_size_px.partition("x")
         if not (width.isdigit() and height.isdigit()):
             raise ValueError(
                 f"--image-size {args.image_size_px!r} is not WIDTHxHEIGHT in pixels, e.g. 192x64"
             )
-        camera["image_size_px"] = (int(width), int(height))
+        settings["image_size_px"] = (int(width), int(height))
     for name in ("image_px_per_m", "image_ego_x", "image_stack"):
         if getattr(args, name) is not None:
-            camera[name] = getattr(args, name)
-    return camera
+            settings[name] = getattr(args, name)
+    return settings
 
 
 def _scenario_from_args(
@@ -250,16 +259,8 @@ def _scenario_from_args(
     policies: tuple[str, ...] = (),
 ) -> ScenarioConfig:
     """The scenario the options name; `drivers` (experts or policy paths) who read highway-env's simulator
-    get the exact core when the user left the core to drive; image settings left unset are those of the
-    first image policy in `policies`."""
-    speeds = None
-    if args.target_speeds_mps:
-        try:
-            speeds = tuple(float(s) for s in args.target_speeds_mps.split(","))
-        except ValueError:
-            raise ValueError(
-                f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers"
-            ) from None
+    get the exact core when the user left the core to drive; decision and image settings left unset are those
+    of `policies` (`_trained_settings_from_args`)."""
     observation = args.observation or default_observation
     return ScenarioConfig(
         name=args.scenario,
@@ -270,11 +271,9 @@ def _scenario_from_args(
         vehicles_density=args.vehicles_density,
         lanes_count=args.lanes_count,
         duration_s=args.duration_s,
-        policy_frequency_hz=args.policy_frequency_hz,
         simulation_frequency_hz=args.simulation_frequency_hz,
-        target_speeds_mps=speeds,
         sim="fast" if args.sim == "auto" and _reads_simulator(drivers) else args.sim,
-        **_camera_from_args(args, policies, observation),
+        **_trained_settings_from_args(args, policies, observation),
     )
 
 

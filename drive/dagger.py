@@ -35,6 +35,7 @@ from drive.policies import (
     PolicySource,
     check_device,
     check_fits,
+    check_trained_settings,
     copy_policy,
     load_model,
     make_sb3_logger,
@@ -240,6 +241,17 @@ def _initial_demonstrations(config: DAggerConfig) -> Path:
 def _start(config: DAggerConfig) -> tuple[Run, Path]:
     """Create or resume the run folder; returns the run and the aggregate dataset's path."""
     model_path(config.init)  # a one-line error now if --init holds no policy
+    env = make_env(config.scenario)
+    try:  # before the run folder exists: a refused start leaves nothing behind
+        check_fits(
+            load_model(Path(config.init)),
+            env,
+            str(config.init),
+            "start from a policy trained on this scenario",
+        )
+        check_trained_settings(Path(config.init), config.scenario)
+    finally:
+        env.close()
     inputs = (Path(config.init), *([Path(config.dataset)] if config.dataset else []))
     run = open_run(
         config.out,
@@ -274,16 +286,6 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
     discrete = config.scenario.action == "discrete"
     init_card = read_card(Path(config.init))
     algorithm = init_card.get("algorithm", "ppo")
-    env = make_env(config.scenario)
-    try:
-        check_fits(
-            load_model(Path(config.init)),
-            env,
-            str(config.init),
-            "start from a policy trained on this scenario",
-        )
-    finally:
-        env.close()
     sb3_logger = make_sb3_logger(out / "logs")
     spec = _dataset_spec(dataset)
     bar = Progress(

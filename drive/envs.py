@@ -69,6 +69,8 @@ CONTINUOUS_POLICY_FREQUENCY_HZ = 5
 # at 0.3 of the width, 4 frames stacked.
 _LEGACY_CAMERA = {"image_size_px": (128, 64), "image_px_per_m": 1.75, "image_ego_x": 0.3, "image_stack": 4}
 CAMERA_FIELDS = tuple(_LEGACY_CAMERA)  # the ScenarioConfig fields of the image observation
+# The fields an action means something only under: how long it holds, and the set-points meta-actions step through.
+DECISION_FIELDS = ("policy_frequency_hz", "target_speeds_mps")
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 
 import drive
-from drive.envs import ScenarioConfig
+from drive.envs import CAMERA_FIELDS, ScenarioConfig
 from drive.metrics import (
     HIGHER_IS_BETTER,
     MetricsConfig,
@@ -31,7 +31,7 @@ from drive.metrics import (
     summarize_report,
     time_to_collision,
 )
-from drive.policies import Device, PolicySource, check_device, policy_camera, read_card, resolve_device
+from drive.policies import Device, PolicySource, check_device, read_card, resolve_device, trained_settings
 from drive.report import write_report
 from drive.rollout import LOCKSTEP_ENVS, Backend, Episode, ExpertSource, run_episodes
 from drive.runs import (
@@ -264,7 +264,8 @@ def scenario_for(scenario: ScenarioConfig, spec: str) -> ScenarioConfig:
         return scenario
     if observation == "kinematics":
         return scenario.with_kinematics(sim="auto")
-    return scenario.replace(observation="image", sim="auto", **policy_camera([spec]))
+    camera = {k: v for k, v in trained_settings(Path(source.path)).items() if k in CAMERA_FIELDS}
+    return scenario.replace(observation="image", sim="auto", **camera)
 
 
 def _evaluate_part(

@@ -46,6 +46,7 @@ from drive.policies import (
     check_algorithm_fits,
     check_device,
     check_fits,
+    check_trained_settings,
     copy_policy,
     load_actor,
     load_model,
@@ -566,6 +567,7 @@ def _check_init(config: FinetuneConfig, pretrained: Any, env: Any) -> None:
             f"{config.algorithm.upper()} on {env.action_space}: train BC --for {config.algorithm}"
         )
     check_fits(pretrained, env, str(config.init), "fine-tune it on the scenario it was trained for")
+    check_trained_settings(config.init, config.scenario)
 
 
 def _demonstrations(

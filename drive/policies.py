@@ -21,7 +21,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from drive.envs import CAMERA_FIELDS, ActionKind, ObservationKind, ScenarioConfig
+from drive.envs import CAMERA_FIELDS, DECISION_FIELDS, ActionKind, ObservationKind, ScenarioConfig
 from drive.rollout import ExpertSource
 from drive.runs import install, provenance, read_json, write_atomically, write_json
 from drive.seeding import global_generators_kept
@@ -602,39 +602,66 @@ def check_fits(
             )
 
 
-def _card_camera(path: Path) -> dict[str, Any] | None:
-    """The camera settings an image policy's model card records, or None for any other policy."""
+def _trained_scenario(path: Path) -> ScenarioConfig | None:
+    """The scenario a policy's model card records it was trained in, or None where the card records none."""
     recorded = read_card(path).get("scenario")
-    if not recorded or recorded.get("observation") != "image":
+    if not recorded:
         return None
-    trained = ScenarioConfig.from_dict({**recorded, "sim": "fast"})  # older cards: the camera of their time
-    return {k: getattr(trained, k) for k in CAMERA_FIELDS}
+    return ScenarioConfig.from_dict({**recorded, "sim": "fast"})  # older cards: the camera of their time
 
 
-def check_camera(path: Path, scenario: ScenarioConfig) -> None:
-    """Raise PolicyError when an image policy would see through another camera than it was trained with (the
-    frames keep their shape, so the spaces alone do not tell)."""
-    trained = _card_camera(path)
-    if trained is None or scenario.observation != "image":
+def trained_settings(path: Path) -> dict[str, Any]:
+    """The settings a policy's actions and inputs mean something only under, as its card records them: the
+    decision rate and the meta-actions' set-points, and an image policy's camera ({} without a card)."""
+    trained = _trained_scenario(path)
+    if trained is None:
+        return {}
+    fields = DECISION_FIELDS + (CAMERA_FIELDS if trained.observation == "image" else ())
+    return {k: getattr(trained, k) for k in fields}
+
+
+def check_trained_settings(path: Path, scenario: ScenarioConfig) -> None:
+    """Raise PolicyError when a policy would drive under other settings than it was trained with: another camera,
+    decision rate or set-points keep the spaces' shapes, so the spaces alone do not tell."""
+    trained = _trained_scenario(path)
+    if trained is None:
         return
-    differs = [k for k in CAMERA_FIELDS if trained[k] != getattr(scenario, k)]
-    if differs:
-        settings = ", ".join(f"{k} {trained[k]} (here {getattr(scenario, k)})" for k in differs)
-        raise PolicyError(f"{path} was trained with {settings}: leave the --image-* options to the policy")
+    if trained.observation == "image" and scenario.observation == "image":
+        differs = [k for k in CAMERA_FIELDS if getattr(trained, k) != getattr(scenario, k)]
+        if differs:
+            settings = ", ".join(f"{k} {getattr(trained, k)} (here {getattr(scenario, k)})" for k in differs)
+            raise PolicyError(
+                f"{path} was trained with {settings}: leave the --image-* options to the policy"
+            )
+    rate, here = trained.effective_policy_frequency_hz, scenario.effective_policy_frequency_hz
+    if rate != here:
+        raise PolicyError(
+            f"{path} was trained deciding {rate} times a second (here {here}): leave --policy-frequency to the policy"
+        )
+    if trained.action == scenario.action == "discrete" and not np.array_equal(
+        trained.target_speeds, scenario.target_speeds
+    ):
+        speeds = lambda s: ",".join(f"{v:g}" for v in s.target_speeds)  # noqa: E731
+        raise PolicyError(
+            f"{path} was trained with set-points {speeds(trained)} m/s (here {speeds(scenario)}): leave "
+            "--target-speeds to the policy"
+        )
 
 
-def policy_camera(specs: list[str]) -> dict[str, Any]:
-    """The camera settings of the first image policy among `specs` ({} if none): the default of commands on it."""
+def policy_settings(specs: list[str], observation: str) -> dict[str, Any]:
+    """The defaults of a command on these policies: the decision rate and set-points of the first policy with a
+    model card, and on images the camera of the first image policy ({} if none)."""
     from drive.experts import EXPERTS
 
+    settings: dict[str, Any] = {}
     for spec in specs:
         path = spec.split("=", 1)[-1]
         if path in EXPERTS or not Path(path).exists():
             continue
-        camera = _card_camera(Path(path))
-        if camera is not None:
-            return camera
-    return {}
+        for key, value in trained_settings(Path(path)).items():
+            if key in DECISION_FIELDS or observation == "image":
+                settings.setdefault(key, value)
+    return settings
 
 
 def policy_kinds(specs: list[str], algorithm: str | None = None) -> tuple[ActionKind, ObservationKind]:
@@ -697,7 +724,7 @@ class PolicySource:
             from drive.experts import EXPERTS
 
             raise PolicyError(f"{self.path} is neither an expert ({', '.join(EXPERTS)}) nor a policy path")
-        check_camera(Path(self.path), scenario)
+        check_trained_settings(Path(self.path), scenario)
         env = make_env(scenario)
         try:
             check_fits(load_model(Path(self.path)), env, self.path)

@@ -452,3 +452,26 @@ def test_an_image_policy_keeps_its_camera(image_policy, tmp_path):
                  check_rc=2)  # fmt: skip
     assert "image_size_px (160, 64) (here (128, 64))" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_policy_keeps_its_decision_rate_and_set_points(tmp_path):
+    """A policy trained deciding 5 times a second with its own set-points is evaluated so by default: the
+    command takes them from its card, and other ones are a one-line error."""
+    from drive.envs import ScenarioConfig, make_env
+    from drive.policies import model_card, new_model, save_policy
+
+    scenario = ScenarioConfig(policy_frequency_hz=5, target_speeds_mps=(10.0, 20.0, 30.0))
+    model = new_model(scenario, "ppo", make_env(scenario), seed=0)
+    policy = tmp_path / "five-hz"
+    save_policy(model, policy, model_card("bc", model, scenario, "ppo", "mlp"))
+    run("eval", "--policy", "rule", "--policy", str(policy), "--episodes", "1", "--duration", "2", "--videos", "0",
+        "--no-progress", "--out", str(tmp_path / "r"))  # fmt: skip
+    recorded = json.loads((tmp_path / "r" / "summary.json").read_text())["scenario_config"]
+    assert recorded["policy_frequency"] == 5 and recorded["action"]["target_speeds"] == [10.0, 20.0, 30.0]
+    for flags, expected in (
+        (("--policy-frequency", "1"), "trained deciding 5 times a second (here 1)"),
+        (("--target-speeds", "20,25,30"), "set-points 10,20,30 m/s (here 20,25,30)"),
+    ):
+        result = run("eval", "--policy", str(policy), *flags, "--out", str(tmp_path / "s"), check_rc=2)
+        assert expected in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()
