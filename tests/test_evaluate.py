@@ -393,6 +393,7 @@ def test_html_report_renders_in_a_real_browser(report):
         "policies/highway-fast-dagger",
         "policies/highway-fast-ppo-ft",
         "policies/highway-fast-sac-ft",
+        "policies/highway-fast-image-dagger",
     ],
 )
 def test_reference_policies_evaluate_after_install(policy, tmp_path):
@@ -475,3 +476,32 @@ def test_a_policy_keeps_its_decision_rate_and_set_points(tmp_path):
         result = run("eval", "--policy", str(policy), *flags, "--out", str(tmp_path / "s"), check_rc=2)
         assert expected in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "s").exists()
+
+
+def test_the_reference_image_policy_has_not_collapsed_onto_one_action(tmp_path):
+    """The shipped camera policy finds the rule's decisions on frames of seeds its data never held, not only
+    IDLE (its frames are 89% IDLE): image BC once predicted the majority action whatever it saw."""
+    from drive.collect import CollectConfig, collect
+    from drive.dataset import load_demonstrations
+    from drive.envs import META_ACTIONS, ScenarioConfig
+    from drive.policies import load_model, read_card
+
+    policy = Path(__file__).resolve().parents[1] / "policies/highway-fast-image-dagger"
+    scenario = ScenarioConfig.from_dict({**read_card(policy)["scenario"], "sim": "batch"})
+    frames = tmp_path / "frames"
+    collect(
+        CollectConfig(
+            scenario=scenario, expert="rule", n_episodes=20, seed=50_000, out=frames, progress=False
+        )
+    )
+    demos = load_demonstrations(frames)
+    predicted, _ = load_model(policy).predict(demos.observations, deterministic=True)
+    recall = {
+        name: float(np.mean(predicted[demos.actions == a] == a))
+        for a, name in enumerate(META_ACTIONS)
+        if np.any(demos.actions == a)
+    }
+    # Measured: LANE_LEFT 0.53, LANE_RIGHT 0.79, FASTER 0.92, SLOWER 0.56; its BC, which crashes in 94% of
+    # episodes, 0.27, 0.21, 0.77 and 0.03 (docs/RESULTS.md, "The camera that reads the lanes").
+    assert recall.keys() == set(META_ACTIONS), recall
+    assert min(recall[name] for name in META_ACTIONS if name != "IDLE") > 0.3, recall
