@@ -490,7 +490,7 @@ def fit_policy(
                 )
                 log_prob, entropy = likelihood_terms(batch, obs)
                 if head is not None:
-                    affordance_error = affordance_error + head.squared_errors(batch).sum(dim=0)
+                    affordance_error = affordance_error + head.squared_errors(batch).sum(dim=0).cpu()
                 totals["nll"] += float(-log_prob.sum())
                 totals["loss"] += float((-log_prob * weight - config.ent_weight * entropy).sum())
                 predicted = _deterministic_actions(model, algorithm, obs)
