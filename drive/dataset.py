@@ -424,7 +424,7 @@ def _write_episodes(path: Path, spec: DatasetSpec, episodes: list[Episode], task
     repo_id = REPO_PREFIX + path.name
     new = not path.exists()
     if new:
-        meta = dict(spec.description(), seeds=[])
+        meta: dict[str, Any] = dict(spec.description(), seeds=[])
         stage.parent.mkdir(parents=True, exist_ok=True)
     else:
         meta = read_metadata(path)

@@ -43,7 +43,7 @@ class VehicleView:
 
     def __init__(self, road: RoadView, index: int) -> None:
         self.road, self.index = road, index
-        self.position = np.zeros(2)
+        self.position: np.ndarray = np.zeros(2)
         self.heading = self.speed = 0.0
         self.crashed = False
         self.lane_index: tuple[str, str, int] = ("0", "1", 0)
