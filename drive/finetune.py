@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -60,7 +61,7 @@ from drive.policies import (
     save_replay_buffer,
     set_training_threads,
 )
-from drive.rewards import RewardName, check_reward_fits, score_reward_vec_env, score_rewards_of
+from drive.rewards import RewardName, check_reward_fits, paid_rewards_of, reward_vec_env
 from drive.runs import Progress, Run, identity, open_run, write_csv
 from drive.seeding import SEED_RANGES
 
@@ -128,6 +129,11 @@ class FinetuneConfig:
     score per decision: progress, scaled down by TTC, speeding and, for continuous actions, comfort infractions;
     drive.rewards). Demonstrations in the replay are paid the same reward. Evaluations report highway-env's
     return either way."""
+    collision_penalty: float = 0.0
+    """Subtracted from the reward of a decision that ends in a collision, on either reward (0: off; replayed
+    demonstrations are charged alike). Both rewards charge a crash little more than the decisions it cuts off
+    (about 4 at gamma 0.8), while a faster policy earns a few hundredths per decision, so PPO buys speed with
+    collisions once the KL pull fades (docs/RESULTS.md)."""
     critic_warmup_steps: int | None = None
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off);
     default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch and for DQN, whose Q
@@ -184,6 +190,8 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         check_algorithm_fits(self.algorithm, self.scenario)
         check_reward_fits(self.reward, self.scenario)
+        if not (self.collision_penalty >= 0 and math.isfinite(self.collision_penalty)):
+            raise ValueError(f"collision penalty is {self.collision_penalty}: use a value >= 0, e.g. 50")
         warmup = self.critic_warmup_steps
         value_based = ALGORITHMS[self.algorithm].critic_head is None
         if warmup and value_based:
@@ -476,10 +484,10 @@ def _vec_env(config: FinetuneConfig) -> Any:
             vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
             vec_env_kwargs={"start_method": "spawn"} if n_envs > 1 else None,
         )
-    if config.reward == "score":
-        venv = score_reward_vec_env(venv, config.scenario)
+    paid = config.reward != "highway" or config.collision_penalty > 0
+    venv = reward_vec_env(venv, config.scenario, config.reward, config.collision_penalty)
     # SB3 logs the episodes' returns in the reward RL optimises (make_vec_env's Monitors: highway-env's).
-    return VecMonitor(venv) if config.scenario.sim == "batch" or config.reward == "score" else venv
+    return VecMonitor(venv) if config.scenario.sim == "batch" or paid else venv
 
 
 def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
@@ -585,8 +593,16 @@ def _demonstrations(
             f"the demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0"
         )
     n_step = N_STEP if ALGORITHMS[config.algorithm].dqfd else 1
+    paid = config.reward != "highway" or config.collision_penalty > 0
     relabel = (
-        functools.partial(score_rewards_of, scenario=config.scenario) if config.reward == "score" else None
+        functools.partial(
+            paid_rewards_of,
+            scenario=config.scenario,
+            reward=config.reward,
+            collision_penalty=config.collision_penalty,
+        )
+        if paid
+        else None
     )
     return demo_transitions(Path(source), config.algorithm, action_space, config.gamma, n_step, relabel)
 

@@ -150,6 +150,38 @@ def score_rewards_of(demos: Demonstrations, scenario: ScenarioConfig) -> np.ndar
     return rewards
 
 
+def paid_rewards_of(
+    demos: Demonstrations, scenario: ScenarioConfig, reward: str, collision_penalty: float
+) -> np.ndarray:
+    """`demos.rewards` as a fine-tuning run with `reward` and `collision_penalty` pays them."""
+    rewards = score_rewards_of(demos, scenario) if reward == "score" else demos.rewards.astype(np.float32)
+    return rewards - np.float32(collision_penalty) * demos.crashed.astype(np.float32)
+
+
+def reward_vec_env(venv: Any, scenario: ScenarioConfig, reward: str, collision_penalty: float) -> Any:
+    """`venv` paying `reward` (highway: its own), less `collision_penalty` for each decision that crashes."""
+    if reward == "score":
+        venv = score_reward_vec_env(venv, scenario)
+    if collision_penalty:
+        venv = _collision_penalty_vec_env(venv, collision_penalty)
+    return venv
+
+
+def _collision_penalty_vec_env(venv: Any, penalty: float) -> Any:
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class CollisionPenaltyVecEnv(VecEnvWrapper):
+        def reset(self) -> Any:
+            return self.venv.reset()
+
+        def step_wait(self) -> Any:
+            observations, rewards, dones, infos = self.venv.step_wait()
+            crashed = np.array([bool(info.get("crashed", False)) for info in infos])
+            return observations, rewards - np.float32(penalty) * crashed, dones, infos
+
+    return CollisionPenaltyVecEnv(venv)
+
+
 def score_reward_vec_env(venv: Any, scenario: ScenarioConfig) -> Any:
     """`venv` (an SB3 VecEnv of `scenario`) paying `ScoreReward`'s rewards instead of highway-env's."""
     from stable_baselines3.common.vec_env import VecEnvWrapper

@@ -6,7 +6,15 @@ import pytest
 from drive.collect import CollectConfig, collect
 from drive.dataset import load_demonstrations
 from drive.envs import KINEMATICS_FEATURES, KINEMATICS_RANGES, ScenarioConfig, make_sb3_vec_env
-from drive.rewards import ScoreReward, check_reward_fits, score_reward_vec_env, score_rewards_of
+from drive.finetune import FinetuneConfig
+from drive.rewards import (
+    ScoreReward,
+    check_reward_fits,
+    paid_rewards_of,
+    reward_vec_env,
+    score_reward_vec_env,
+    score_rewards_of,
+)
 
 SCENARIO = ScenarioConfig(name="highway-fast")  # 3 lanes, discrete, 1 decision/s
 CONTINUOUS = SCENARIO.replace(action="continuous")  # 5 decisions/s
@@ -119,3 +127,31 @@ def test_a_live_env_pays_what_the_recorded_demonstrations_are_paid(action, exper
         kept = len(rows) if demos.crashed[rows[-1]] else len(rows) - 1
         np.testing.assert_allclose(live[:kept], relabelled[rows[:kept]], atol=1e-6)
         assert all(0.0 <= r <= 1.0 for r in live) and max(live) > 0.5
+
+
+@pytest.mark.parametrize("reward", ["highway", "score"])
+def test_a_collision_penalty_charges_the_crashing_decision_live_and_in_the_replay(reward, tmp_path):
+    scenario = SCENARIO.replace(duration_s=10, sim="batch", vehicles_density=2.0)
+    collect(
+        CollectConfig(scenario=scenario, expert="random", n_episodes=4, out=tmp_path / "d", progress=False)
+    )
+    demos = load_demonstrations(tmp_path / "d")
+    assert (
+        demos.crashed.any()
+    )  # the random driver crashes in dense traffic: the penalty has something to charge
+    unpenalised = paid_rewards_of(demos, scenario, reward, 0.0)
+    paid = paid_rewards_of(demos, scenario, reward, 50.0)
+    np.testing.assert_allclose(paid, unpenalised - 50.0 * demos.crashed, atol=1e-6)
+    for episode in np.unique(demos.episode_index):
+        rows = np.flatnonzero(demos.episode_index == episode)
+        venv = reward_vec_env(make_sb3_vec_env(scenario, 1), scenario, reward, 50.0)
+        venv.seed(int(demos.seeds[rows[0]]))
+        venv.reset()
+        live = [float(venv.step(np.asarray([demos.executed_actions[row]]))[1][0]) for row in rows]
+        kept = len(rows) if demos.crashed[rows[-1]] else len(rows) - 1
+        np.testing.assert_allclose(live[:kept], paid[rows[:kept]], atol=1e-6)
+
+
+def test_a_negative_collision_penalty_is_refused():
+    with pytest.raises(ValueError, match="collision penalty is -1"):
+        FinetuneConfig(scenario=SCENARIO, collision_penalty=-1.0)
