@@ -9,6 +9,7 @@ do not depend on the worker or env count.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 import multiprocessing as mp
@@ -493,7 +494,7 @@ def _init_worker(scenario: ScenarioConfig, render: bool, num_envs: int, summariz
 
 def _run_one(env: gym.Env, scenario: ScenarioConfig, task: tuple[Any, Any, bool, int]) -> Episode:
     source, supervisor, record_frames, seed = task
-    return run_episode(
+    episode = run_episode(
         env,
         source.build(scenario, env, seed),
         seed,
@@ -501,6 +502,26 @@ def _run_one(env: gym.Env, scenario: ScenarioConfig, task: tuple[Any, Any, bool,
         supervisor=supervisor.build(scenario, env, seed) if supervisor is not None else None,
         render=env.render_mode is not None,
     )
+    _release_freed_memory()
+    return episode
+
+
+try:
+    _LIBC: Any = ctypes.CDLL(None)  # the C library this process runs on
+except (OSError, TypeError):  # no C library to open by name (a static build, Windows): nothing to trim
+    _LIBC = None
+
+
+def _release_freed_memory() -> None:
+    """Hand the heap pages freed during an episode back to the system, where the C library is glibc.
+
+    A policy's tensors of one decision are megabytes each. Once glibc's adaptive mmap threshold has risen past
+    them they come from the heap, which fragments and does not shrink: an image policy's evaluation grew each
+    worker to 11-12 GB over 500 episodes, and 2 GB within one here; with a trim after each episode it stays
+    at its first episode's size, at the same speed (docs/RESULTS.md)."""
+    trim = getattr(_LIBC, "malloc_trim", None)
+    if trim is not None:
+        trim(0)
 
 
 def _summarized(episode: Episode, summarize: Summarize | None) -> Episode:
