@@ -636,7 +636,7 @@ def check_trained_settings(path: Path, scenario: ScenarioConfig) -> None:
     rate, here = trained.effective_policy_frequency_hz, scenario.effective_policy_frequency_hz
     if rate != here:
         raise PolicyError(
-            f"{path} was trained deciding {rate} times a second (here {here}): leave --policy-frequency to the policy"
+            f"{path} was trained deciding at {rate} Hz (here {here} Hz): leave --policy-frequency to the policy"
         )
     if trained.action == scenario.action == "discrete" and not np.array_equal(
         trained.target_speeds, scenario.target_speeds

@@ -470,7 +470,7 @@ def test_a_policy_keeps_its_decision_rate_and_set_points(tmp_path):
     recorded = json.loads((tmp_path / "r" / "summary.json").read_text())["scenario_config"]
     assert recorded["policy_frequency"] == 5 and recorded["action"]["target_speeds"] == [10.0, 20.0, 30.0]
     for flags, expected in (
-        (("--policy-frequency", "1"), "trained deciding 5 times a second (here 1)"),
+        (("--policy-frequency", "1"), "trained deciding at 5 Hz (here 1 Hz)"),
         (("--target-speeds", "20,25,30"), "set-points 10,20,30 m/s (here 20,25,30)"),
     ):
         result = run("eval", "--policy", str(policy), *flags, "--out", str(tmp_path / "s"), check_rc=2)
