@@ -270,6 +270,11 @@ class FinetuneConfig:
             return 1, round(per_env_step)
         return round(1 / per_env_step), 1
 
+    @property
+    def pays_other_reward(self) -> bool:
+        """Whether RL is paid other than highway-env's own reward (demonstrations then need relabelling)."""
+        return self.reward != "highway" or self.collision_penalty > 0
+
     def identity(self) -> dict[str, Any]:
         return identity(self, ("overwrite", "progress", "n_eval_workers", "device"))
 
@@ -484,10 +489,9 @@ def _vec_env(config: FinetuneConfig) -> Any:
             vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
             vec_env_kwargs={"start_method": "spawn"} if n_envs > 1 else None,
         )
-    paid = config.reward != "highway" or config.collision_penalty > 0
     venv = reward_vec_env(venv, config.scenario, config.reward, config.collision_penalty)
     # SB3 logs the episodes' returns in the reward RL optimises (make_vec_env's Monitors: highway-env's).
-    return VecMonitor(venv) if config.scenario.sim == "batch" or paid else venv
+    return VecMonitor(venv) if config.scenario.sim == "batch" or config.pays_other_reward else venv
 
 
 def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
@@ -593,7 +597,6 @@ def _demonstrations(
             f"the demo buffer needs demonstrations{where}: pass --demo-dataset, or --demo-ratio 0"
         )
     n_step = N_STEP if ALGORITHMS[config.algorithm].dqfd else 1
-    paid = config.reward != "highway" or config.collision_penalty > 0
     relabel = (
         functools.partial(
             paid_rewards_of,
@@ -601,7 +604,7 @@ def _demonstrations(
             reward=config.reward,
             collision_penalty=config.collision_penalty,
         )
-        if paid
+        if config.pays_other_reward
         else None
     )
     return demo_transitions(Path(source), config.algorithm, action_space, config.gamma, n_step, relabel)
