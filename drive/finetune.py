@@ -420,16 +420,18 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run) -> None:
     out, state = run.work, run.state
     step = int(model.num_timesteps)
     checkpoint = out / "checkpoints" / f"step-{step}"
-    save_policy(
+    init_card = read_card(Path(config.init)) if config.init is not None else {}
+    card = model_card(
+        "finetune-checkpoint",
         model,
-        checkpoint,
-        {
-            "kind": "finetune-checkpoint",
-            "algorithm": config.algorithm,
-            "scenario": config.scenario.to_dict(),
-            "step": step,
-        },
+        config.scenario,
+        config.algorithm,
+        _network(config, init_card),
+        init=str(config.init) if config.init else None,
+        step=step,
+        training=config.identity(),
     )
+    save_policy(model, checkpoint, card)
     row = {
         "step": step,
         **validation_row(

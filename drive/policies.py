@@ -429,6 +429,7 @@ _KIND_TEXT = {
     "bc": "behavioural cloning of {expert} expert demonstrations",
     "dagger": "DAgger: the policy drove, the {expert} expert labelled, {rounds} rounds",
     "finetune": "{algorithm_upper} fine-tuning of {init}",
+    "finetune-checkpoint": "{algorithm_upper} fine-tuning of {init}, checkpointed after {step} steps",
 }
 
 
@@ -448,6 +449,7 @@ def hub_card(card: dict[str, Any], folder: str = "POLICY") -> str:
         rounds=card.get("round", "?"),
         algorithm_upper=algorithm.upper(),
         init=card.get("init") or "a policy trained from scratch",
+        step=card.get("step", "?"),
     )
     data = ModelCardData(
         library_name="stable-baselines3",

@@ -20,7 +20,7 @@ from drive.bc import BCConfig, FitConfig, train_bc
 from drive.collect import CollectConfig, collect
 from drive.envs import ScenarioConfig, make_env
 from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _rank, _set_actor_frozen, finetune
-from drive.policies import load_model, new_model
+from drive.policies import load_model, new_model, read_card
 from drive.seeding import SEED_RANGES
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -111,6 +111,12 @@ def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_
     )["seeds"]
     assert all(seed in SEED_RANGES["validation"] for seed in chosen_on)
     assert not any(seed in SEED_RANGES["eval"] for seed in chosen_on)
+    # A checkpoint is a policy of its own: its card says what it acts on and where it came from.
+    checkpoint_card = read_card(tmp_path / "ppo" / "checkpoints" / "step-0")
+    assert checkpoint_card["network"] == read_card(policies["bc"])["network"]
+    assert checkpoint_card["action_space"] == "Discrete(5)" and checkpoint_card["init"] == str(policies["bc"])
+    readme = (tmp_path / "ppo" / "checkpoints" / "step-0" / "README.md").read_text()
+    assert "None" not in readme and "checkpointed after 0 steps" in readme
 
 
 def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, tmp_path):
