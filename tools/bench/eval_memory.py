@@ -53,8 +53,12 @@ def arm(policy: str, n_episodes: int, trim: bool, every: int) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy", default="policies/highway-fast-image-dagger", help="relative to the repository")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--policy", default="policies/highway-fast-image-dagger", help="relative to the repository"
+    )
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--every", type=int, default=5, help="episodes between samples")
     parser.add_argument("--no-write", action="store_true")
