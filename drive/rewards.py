@@ -20,6 +20,9 @@ stalls on additive shaped rewards at large batch sizes and learns with this form
 The weights are the score's own (5 progress, 5 TTC, 4 speed compliance, 2 comfort, out of 16). Every term is
 read from the kinematics observations and the crash flag alone, so a live env and a recorded demonstration get
 the same reward for the same decision.
+
+Either reward can charge a crashing decision a collision penalty on top (`--collision-penalty`): at gamma 0.8
+both charge a crash about 4, the decisions it cuts off, which a faster policy earns back in a few dozen.
 """
 
 from __future__ import annotations
