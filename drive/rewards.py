@@ -22,7 +22,7 @@ read from the kinematics observations and the crash flag alone, so a live env an
 the same reward for the same decision.
 
 Either reward can charge a crashing decision a collision penalty on top (`--collision-penalty`): at gamma 0.8
-both charge a crash about 4, the decisions it cuts off, which a faster policy earns back in a few dozen.
+both charge a crash about 4 (the decisions it cuts off), which 80 decisions 2 m/s faster earn back.
 """
 
 from __future__ import annotations
