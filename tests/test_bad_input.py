@@ -326,6 +326,7 @@ def test_a_file_where_a_folder_belongs_and_a_folder_where_a_file_belongs(tmp_pat
             '[collect]\nepisodes = 2\n[ppo]\nreward = "fast"',
             "[ppo] reward = 'fast' is not one of 'highway', 'score'",
         ),
+        ("[collect]\nepisodes = 2\n[ppo]\ncollision_penalty = -1.0", "collision penalty is -1.0"),
         ("[collect]\nepisodes = 2\n[scenario.x]\n", "unknown key x in [scenario]"),
     ],
 )
@@ -379,6 +380,34 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
                 "merge",
             ],
             "--reward score models the straight highway roads, not merge",
+        ),
+        (
+            [
+                "finetune",
+                "ppo",
+                "--init",
+                data["policy"],
+                "--collision-penalty",
+                "-5",
+                "--out",
+                tmp_path / "ft",
+                *TINY,
+            ],
+            "collision penalty is -5.0",
+        ),
+        (
+            [
+                "finetune",
+                "ppo",
+                "--init",
+                data["policy"],
+                "--collision-penalty",
+                "nan",
+                "--out",
+                tmp_path / "ft",
+                *TINY,
+            ],
+            "collision penalty is nan",
         ),
     ]
     for command, message in cases:
