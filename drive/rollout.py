@@ -517,8 +517,8 @@ def _release_freed_memory() -> None:
 
     A policy's tensors of one decision are megabytes each. Once glibc's adaptive mmap threshold has risen past
     them they come from the heap, which fragments and does not shrink: an image policy's evaluation grew each
-    worker to 11-12 GB over 500 episodes, and 2 GB within one here; with a trim after each episode it stays
-    at its first episode's size, at the same speed (docs/RESULTS.md)."""
+    worker to 11-12 GB over 500 episodes. With a trim after each episode a process stays at its first episode's
+    size, at the same speed (tools/bench/eval_memory.py, docs/RESULTS.md)."""
     trim = getattr(_LIBC, "malloc_trim", None)
     if trim is not None:
         trim(0)

@@ -136,9 +136,8 @@ def test_a_collision_penalty_charges_the_crashing_decision_live_and_in_the_repla
         CollectConfig(scenario=scenario, expert="random", n_episodes=4, out=tmp_path / "d", progress=False)
     )
     demos = load_demonstrations(tmp_path / "d")
-    assert (
-        demos.crashed.any()
-    )  # the random driver crashes in dense traffic: the penalty has something to charge
+    # The random driver crashes in dense traffic: the penalty has something to charge.
+    assert demos.crashed.any()
     unpenalised = paid_rewards_of(demos, scenario, reward, 0.0)
     paid = paid_rewards_of(demos, scenario, reward, 50.0)
     np.testing.assert_allclose(paid, unpenalised - 50.0 * demos.crashed, atol=1e-6)

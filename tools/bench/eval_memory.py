@@ -31,19 +31,13 @@ def arm(policy: str, n_episodes: int, trim: bool, every: int) -> None:
     """Run the episodes in this process through `drive.rollout.run_episodes`; print one JSON line per sample."""
     import drive.rollout
     from drive.envs import ScenarioConfig
-    from drive.policies import PolicySource, read_card, trained_settings
+    from drive.policies import PolicySource, read_card
     from drive.seeding import scenario_seeds
 
     if not trim:
         drive.rollout._release_freed_memory = lambda: None
-    card = read_card(Path(policy))["scenario"]
-    scenario = ScenarioConfig(
-        name=card["name"],
-        observation=card["observation"],
-        action=card["action"],
-        sim="fast",
-        **trained_settings(Path(policy)),
-    )
+    # The policy's own settings (camera, decision rate, set-points) on the exact core, as drive eval drives it.
+    scenario = ScenarioConfig.from_dict({**read_card(Path(policy))["scenario"], "sim": "fast"})
     start = time.perf_counter()
     seeds = scenario_seeds("eval", 0, n_episodes)
     for i, _ in enumerate(drive.rollout.run_episodes(scenario, PolicySource(policy), seeds), start=1):
