@@ -79,6 +79,9 @@ class FitConfig:
     """Share of episodes held out for validation (split by episode, never by frame)."""
     patience: int = 10
     """Epochs without a better validation loss before stopping; the best weights are kept."""
+    lr_drops: int = 0
+    """Times a stall of `patience` epochs divides the learning rate by 10 and training goes on from the best
+    weights, before the next stall stops it (a constant rate stops where its step size leaves the loss noisy)."""
     augment: bool = True
     """Image observations only: random shifts of up to 4 pixels and brightness jitter."""
     affordance_weight: float = 0.0
@@ -91,6 +94,8 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.n_epochs < 1 or self.batch_size < 1 or self.patience < 1:
             raise ValueError("epochs, batch size and patience must be at least 1")
+        if self.lr_drops < 0:
+            raise ValueError(f"lr drops is {self.lr_drops}: use 0 (stop at the first stall) or more")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val fraction is {self.val_fraction}: use a value between 0 and 1, e.g. 0.1")
         if not 0.0 <= self.class_balance <= 1.0:
@@ -458,6 +463,7 @@ def fit_policy(
         "best_loss": math.inf,
         "best_epoch": 0,
         "bad_epochs": 0,
+        "lr_drops": 0,
         "history": [],
         "best": None,
         "seconds": 0.0,
@@ -518,7 +524,21 @@ def fit_policy(
     )
     samples = 0
     start = time.perf_counter()
-    while state["epoch"] < config.n_epochs and state["bad_epochs"] < config.patience:
+    while state["epoch"] < config.n_epochs:
+        if state["bad_epochs"] >= config.patience:
+            if state["lr_drops"] >= config.lr_drops:
+                break
+            state.update(lr_drops=state["lr_drops"] + 1, bad_epochs=0)
+            network.load_state_dict(state["best"])
+            for group in optimizer.param_groups:
+                group["lr"] /= 10.0
+            logger.info(
+                "%s: no better validation loss for %d epochs; learning rate now %g from epoch %d's weights",
+                log_prefix,
+                config.patience,
+                optimizer.param_groups[0]["lr"],
+                state["best_epoch"],
+            )
         epoch = state["epoch"]
         order = np.random.default_rng([config.seed, epoch]).permutation(
             train_idx
@@ -549,6 +569,7 @@ def fit_policy(
         state["epoch"] = epoch + 1
         row = {
             "epoch": epoch + 1,
+            "lr": optimizer.param_groups[0]["lr"],
             **{f"train_{k}": v for k, v in train.items()},
             **{f"val_{k}": v for k, v in val.items()},
         }
@@ -604,9 +625,6 @@ def train_bc(config: BCConfig) -> BCResult:
     """Train a policy on `config.dataset` and save it to `config.out` with its model card."""
     demos = load_demonstrations(Path(config.dataset))
     scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
-    # Before the network is built: its initial weights depend on torch's thread count (orthogonal init), which
-    # would otherwise be whatever the process had (the core count in a fresh one, 1 after a training stage).
-    set_training_threads()
     env = make_env(scenario)
     try:
         check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))

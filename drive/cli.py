@@ -367,6 +367,7 @@ def _add_fit_options(parser: argparse.ArgumentParser, class_balance: float | Non
         _option(group, "--class-balance", FitConfig, "class_balance", default=class_balance)
     _option(group, "--val-fraction", FitConfig, "val_fraction")
     _option(group, "--patience", FitConfig, "patience")
+    _option(group, "--lr-drops", FitConfig, "lr_drops")
     group.add_argument("--no-augment", action="store_true", help="turn off image augmentation")
     _option(group, "--affordance-weight", FitConfig, "affordance_weight")
     _option(group, "--seed", FitConfig, "seed")
@@ -384,6 +385,7 @@ def _fit_from_args(args: argparse.Namespace):
         class_balance=args.class_balance,
         val_fraction=args.val_fraction,
         patience=args.patience,
+        lr_drops=args.lr_drops,
         augment=not args.no_augment,
         affordance_weight=args.affordance_weight,
         seed=args.seed,

@@ -339,6 +339,9 @@ def new_model(
     if for_bc and spec.off_policy:
         algorithm_kwargs = {"buffer_size": 1_000, **algorithm_kwargs}
     policy = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
+    # The initial weights depend on torch's thread count (orthogonal init), which would otherwise be whatever
+    # the process had: the core count in a fresh one, 1 after a training stage.
+    set_training_threads()
     return (model_class or sb3_class(spec.sb3_class))(
         policy,
         env,

@@ -409,6 +409,10 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
             ],
             "collision penalty is nan",
         ),
+        (
+            ["train", "bc", "--dataset", data["dataset"], "--lr-drops", "-1", "--out", tmp_path / "new"],
+            "lr drops is -1",
+        ),
     ]
     for command, message in cases:
         result = drive(*command)

@@ -113,33 +113,60 @@ def test_device_auto_trains_where_a_gpu_is_and_on_the_cpu_the_cpus_policy(datase
         assert all(torch.equal(runs["cpu"][k], runs["auto"][k]) for k in runs["cpu"])
 
 
-def test_a_resumed_fit_equals_an_uninterrupted_one(datasets, tmp_path):
-    demos = load_demonstrations(datasets["discrete"])
-    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
-    env = make_env(scenario)
+def _fit_rule_data(dataset: Path, config: FitConfig, checkpoint: Path | None = None):
+    """A fresh PPO policy (seed 0) fitted to `dataset` in this process; returns it and the fit's result."""
     from stable_baselines3.common.logger import Logger
 
-    def fit(n_epochs: int, checkpoint: Path | None, model=None):
-        model = model or new_model(scenario, "ppo", env, seed=0)
+    demos = load_demonstrations(dataset)
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    model = new_model(scenario, "ppo", make_env(scenario), seed=0)
+    result = fit_policy(
+        model,
+        "ppo",
+        demos.observations,
+        demos.actions,
+        demos.episode_index,
+        config,
+        sb3_logger=Logger(None, []),
+        checkpoint=checkpoint,
+        progress=False,
+    )
+    return model, result
+
+
+def test_a_resumed_fit_equals_an_uninterrupted_one(datasets, tmp_path):
+    def fit(n_epochs: int, checkpoint: Path | None):
         config = FitConfig(n_epochs=n_epochs, batch_size=64, patience=10)
-        fit_policy(
-            model,
-            "ppo",
-            demos.observations,
-            demos.actions,
-            demos.episode_index,
-            config,
-            sb3_logger=Logger(None, []),
-            checkpoint=checkpoint,
-            progress=False,
-        )
-        return model
+        return _fit_rule_data(datasets["discrete"], config, checkpoint)[0]
 
     straight = fit(4, None)
     checkpoint = tmp_path / "ckpt.pt"
     fit(2, checkpoint)  # "interrupted" after two epochs
     resumed = fit(4, checkpoint)
     a, b = straight.policy.state_dict(), resumed.policy.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_stall_divides_the_learning_rate_and_training_goes_on(datasets, tmp_path):
+    def fit(n_epochs: int, lr_drops: int, checkpoint: Path | None = None):
+        config = FitConfig(n_epochs=n_epochs, batch_size=16, patience=1, lr_drops=lr_drops)
+        return _fit_rule_data(datasets["discrete"], config, checkpoint)
+
+    _, plain = fit(200, lr_drops=0)
+    model, dropped = fit(200, lr_drops=2)
+    rates = [row["lr"] for row in dropped.history]
+    assert sorted(set(rates), reverse=True) == pytest.approx([1e-3, 1e-4, 1e-5])
+    assert rates == sorted(rates, reverse=True)
+    assert dropped.epochs < 200 and dropped.best_val_loss <= plain.best_val_loss
+    # Up to the first stall it is the run without drops, which stops there.
+    for before, alone in zip(dropped.history[: plain.epochs], plain.history, strict=True):
+        assert before == pytest.approx(alone, rel=1e-5)
+    assert rates[plain.epochs] == pytest.approx(1e-4)
+    # Interrupted exactly at a stall, the resumed run drops the rate as the uninterrupted one did.
+    checkpoint = tmp_path / "ckpt.pt"
+    fit(plain.epochs, lr_drops=2, checkpoint=checkpoint)
+    resumed, _ = fit(200, lr_drops=2, checkpoint=checkpoint)
+    a, b = model.policy.state_dict(), resumed.policy.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
