@@ -4,9 +4,9 @@ same held-out seeds.
     python tools/bc_spread.py --sets 5 --batch-size 64 --batch-size 256 --eval-episodes 2000 --out /tmp/bc-spread
 
 Set k holds `--episodes` rule episodes from training seed k x 10,000 on (disjoint sets). Each set trains one
-BC policy per `--batch-size` (with `--patience`), all other settings at drive's defaults; one `drive eval`
-then drives every policy on the same held-out seeds (counting mode), so the spread is the sets', not the
-seeds'. Everything goes through the CLI as a user runs it; finished steps are skipped when it runs again.
+BC policy per `--batch-size` (with `--patience` and `--lr-drops`), all other settings at drive's defaults;
+one `drive eval` then drives every policy on the same held-out seeds (counting mode), so the spread is the
+sets', not the seeds'. Everything goes through the CLI as a user runs it; finished steps are skipped when it runs again.
 """
 
 from __future__ import annotations
@@ -35,6 +35,9 @@ def main() -> None:
     parser.add_argument(
         "--patience", type=int, default=10, help="BC's early-stopping patience (drive's default: 10)"
     )
+    parser.add_argument(
+        "--lr-drops", type=int, default=0, help="BC's learning-rate drops at a stall (drive's default: 0)"
+    )
     parser.add_argument("--eval-episodes", type=int, default=2000)
     parser.add_argument("--jobs", type=int, default=2, help="BC trainings at once (one thread each)")
     parser.add_argument("--out", type=Path, required=True)
@@ -45,14 +48,17 @@ def main() -> None:
         if not dataset.exists():
             _drive("collect", "--scenario", "highway-fast", "--expert", "rule", "--episodes", str(args.episodes),
                    "--seed", str(k * 10_000), "--workers", "2", "--out", str(dataset))  # fmt: skip
-    tag = "" if args.patience == 10 else f"-p{args.patience}"
+    tag = ("" if args.patience == 10 else f"-p{args.patience}") + (
+        "" if not args.lr_drops else f"-d{args.lr_drops}"
+    )
     runs = {f"set{k}-bs{b}{tag}": (dataset, b) for k, dataset in enumerate(datasets) for b in args.batch_size}
 
     def train(label: str) -> None:
         dataset, batch = runs[label]
         if not (args.out / label / "model_card.json").exists():
             _drive("train", "bc", "--dataset", str(dataset), "--out", str(args.out / label),
-                   "--batch-size", str(batch), "--patience", str(args.patience), "--overwrite")  # fmt: skip
+                   "--batch-size", str(batch), "--patience", str(args.patience),
+                   "--lr-drops", str(args.lr_drops), "--overwrite")  # fmt: skip
 
     with ThreadPoolExecutor(args.jobs) as pool:
         list(pool.map(train, runs))
