@@ -634,6 +634,7 @@ def train_bc(config: BCConfig) -> BCResult:
             config.out,
             "bc",
             config.identity(),
+            defaults=BCConfig().identity(),
             overwrite=config.overwrite,
             resume=config.resume,
             must_resume=config.resume,

@@ -257,6 +257,7 @@ def _start(config: DAggerConfig) -> tuple[Run, Path]:
         config.out,
         "dagger",
         config.identity(),
+        defaults=DAggerConfig().identity(),
         overwrite=config.overwrite,
         inputs=inputs,
         what="a DAgger run",

@@ -352,6 +352,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         config.out,
         "eval",
         config.identity(),
+        defaults=EvalConfig().identity(),
         overwrite=config.overwrite,
         staged=True,
         marker=SUMMARY_FILE,

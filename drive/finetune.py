@@ -685,6 +685,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         config.out,
         "finetune",
         config.identity(),
+        defaults=FinetuneConfig().identity(),
         overwrite=config.overwrite,
         inputs=inputs,
         what="a fine-tuning run",

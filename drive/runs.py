@@ -78,6 +78,18 @@ def differences(saved: dict[str, Any], current: dict[str, Any], prefix: str = ""
     return "; ".join(parts)
 
 
+def with_defaults(saved: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """`saved` with the settings it lacks filled in from `defaults` (nested ones too): a run recorded before a
+    setting existed ran as that setting's default does."""
+    filled = dict(saved)
+    for key, value in defaults.items():
+        if key not in filled:
+            filled[key] = value
+        elif isinstance(filled[key], dict) and isinstance(value, dict):
+            filled[key] = with_defaults(filled[key], value)
+    return filled
+
+
 def read_json(path: Path, error: type[Exception] | None = None) -> Any:
     """Read a JSON file that drive wrote, with a one-line error naming it when it is damaged."""
     path = Path(path)
@@ -288,6 +300,7 @@ def open_run(
     kind: str,
     identity: dict[str, Any],
     *,
+    defaults: dict[str, Any] | None = None,
     overwrite: bool = False,
     resume: bool = True,
     staged: bool = False,
@@ -311,6 +324,8 @@ def open_run(
 
     Args:
         identity: the settings a continued run must share with the run it continues (plain JSON data).
+        defaults: the identity of the config's defaults; a saved run that lacks a setting (one drive gained
+            since) is taken to have run with its default, so that it still resumes.
         staged: write into a hidden sibling folder and rename it to `out` on `finish` (reports).
         marker: a file whose presence means `out` holds a finished output of this kind even without a
             state file (outputs written before drive kept one).
@@ -363,10 +378,11 @@ def open_run(
         state = read_json(state_file, error) if state_file.is_file() else None
         if state is None and not staged and holds_output(out):
             state = {"config": identity, "finished": True}
-    if state is not None and state.get("config") != identity:
+    saved_config = with_defaults(state.get("config") or {}, defaults or {}) if state is not None else None
+    if state is not None and saved_config != identity:
         if not staged:
             raise error(
-                f"{out} holds {what} with other settings ({differences(state.get('config') or {}, identity)}): "
+                f"{out} holds {what} with other settings ({differences(saved_config or {}, identity)}): "
                 "pass --overwrite to start again, or choose another --out"
             )
         state = None  # a staged run's unfinished work for other settings: nothing a user asked to keep

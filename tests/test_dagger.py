@@ -162,7 +162,13 @@ def test_a_round_killed_after_writing_its_episodes_reports_them(bc_policy, tmp_p
     assert "other settings" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert "expert_settings.brake_ttc_s" in result.stderr
     state["config"]["expert_settings"]["brake_ttc_s"] -= 1.0
+    # A run recorded before a setting existed ran as its default does: it resumes at the default only.
+    del state["config"]["fit"]["lr_drops"]
     (rewound / "dagger-state.json").write_text(json.dumps(state))
+    result = run(
+        "train", "dagger", "--init", str(bc_policy), *DAGGER, "--lr-drops", "1", "--out", str(rewound), rc=2
+    )
+    assert "fit.lr_drops 0 there, 1 here" in result.stderr
     run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound))
     card = json.loads((rewound / "rounds" / "round-2" / "model_card.json").read_text())
     assert card["expert"] == "rule" and card["expert_settings"] == state["config"]["expert_settings"]
