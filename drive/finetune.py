@@ -317,7 +317,7 @@ def _set_actor_frozen(model: Any, algorithm: Algorithm, frozen: bool) -> None:
         parameter.requires_grad_(not frozen)
 
 
-def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> Any:
+def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any, network: Network) -> Any:
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -337,7 +337,7 @@ def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any) -> An
                     for _ in range(gradient_steps):
                         self._pull_actor_actions()
             if self.num_timesteps >= run.state["next_eval"]:
-                _evaluate_now(config, self.model, run)
+                _evaluate_now(config, self.model, run, network)
                 _show_last_evaluation(bar, run)
             return True
 
@@ -415,18 +415,17 @@ def _rank(row: dict[str, Any], best_by: BestBy) -> tuple[float, float]:
     return row["return_mean"], -row["collision_rate"]
 
 
-def _evaluate_now(config: FinetuneConfig, model: Any, run: Run) -> None:
+def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network) -> None:
     """Evaluate the current model on validation seeds; checkpoint it; keep it if it is the best so far."""
     out, state = run.work, run.state
     step = int(model.num_timesteps)
     checkpoint = out / "checkpoints" / f"step-{step}"
-    init_card = read_card(Path(config.init)) if config.init is not None else {}
     card = model_card(
         "finetune-checkpoint",
         model,
         config.scenario,
         config.algorithm,
-        _network(config, init_card),
+        network,
         init=str(config.init) if config.init else None,
         step=step,
         training=config.identity(),
@@ -617,9 +616,7 @@ def _network(config: FinetuneConfig, init_card: dict[str, Any]) -> Network:
     return (init_card.get("network") or "attention") if config.init is not None else config.network
 
 
-def _resume_or_build(
-    config: FinetuneConfig, run: Run, env: Any, pretrained: Any, init_card: dict[str, Any]
-) -> Any:
+def _resume_or_build(config: FinetuneConfig, run: Run, env: Any, pretrained: Any, network: Network) -> Any:
     """The model at the run's last checkpoint, or a new one that starts from the pretrained actor's weights."""
     checkpoints = run.work / "checkpoints"
     model_class = TRAINING_CLASSES[config.algorithm]() if config.algorithm in TRAINING_CLASSES else None
@@ -635,7 +632,7 @@ def _resume_or_build(
         config.algorithm,
         env,
         seed=config.seed,
-        network=_network(config, init_card),
+        network=network,
         device=resolve_device(config.device),
         model_class=model_class,
         **ALGORITHM_KWARGS[config.algorithm](config, env.action_space),
@@ -694,7 +691,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     out, state = run.work, run.state
     env = _vec_env(config)
     resuming = bool(state["last_checkpoint"])
-    model = _resume_or_build(config, run, env, pretrained, init_card)
+    network = _network(config, init_card)
+    model = _resume_or_build(config, run, env, pretrained, network)
     if demos is not None:
         model.replay_buffer.demos, model.replay_buffer.demo_ratio = demos[0], config.demo_ratio
     _seed_episodes(model, config)
@@ -715,11 +713,11 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         disable=not config.progress,
         dynamic_ncols=True,
     )
-    callback = _callbacks(config, reference, run, bar)
+    callback = _callbacks(config, reference, run, bar, network)
     start = time.perf_counter()
     if model.num_timesteps == 0:
         # Step 0: the pretrained policy's own level, the no-collapse baseline.
-        _evaluate_now(config, model, run)
+        _evaluate_now(config, model, run, network)
     _show_last_evaluation(bar, run)
     warmup_left = (
         max(0, (config.critic_warmup_steps or 0) - int(model.num_timesteps)) if config.init is not None else 0
@@ -732,7 +730,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     if remaining > 0:
         model.learn(remaining, callback=callback, reset_num_timesteps=False)
     if state["curve"][-1]["step"] != model.num_timesteps:
-        _evaluate_now(config, model, run)
+        _evaluate_now(config, model, run, network)
     bar.close()
     env.close()
     card = model_card(
@@ -740,7 +738,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         model,
         config.scenario,
         config.algorithm,
-        _network(config, init_card),
+        network,
         init=str(config.init) if config.init else None,
         best=state["best"],
         curve=state["curve"],

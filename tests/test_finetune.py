@@ -162,8 +162,8 @@ def test_rl_episodes_come_from_the_rl_seeds_and_a_resumed_run_takes_new_ones(pol
         env.reset = seeded_reset
         return env
 
-    def killed_after_step_64(config, model, state):
-        real_evaluate_now(config, model, state)
+    def killed_after_step_64(config, model, *rest):
+        real_evaluate_now(config, model, *rest)
         if model.num_timesteps >= 64:
             raise RuntimeError("killed")  # as if killed right after this checkpoint was written
 
@@ -454,8 +454,8 @@ def test_a_resumed_dqfd_run_keeps_its_demonstration_losses(policies, tmp_path, m
 
     real_evaluate_now = module._evaluate_now
 
-    def killed_after_step_64(config, model, state):
-        real_evaluate_now(config, model, state)
+    def killed_after_step_64(config, model, *rest):
+        real_evaluate_now(config, model, *rest)
         if model.num_timesteps >= 64:
             raise RuntimeError("killed")
 
