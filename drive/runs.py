@@ -341,6 +341,7 @@ def open_run(
     out = Path(out)
     what = what or f"a {kind} run"
     identity = json.loads(json.dumps(identity, default=str))
+    defaults = json.loads(json.dumps(defaults or {}, default=str))
     work = out.parent / f".{out.name}.partial" if staged else out
     state_file = work / _state_name(kind)
     if out.exists() and not out.is_dir():
@@ -378,7 +379,7 @@ def open_run(
         state = read_json(state_file, error) if state_file.is_file() else None
         if state is None and not staged and holds_output(out):
             state = {"config": identity, "finished": True}
-    saved_config = with_defaults(state.get("config") or {}, defaults or {}) if state is not None else None
+    saved_config = with_defaults(state.get("config") or {}, defaults) if state is not None else None
     if state is not None and saved_config != identity:
         if not staged:
             raise error(
