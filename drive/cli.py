@@ -502,6 +502,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         n_eval_episodes=args.eval_episodes,
         n_eval_workers=args.eval_workers,
+        eval_density=args.eval_density,
         best_by=args.best_by,
         overwrite=args.overwrite,
         device=args.device,
@@ -749,6 +750,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--eval-every", FinetuneConfig, "eval_every")
     _option(ft, "--eval-episodes", FinetuneConfig, "n_eval_episodes", dest="eval_episodes")
     _option(ft, "--eval-workers", FinetuneConfig, "n_eval_workers", dest="eval_workers")
+    _option(ft, "--eval-density", FinetuneConfig, "eval_density")
     _option(ft, "--best-by", FinetuneConfig, "best_by")
     _option(ft, "--overwrite", FinetuneConfig, "overwrite")
     _option(ft, "--device", FinetuneConfig, "device")

@@ -175,6 +175,9 @@ class FinetuneConfig:
     """Validation episodes per evaluation (seeds no report uses)."""
     n_eval_workers: int = 2
     """Worker processes for the evaluations."""
+    eval_density: float | None = None
+    """Traffic density of the validation evaluations (default: the training traffic's), so that a run trained on
+    denser traffic, where crashes come more often, keeps the checkpoint that drives best on the traffic it is for."""
     best_by: BestBy = "score"
     """Which validation evaluation keeps a model as the best: score (drive eval's highway score, zero for an
     episode with a collision, a road departure or no progress; ties broken by return) or return (ties broken
@@ -255,7 +258,16 @@ class FinetuneConfig:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
         if self.best_by not in get_args(BestBy):
             raise ValueError(f"best_by {self.best_by!r}: use return or score")
+        if self.eval_density is not None and not (math.isfinite(self.eval_density) and self.eval_density > 0):
+            raise ValueError(f"eval density is {self.eval_density}: use a positive number, e.g. 1.0")
         check_device(self.device)
+
+    @property
+    def validation_scenario(self) -> ScenarioConfig:
+        """The scenario the validation evaluations drive in."""
+        if self.eval_density is None:
+            return self.scenario
+        return self.scenario.replace(vehicles_density=self.eval_density)
 
     @property
     def pretrained_start(self) -> bool:
@@ -434,7 +446,7 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network
     row = {
         "step": step,
         **validation_row(
-            config.scenario,
+            config.validation_scenario,
             checkpoint,
             n_episodes=config.n_eval_episodes,
             n_workers=config.n_eval_workers,

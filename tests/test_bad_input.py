@@ -413,6 +413,20 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
             ["train", "bc", "--dataset", data["dataset"], "--lr-drops", "-1", "--out", tmp_path / "new"],
             "lr drops is -1",
         ),
+        (
+            [
+                "finetune",
+                "ppo",
+                "--init",
+                data["policy"],
+                "--eval-density",
+                "0",
+                "--out",
+                tmp_path / "ft",
+                *TINY,
+            ],
+            "eval density is 0.0",
+        ),
     ]
     for command, message in cases:
         result = drive(*command)

@@ -119,6 +119,22 @@ def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_
     assert "None" not in readme and "checkpointed after 0 steps" in readme
 
 
+def test_validation_drives_the_traffic_it_is_told_while_training_keeps_its_own(policies, tmp_path):
+    finetune(
+        _small(
+            algorithm="ppo", init=policies["bc"], out=tmp_path / "ppo", total_timesteps=64, eval_density=2.0
+        )
+    )
+    checkpoints = sorted((tmp_path / "ppo" / "checkpoints").glob("step-*"))
+    assert len(checkpoints) >= 2
+    for checkpoint in checkpoints:
+        validated_on = json.loads((checkpoint / "eval" / "summary.json").read_text())["scenario_config"]
+        assert validated_on["vehicles_density"] == 2.0
+        assert read_card(checkpoint)["scenario"]["vehicles_density"] == TINY.vehicles_density
+    with pytest.raises(ValueError, match="eval density is 0"):
+        _small(algorithm="ppo", init=policies["bc"], eval_density=0.0)
+
+
 def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, tmp_path):
     from stable_baselines3 import PPO
 
