@@ -488,6 +488,10 @@ class Progress(tqdm):
 
     def update(self, n: float | None = 1) -> None:
         super().update(n)
+        if (
+            self.disable
+        ):  # a hidden tqdm counts nothing, and callers that update by `done - bar.n` would overcount
+            self.n += n or 0
         self._counted += n or 0
         elapsed = time.monotonic() - self._started
         total = self.total or 0

@@ -219,6 +219,22 @@ def test_a_long_job_says_early_how_long_it_will_take(monkeypatch, caplog):
     assert said == ["rule (counting): about 8 min 10 s to go (10 s so far for 2 of 100 ep)"]
 
 
+def test_a_hidden_bar_updated_to_a_total_so_far_counts_each_step_once(monkeypatch, caplog):
+    import logging
+
+    import drive.runs
+    from drive.runs import Progress
+
+    clock = iter([0.0, 1.0, 10.0, 11.0, 12.0])
+    monkeypatch.setattr(drive.runs.time, "monotonic", lambda: next(clock))
+    with caplog.at_level(logging.INFO, logger="drive.runs"):
+        bar = Progress(total=100, desc="ppo steps", unit="step", disable=True)
+        for done in (1, 2, 3, 4):  # as fine-tuning's callback drives it: up to the steps taken so far
+            bar.update(done - bar.n)
+    said = [r.getMessage() for r in caplog.records]
+    assert said == ["ppo steps: about 8 min 10 s to go (10 s so far for 2 of 100 step)"] and bar.n == 4
+
+
 def test_bars_of_lockstep_episodes_wait_past_the_first_batch_to_tell(monkeypatch, caplog):
     import logging
 
