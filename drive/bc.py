@@ -474,7 +474,7 @@ def fit_policy(
         if head is not None:
             head.linear.load_state_dict(saved["affordance_head"])
         optimizer.load_state_dict(saved["optimizer"])
-        state = saved["state"]
+        state = {**state, **saved["state"]}  # a checkpoint from before a counter existed starts it at 0
         logger.info("resuming from epoch %d (%s)", state["epoch"], checkpoint)
 
     # The training figures of each epoch come from an evenly spaced subset: a full pass over the training

@@ -165,6 +165,9 @@ def test_a_stall_divides_the_learning_rate_and_training_goes_on(datasets, tmp_pa
     # Interrupted exactly at a stall, the resumed run drops the rate as the uninterrupted one did.
     checkpoint = tmp_path / "ckpt.pt"
     fit(plain.epochs, lr_drops=2, checkpoint=checkpoint)
+    saved = torch.load(checkpoint, weights_only=False)
+    del saved["state"]["lr_drops"]  # as a checkpoint from before the drops counted them, none made yet
+    torch.save(saved, checkpoint)
     resumed, _ = fit(200, lr_drops=2, checkpoint=checkpoint)
     a, b = model.policy.state_dict(), resumed.policy.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
