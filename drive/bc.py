@@ -75,6 +75,12 @@ class FitConfig:
     """Discrete actions: weight each sample by its label's training frequency to the power -class_balance
     (0: plain likelihood, 1: every action counts alike), so that rare decisions such as lane changes weigh
     in the loss more than their share of the frames."""
+    start_weight: float = 1.0
+    """Loss weight of each episode's first `start_decisions` frames against the others' 1: the learners' crashes
+    come early, where the traffic spawns close around the ego and the rule changes lane three times as often,
+    while the aggregate weighs every frame alike (docs/RESULTS.md)."""
+    start_decisions: int = 10
+    """How many of each episode's first decisions `start_weight` weighs (highway-fast decides once a second)."""
     val_fraction: float = 0.1
     """Share of episodes held out for validation (split by episode, never by frame)."""
     patience: int = 10
@@ -94,6 +100,12 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.n_epochs < 1 or self.batch_size < 1 or self.patience < 1:
             raise ValueError("epochs, batch size and patience must be at least 1")
+        if not (math.isfinite(self.start_weight) and self.start_weight > 0):
+            raise ValueError(
+                f"start weight is {self.start_weight}: use a positive value (1 weighs every frame alike)"
+            )
+        if self.start_decisions < 1:
+            raise ValueError(f"start decisions is {self.start_decisions}: use 1 or more")
         if self.lr_drops < 0:
             raise ValueError(f"lr drops is {self.lr_drops}: use 0 (stop at the first stall) or more")
         if not 0.0 < self.val_fraction < 1.0:
@@ -402,6 +414,29 @@ def _class_weights(actions: np.ndarray, train_idx: np.ndarray, balance: float) -
     return torch.as_tensor(per_class[actions], dtype=torch.float32)
 
 
+def decision_index(episode_index: np.ndarray) -> np.ndarray:
+    """(N,) each frame's position in its episode, for frames in recorded order."""
+    n = len(episode_index)
+    starts = np.r_[True, episode_index[1:] != episode_index[:-1]]
+    return np.arange(n) - np.maximum.accumulate(np.where(starts, np.arange(n), 0))
+
+
+def _sample_weights(
+    actions: np.ndarray, episode_index: np.ndarray, train_idx: np.ndarray, config: FitConfig
+) -> torch.Tensor:
+    """(N,) loss weight of each sample: its class weight (discrete actions) times its start weight, scaled so that
+    the training samples' weights average 1."""
+    import torch
+
+    discrete = actions.ndim == 1
+    weights = _class_weights(actions, train_idx, config.class_balance if discrete else 0.0)
+    if config.start_weight == 1.0:
+        return weights
+    early = decision_index(episode_index) < config.start_decisions
+    weights = weights * torch.as_tensor(np.where(early, config.start_weight, 1.0), dtype=torch.float32)
+    return weights / weights[torch.as_tensor(train_idx)].mean()
+
+
 def fit_policy(
     model: Any,
     algorithm: Algorithm,
@@ -449,7 +484,7 @@ def fit_policy(
     obs_all = torch.as_tensor(observations)
     act_all = torch.as_tensor(actions)
     discrete = actions.ndim == 1
-    sample_weight = _class_weights(actions, train_idx, config.class_balance if discrete else 0.0)
+    sample_weight = _sample_weights(actions, episode_index, train_idx, config)
     soft_all = torch.as_tensor(targets) if targets is not None else None
 
     def likelihood_terms(batch: np.ndarray, obs: torch.Tensor, for_training: bool = False):

@@ -365,6 +365,8 @@ def _add_fit_options(parser: argparse.ArgumentParser, class_balance: float | Non
         _option(group, "--class-balance", FitConfig, "class_balance")
     else:
         _option(group, "--class-balance", FitConfig, "class_balance", default=class_balance)
+    _option(group, "--start-weight", FitConfig, "start_weight")
+    _option(group, "--start-decisions", FitConfig, "start_decisions")
     _option(group, "--val-fraction", FitConfig, "val_fraction")
     _option(group, "--patience", FitConfig, "patience")
     _option(group, "--lr-drops", FitConfig, "lr_drops")
@@ -383,6 +385,8 @@ def _fit_from_args(args: argparse.Namespace):
         ent_weight=args.ent_weight,
         l2_weight=args.l2_weight,
         class_balance=args.class_balance,
+        start_weight=args.start_weight,
+        start_decisions=args.start_decisions,
         val_fraction=args.val_fraction,
         patience=args.patience,
         lr_drops=args.lr_drops,

@@ -414,6 +414,23 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
             "lr drops is -1",
         ),
         (
+            ["train", "dagger", "--init", data["policy"], "--start-weight", "0", "--out", tmp_path / "new"],
+            "start weight is 0.0",
+        ),
+        (
+            [
+                "train",
+                "bc",
+                "--dataset",
+                data["dataset"],
+                "--start-decisions",
+                "0",
+                "--out",
+                tmp_path / "new",
+            ],
+            "start decisions is 0",
+        ),
+        (
             [
                 "finetune",
                 "ppo",

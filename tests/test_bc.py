@@ -349,6 +349,40 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
         FitConfig(class_balance=2.0)
 
 
+def test_start_weight_makes_the_first_decisions_count(tmp_path):
+    """The same observations labelled one way in each episode's first 10 decisions and another way after: the
+    plain fit follows the later two thirds, the start-weighted one the first third."""
+    from stable_baselines3.common.logger import Logger
+
+    from drive.bc import _sample_weights, decision_index
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=4)
+    env = make_env(scenario)
+    episodes = np.repeat(np.arange(40), 30)
+    assert list(decision_index(episodes)[:32]) == [*range(30), 0, 1]
+    obs = np.zeros((len(episodes), *env.observation_space.shape), dtype=np.float32)
+    early = decision_index(episodes) < 10
+    labels = np.where(early, 0, 1).astype(np.int64)
+    weights = _sample_weights(labels, episodes, np.arange(len(labels)), FitConfig(start_weight=5.0)).numpy()
+    assert weights.mean() == pytest.approx(1.0, rel=1e-5)
+    assert weights[early][0] / weights[~early][0] == pytest.approx(5.0, rel=1e-5)
+    predicted = []
+    for start_weight in (1.0, 5.0):
+        model = new_model(scenario, "ppo", env, seed=0, network="mlp")
+        fit_policy(
+            model,
+            "ppo",
+            obs,
+            labels,
+            episodes,
+            FitConfig(n_epochs=5, patience=5, start_weight=start_weight),
+            sb3_logger=Logger(None, []),
+            progress=False,
+        )
+        predicted.append(int(model.predict(obs[:1], deterministic=True)[0][0]))
+    assert predicted == [1, 0]
+
+
 def test_bad_input_is_named(datasets, tmp_path):
     result = subprocess.run(
         [
