@@ -1,6 +1,7 @@
 """Paired tests between any two policies of one `drive eval` report, as the pipeline's verdict words them.
 
     python tools/paired_tests.py reports/highway-fast dqfd-0:bc-dqn dqfd-0:ppo-finetuned
+    python tools/paired_tests.py new-eval --also old-eval new:old      # policies of two reports on the same seeds
 
 For each A:B, on the seeds both drove (counting mode): collision rates with McNemar's exact p-value and mean
 returns with the paired bootstrap's. A report compares every policy with its first one only; this compares
@@ -22,16 +23,30 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("report", type=Path, help="a drive eval report folder (with episodes.parquet)")
-    parser.add_argument("pairs", nargs="+", metavar="A:B", help="two policy labels of the report")
+    parser.add_argument("pairs", nargs="+", metavar="A:B", help="two policy labels of the report(s)")
+    parser.add_argument(
+        "--also",
+        type=Path,
+        action="append",
+        default=[],
+        help="another report's policies too; a label in both must have driven the same episodes",
+    )
     args = parser.parse_args()
-    episodes = args.report / "episodes.parquet"
-    if not episodes.is_file():
-        parser.error(f"no episodes.parquet in {args.report}: pass a drive eval report folder")
-    table = pd.read_parquet(episodes)
-    table = table[table["mode"] == "counting"]
-    rows = {
-        label: table[table["policy"] == label].to_dict("records") for label in dict.fromkeys(table["policy"])
-    }
+    frames: dict[str, pd.DataFrame] = {}
+    for report in (args.report, *args.also):
+        episodes = report / "episodes.parquet"
+        if not episodes.is_file():
+            parser.error(f"no episodes.parquet in {report}: pass a drive eval report folder")
+        table = pd.read_parquet(episodes)
+        table = table[table["mode"] == "counting"].drop(columns=["elapsed_s"], errors="ignore")
+        for label in dict.fromkeys(table["policy"]):
+            episodes_of = table[table["policy"] == label].reset_index(drop=True)
+            if label in frames and not frames[label].equals(episodes_of):  # equals: NaN where NaN is alike
+                parser.error(
+                    f"{label} drove other episodes in {report}: these reports do not share its seeds"
+                )
+            frames[label] = episodes_of
+    rows = {label: frame.to_dict("records") for label, frame in frames.items()}
     pairs = [pair.partition(":")[::2] for pair in args.pairs]
     for pair, labels in zip(args.pairs, pairs, strict=True):
         unknown = [label for label in labels if label not in rows]
