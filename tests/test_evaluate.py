@@ -505,3 +505,37 @@ def test_the_reference_image_policy_has_not_collapsed_onto_one_action(tmp_path):
     # episodes, 0.27, 0.21, 0.77 and 0.03 (docs/RESULTS.md, "The camera that reads the lanes").
     assert recall.keys() == set(META_ACTIONS), recall
     assert min(recall[name] for name in META_ACTIONS if name != "IDLE") > 0.3, recall
+
+
+def test_paired_tests_pair_reports_only_on_the_episodes_they_share(tmp_path):
+    """`tools/paired_tests.py --also` pairs policies of two reports, and refuses a policy that drove other
+    episodes in the other report (other seeds or settings)."""
+    seeds = np.arange(40)
+
+    def report(name: str, policies: dict[str, np.ndarray]) -> Path:
+        rows = [
+            {
+                "policy": label,
+                "mode": "counting",
+                "seed": int(s),
+                "collision": bool(c),
+                "return": 20.0 + s % 3,
+            }
+            for label, crashes in policies.items()
+            for s, c in zip(seeds, crashes)
+        ]
+        (tmp_path / name).mkdir()
+        pd.DataFrame(rows).to_parquet(tmp_path / name / "episodes.parquet")
+        return tmp_path / name
+
+    rule = seeds < 2
+    new = report("new", {"rule": rule, "a": seeds < 12})
+    old = report("old", {"rule": rule, "b": seeds < 4})
+    other = report("other", {"rule": seeds < 3})
+    tool = [sys.executable, str(Path(__file__).parents[1] / "tools" / "paired_tests.py"), str(new)]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    paired = subprocess.run([*tool, "--also", str(old), "a:b"], capture_output=True, text=True, env=env)
+    assert paired.returncode == 0, paired.stderr
+    assert "a vs b: collisions 30.0% vs 10.0%" in paired.stdout
+    refused = subprocess.run([*tool, "--also", str(other), "a:rule"], capture_output=True, text=True, env=env)
+    assert refused.returncode == 2 and "rule drove other episodes" in refused.stderr
