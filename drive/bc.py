@@ -78,7 +78,7 @@ class FitConfig:
     start_weight: float = 1.0
     """Loss weight of each episode's first `start_decisions` frames against the others' 1: the learners' crashes
     come early, where the traffic spawns close around the ego and the rule changes lane three times as often,
-    while the aggregate weighs every frame alike (docs/RESULTS.md)."""
+    while the aggregate weighs every frame alike. At 3 it did not measurably lower DAgger's crashes (docs/RESULTS.md)."""
     start_decisions: int = 10
     """How many of each episode's first decisions `start_weight` weighs (highway-fast decides once a second)."""
     val_fraction: float = 0.1

@@ -51,7 +51,9 @@ def main() -> None:
     for pair, labels in zip(args.pairs, pairs, strict=True):
         unknown = [label for label in labels if label not in rows]
         if unknown:
-            parser.error(f"{pair}: no policy {', '.join(unknown)} in the report (it has {', '.join(rows)})")
+            parser.error(
+                f"{pair}: no policy {', '.join(unknown)} in the reports (they have {', '.join(rows)})"
+            )
     for first, second in pairs:
         print(f"{first} {paired_verdict(rows, first, second)}")
 
