@@ -313,9 +313,17 @@ def test_image_policy_learns_what_the_images_show(tmp_path):
     assert min(recall.values()) > 0.8, recall
 
 
+def _fit_mlp(scenario, env, obs, labels, episodes, config: FitConfig):
+    """A fresh MLP policy fitted to the labels, quietly."""
+    from stable_baselines3.common.logger import Logger
+
+    model = new_model(scenario, "ppo", env, seed=0, network="mlp")
+    fit_policy(model, "ppo", obs, labels, episodes, config, sb3_logger=Logger(None, []), progress=False)
+    return model
+
+
 def test_class_balance_makes_rare_actions_count(tmp_path):
     """Labels whose rare action (5%) depends on one noisy feature: balancing finds more of the rare action."""
-    from stable_baselines3.common.logger import Logger
 
     from drive.bc import _class_weights
 
@@ -331,17 +339,10 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
     assert weights[labels == 0][0] / weights[labels == 1][0] == pytest.approx(19.0, rel=0.05)
     recalls = []
     for balance in (0.0, 1.0):
-        model = new_model(scenario, "ppo", env, seed=0, network="mlp")
-        fit_policy(
-            model,
-            "ppo",
-            obs,
-            labels,
-            np.repeat(np.arange(40), n // 40),
+        model = _fit_mlp(
+            scenario, env, obs, labels, np.repeat(np.arange(40), n // 40),
             FitConfig(n_epochs=8, patience=8, class_balance=balance),
-            sb3_logger=Logger(None, []),
-            progress=False,
-        )
+        )  # fmt: skip
         predicted = model.predict(obs[labels == 0], deterministic=True)[0]
         recalls.append(float(np.mean(predicted == 0)))
     assert recalls[1] > recalls[0] + 0.2
@@ -352,7 +353,6 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
 def test_start_weight_makes_the_first_decisions_count(tmp_path):
     """The same observations labelled one way in each episode's first 10 decisions and another way after: the
     plain fit follows the later two thirds, the start-weighted one the first third."""
-    from stable_baselines3.common.logger import Logger
 
     from drive.bc import _sample_weights, decision_index
 
@@ -368,16 +368,8 @@ def test_start_weight_makes_the_first_decisions_count(tmp_path):
     assert weights[early][0] / weights[~early][0] == pytest.approx(5.0, rel=1e-5)
     predicted = []
     for start_weight in (1.0, 5.0):
-        model = new_model(scenario, "ppo", env, seed=0, network="mlp")
-        fit_policy(
-            model,
-            "ppo",
-            obs,
-            labels,
-            episodes,
-            FitConfig(n_epochs=5, patience=5, start_weight=start_weight),
-            sb3_logger=Logger(None, []),
-            progress=False,
+        model = _fit_mlp(
+            scenario, env, obs, labels, episodes, FitConfig(n_epochs=5, patience=5, start_weight=start_weight)
         )
         predicted.append(int(model.predict(obs[:1], deterministic=True)[0][0]))
     assert predicted == [1, 0]
