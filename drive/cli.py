@@ -296,6 +296,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         n_episodes=args.episodes,
         seed=args.seed,
         action_noise=args.action_noise,
+        noise_actions=tuple(args.noise_actions.split(",")) if args.noise_actions else None,
         out=Path(args.out) if args.out else Path("datasets") / f"{args.scenario}-{args.expert}",
         n_workers=args.workers,
         n_envs=args.envs,
@@ -324,6 +325,7 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
     print(f"dataset     {args.path}")
     disturbed = (
         f", executed actions disturbed by noise {summary['action_noise']:g}"
+        + (f" (drawn from {','.join(summary['noise_actions'])})" if summary["noise_actions"] else "")
         if summary["action_noise"]
         else ""
     )
@@ -662,6 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(collect, "--episodes", CollectConfig, "n_episodes", dest="episodes")
     _option(collect, "--seed", CollectConfig, "seed")
     _option(collect, "--action-noise", CollectConfig, "action_noise")
+    _option(collect, "--noise-actions", CollectConfig, "noise_actions", metavar="NAME,NAME,...", type=str)
     _option(collect, "--out", CollectConfig, "out", default_text="datasets/SCENARIO-EXPERT")
     _option(collect, "--workers", CollectConfig, "n_workers", dest="workers")
     _option(collect, "--envs", CollectConfig, "n_envs", dest="envs")

@@ -18,7 +18,7 @@ import numpy as np
 
 import drive
 from drive.dataset import DRIVE_META, DatasetError, DatasetSpec, read_metadata, recover, write_episodes
-from drive.envs import ScenarioConfig, make_env
+from drive.envs import META_ACTIONS, ScenarioConfig, make_env
 from drive.experts import check_expert_fits, expert_settings
 from drive.rollout import (
     LOCKSTEP_ENVS,
@@ -49,6 +49,9 @@ class CollectConfig:
     action_noise: float = 0.0
     """Disturb the executed actions (DART), recording the expert's as labels: the std of Gaussian noise on
     continuous actions in [-1, 1], or the probability of a random meta-action on discrete ones (0: off)."""
+    noise_actions: tuple[str, ...] | None = None
+    """Discrete actions: the meta-actions a disturbance draws from (default: all five). IDLE,FASTER,SLOWER
+    disturbs the speed alone: random lane changes crash the disturbed rule itself (docs/RESULTS.md)."""
     out: Path = Path("datasets/highway-fast-rule")
     """Dataset directory (a LeRobot v3 dataset)."""
     n_workers: int = 1
@@ -78,6 +81,16 @@ class CollectConfig:
         if not 0.0 <= self.action_noise <= (1.0 if self.scenario.action == "discrete" else 0.5):
             limit = "a probability in [0, 1]" if self.scenario.action == "discrete" else "a std in [0, 0.5]"
             raise ValueError(f"action noise is {self.action_noise}: use {limit} (0: off)")
+        if self.noise_actions is not None:
+            if self.scenario.action != "discrete" or not self.action_noise:
+                raise ValueError(
+                    "--noise-actions picks the meta-actions of discrete noise: add --action-noise P"
+                )
+            unknown = [name for name in self.noise_actions if name not in META_ACTIONS]
+            if unknown or not self.noise_actions or len(set(self.noise_actions)) < len(self.noise_actions):
+                raise ValueError(
+                    f"noise actions {','.join(self.noise_actions)!r}: use distinct names of {','.join(META_ACTIONS)}"
+                )
         if self.resume and self.overwrite:
             raise ValueError("--resume and --overwrite contradict each other: pick one")
 
@@ -110,6 +123,7 @@ def _dataset_spec(config: CollectConfig) -> DatasetSpec:
                 "expert": config.expert,
                 "expert_settings": expert_settings(config.expert, config.scenario),
                 "action_noise": config.action_noise,
+                "noise_actions": _noise_actions(config),
                 "first_seed": config.seed,
             },
         )
@@ -125,7 +139,13 @@ def _dataset_identity(config: CollectConfig) -> dict[str, Any]:
         "expert": config.expert,
         "expert_settings": expert_settings(config.expert, config.scenario),
         "action_noise": config.action_noise,
+        "noise_actions": _noise_actions(config),
     }
+
+
+def _noise_actions(config: CollectConfig) -> list[str] | None:
+    """The meta-actions discrete noise draws from, as the dataset records them (None: all, or no such noise)."""
+    return None if config.noise_actions is None else list(config.noise_actions)
 
 
 def _recorded_identity(config: CollectConfig) -> Any:
@@ -148,6 +168,7 @@ def _recorded_identity(config: CollectConfig) -> Any:
             "expert": meta["expert"],
             "expert_settings": meta.get("expert_settings", current["expert_settings"]),
             "action_noise": meta.get("action_noise", 0.0),
+            "noise_actions": meta.get("noise_actions"),
         }
 
     return read
@@ -179,14 +200,20 @@ class DisturbedExpert(LabellingPolicy):
     """Executes the expert's action disturbed by noise, and reports the expert's own as each step's label.
     The expert drove every step, disturbed: no learner acted, and the episode is a plain demonstration."""
 
-    def __init__(self, expert: Any, noise: float, n_actions: int | None, rng: np.random.Generator) -> None:
+    def __init__(
+        self, expert: Any, noise: float, choices: tuple[int, ...] | None, rng: np.random.Generator
+    ) -> None:
         super().__init__(expert, round_number=0)
-        self.noise, self.n_actions, self.rng = noise, n_actions, rng
+        self.noise, self.choices, self.rng = noise, choices, rng
 
     def choose(self, obs: Any, label: Any) -> tuple[Any, bool]:
         label = np.asarray(label)
-        if self.n_actions is not None:  # discrete: a random meta-action with probability `noise`
-            action = self.rng.integers(self.n_actions) if self.rng.random() < self.noise else label
+        if self.choices is not None:  # discrete: one of `choices` at random with probability `noise`
+            action = (
+                self.choices[self.rng.integers(len(self.choices))]
+                if self.rng.random() < self.noise
+                else label
+            )
             return np.asarray(action, dtype=np.int64), False
         return np.clip(label + self.rng.normal(0.0, self.noise, size=label.shape), -1.0, 1.0).astype(
             np.float32
@@ -199,11 +226,15 @@ class DisturbedExpertSource:
 
     expert: str
     noise: float
+    noise_actions: tuple[str, ...] | None = None
 
     def build(self, scenario: ScenarioConfig, env: Any, seed: int) -> DisturbedExpert:
-        n_actions = int(env.action_space.n) if scenario.action == "discrete" else None
+        choices = None
+        if scenario.action == "discrete":
+            names = self.noise_actions or META_ACTIONS
+            choices = tuple(META_ACTIONS.index(name) for name in names)
         expert = ExpertSource(self.expert).build(scenario, env, seed)
-        return DisturbedExpert(expert, self.noise, n_actions, np.random.default_rng([seed, 0xDA27]))
+        return DisturbedExpert(expert, self.noise, choices, np.random.default_rng([seed, 0xDA27]))
 
 
 def collect(config: CollectConfig) -> CollectResult:
@@ -215,7 +246,7 @@ def collect(config: CollectConfig) -> CollectResult:
     if disturbed:
         task += f", actions disturbed (noise {config.action_noise:g})"
     source = (
-        DisturbedExpertSource(config.expert, config.action_noise)
+        DisturbedExpertSource(config.expert, config.action_noise, config.noise_actions)
         if disturbed
         else ExpertSource(config.expert)
     )

@@ -856,6 +856,7 @@ def summarize(path: Path) -> dict[str, Any]:
         "expert": meta.get("expert"),
         "scenario": meta.get("scenario", {}).get("name"),
         "action_noise": float(meta.get("action_noise", 0.0)),
+        "noise_actions": meta.get("noise_actions"),
         "episodes": len(episodes),
         "frames": len(actions),
         "return_mean": float(returns.mean()),

@@ -444,6 +444,25 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
             ],
             "eval density is 0.0",
         ),
+        (
+            ["collect", "--noise-actions", "FASTER", "--episodes", "1", "--out", tmp_path / "new", *TINY],
+            "--noise-actions picks the meta-actions of discrete noise: add --action-noise P",
+        ),
+        (
+            [
+                "collect",
+                "--action-noise",
+                "0.1",
+                "--noise-actions",
+                "FASTER,BRAKE",
+                "--episodes",
+                "1",
+                "--out",
+                tmp_path / "new",
+                *TINY,
+            ],
+            "noise actions 'FASTER,BRAKE': use distinct names of LANE_LEFT,IDLE,LANE_RIGHT,FASTER,SLOWER",
+        ),
     ]
     for command, message in cases:
         result = drive(*command)

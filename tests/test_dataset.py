@@ -299,6 +299,20 @@ def test_disturbed_discrete_collection_takes_random_meta_actions_and_keeps_the_r
         _disturbed(tmp_path, "continuous", 0.9, "bad")
 
 
+def test_noise_on_the_speed_alone_disturbs_no_lane(tmp_path):
+    """`noise_actions` restricts what a disturbance executes; the labels stay the rule's, and a resume with
+    other noise actions is refused."""
+    config = _disturbed(tmp_path, "discrete", 1.0, "speed")
+    config = CollectConfig(**{**config.__dict__, "noise_actions": ("FASTER", "SLOWER")})
+    collect(config)
+    demos = load_demonstrations(config.out)
+    assert set(np.unique(demos.executed_actions)) == {3, 4}  # every decision disturbed, onto FASTER or SLOWER
+    assert (demos.actions == 1).any()  # the labels are the rule's: IDLE, never executed
+    assert demos.metadata["noise_actions"] == ["FASTER", "SLOWER"]
+    with pytest.raises(DatasetError, match="other settings"):
+        collect(CollectConfig(**{**config.__dict__, "noise_actions": None, "n_episodes": 3, "resume": True}))
+
+
 def _stats_alike(a: dict, b: dict) -> None:
     assert a.keys() == b.keys()
     for key in a:
