@@ -84,7 +84,7 @@ class CollectConfig:
         if self.noise_actions is not None:
             if self.scenario.action != "discrete" or not self.action_noise:
                 raise ValueError(
-                    "--noise-actions picks the meta-actions of discrete noise: add --action-noise P"
+                    "--noise-actions picks the meta-actions of discrete noise: add --action-noise P, on discrete actions"
                 )
             unknown = [name for name in self.noise_actions if name not in META_ACTIONS]
             if unknown or not self.noise_actions or len(set(self.noise_actions)) < len(self.noise_actions):

@@ -446,7 +446,7 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
         ),
         (
             ["collect", "--noise-actions", "FASTER", "--episodes", "1", "--out", tmp_path / "new", *TINY],
-            "--noise-actions picks the meta-actions of discrete noise: add --action-noise P",
+            "--noise-actions picks the meta-actions of discrete noise: add --action-noise P, on discrete actions",
         ),
         (
             [
