@@ -32,6 +32,7 @@ from drive.runs import (
     identity,
     provenance,
     read_json,
+    with_defaults,
     write_json,
     write_text,
 )
@@ -232,7 +233,12 @@ def _settings(config: Any) -> dict[str, Any]:
     settings = identity(config, tuple(f for f in _NOT_SETTINGS if f in config.__dataclass_fields__))
     # Not on the simulation core, whose results are identical.
     settings.get("scenario", {}).pop("sim", None)
-    return settings
+    return _canonical(settings)
+
+
+def _canonical(data: dict[str, Any]) -> dict[str, Any]:
+    """`data` as its JSON record reads back, so settings compare equal to those a stage recorded."""
+    return json.loads(json.dumps(data, sort_keys=True, default=str))
 
 
 def _section_keys() -> dict[str, set[str]]:
@@ -363,6 +369,17 @@ def _key(settings: dict[str, Any], inputs: list[str]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def recorded_as_now(
+    record: dict[str, Any], settings: dict[str, Any], defaults: dict[str, Any], input_keys: list[str]
+) -> bool:
+    """Whether a stage's record describes the stage as configured now, though its key differs: recorded by this
+    drive from the same inputs, before some settings existed, and those settings are at their defaults now. A
+    stage that ran before a setting existed ran as its default does, so it need not run again."""
+    if record.get("drive") != drive.__version__ or record.get("input_keys") != input_keys:
+        return False
+    return with_defaults(record.get("settings") or {}, defaults) == settings
+
+
 class _Runner:
     """Runs stages in order, skipping those whose recorded key matches."""
 
@@ -376,16 +393,29 @@ class _Runner:
         return self.root / "stages" / name
 
     def stage(
-        self, name: str, settings: dict[str, Any], inputs: list[str], run: Callable[[Path, bool], object]
+        self,
+        name: str,
+        config: Any,
+        inputs: list[str],
+        run: Callable[[Path, bool], object],
+        also: dict[str, Any] | None = None,
     ) -> Path:
+        """Run stage `name` of `config` (and the settings `also` adds to its key) unless its record matches."""
         out = self.folder(name)
-        key = _key(settings, [self.keys[i] for i in inputs])
-        self.keys[name] = key
+        settings = _canonical({**_settings(config), **(also or {})})
+        input_keys = [self.keys[i] for i in inputs]
+        key = _key(settings, input_keys)
         record = out / STAGE_FILE
-        if record.is_file() and read_json(record).get("key") == key:
-            logger.info("stage %s: up to date (key %s), skipped", name, key)
+        recorded = read_json(record) if record.is_file() else {}
+        if recorded.get("key") == key or (
+            recorded and recorded_as_now(recorded, settings, _settings(type(config)()), input_keys)
+        ):
+            # Downstream stages were keyed on the recorded key: keep it, so they match too.
+            self.keys[name] = recorded["key"]
+            logger.info("stage %s: up to date (key %s), skipped", name, recorded["key"])
             self.skipped.append(name)
             return out
+        self.keys[name] = key
         started = self.root / "stages" / f".{name}.key"
         resume = (
             started.is_file() and started.read_text() == key
@@ -399,7 +429,15 @@ class _Runner:
         run(out, resume)
         self.timings[name] = time.perf_counter() - start
         write_json(
-            record, {"key": key, "settings": settings, "inputs": inputs, "seconds": self.timings[name]}
+            record,
+            {
+                "key": key,
+                "settings": settings,
+                "inputs": inputs,
+                "input_keys": input_keys,
+                "drive": drive.__version__,
+                "seconds": self.timings[name],
+            },
         )
         started.unlink()
         return out
@@ -448,9 +486,10 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         # The expert's thresholds are part of the key: a retuned expert recollects.
         return runner.stage(
             name,
-            {**_settings(collection), "expert_settings": expert_settings(expert, on)},
+            collection,
             [],
             lambda out, resume: collect(replace(collection, resume=resume and collection.out.exists())),
+            also={"expert_settings": expert_settings(expert, on)},
         )
 
     def bc_stage(name: str, data_stage: str, algorithm: Algorithm) -> Path:
@@ -464,7 +503,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         )
         # A stage killed before BC opened its folder has nothing to resume.
         resumed = lambda out, resume: train_bc(replace(cloning, resume=resume and cloning.out.exists()))
-        return runner.stage(name, _settings(cloning), [data_stage], resumed)
+        return runner.stage(name, cloning, [data_stage], resumed)
 
     def finetune_stage(
         name: str, algorithm: Algorithm, on: ScenarioConfig, init_stage: str | None, settings: dict[str, Any]
@@ -485,7 +524,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             **{**settings, **extra},
         )
         inputs = [init_stage] if init_stage else []
-        return runner.stage(name, _settings(tuning), inputs, lambda out, resume: finetune(tuning))
+        return runner.stage(name, tuning, inputs, lambda out, resume: finetune(tuning))
 
     teacher = config.collect.get("expert", "rule")
     collect_stage("collect", teacher, scenario, config.collect)
@@ -504,9 +543,10 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     # The labeller's thresholds are part of the key: a retuned expert relabels.
     dagger = runner.stage(
         "dagger",
-        {**_settings(aggregation), "expert_settings": expert_settings(teacher, scenario)},
+        aggregation,
         ["bc"],
         lambda out, resume: run_dagger(aggregation),
+        also={"expert_settings": expert_settings(teacher, scenario)},
     )
     ppo = finetune_stage("ppo-finetune", "ppo", scenario, ppo_init, ppo_settings)
     # Evaluated as LABEL=PATH, so reports name policies by their role.
@@ -581,9 +621,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             **{"bucket_by": (specs[0], specs[1].split("=", 1)[0]), **config.eval},  # the expert's and BC's
         )
         inputs = [stage for stage in runner.keys if stage not in ("collect", "collect-continuous")]
-        report = runner.stage(
-            name, _settings(evaluation), inputs, functools.partial(_evaluate_stage, evaluation)
-        )
+        report = runner.stage(name, evaluation, inputs, functools.partial(_evaluate_stage, evaluation))
         reports.append(report / "report")
     final = root / "report"
     if len(reports) > 1:

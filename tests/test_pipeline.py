@@ -9,9 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import drive
+import drive.pipeline as pipeline_module
 from drive.bc import FitConfig
 from drive.dagger import CLASS_BALANCE, DAggerConfig
 from drive.dataset import read_metadata
+from drive.evaluate import EvalConfig
 from drive.finetune import FinetuneConfig
 from drive.pipeline import PipelineConfig
 
@@ -304,3 +307,32 @@ def test_a_bad_config_is_one_line(tmp_path):
     result = run(bad, tmp_path / "run", rc=2)
     assert "[ppo] init = 'dagge'" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "run" / "stages").exists()
+
+
+def test_a_stage_recorded_before_a_setting_existed_is_not_rerun(pipeline):
+    # A setting drive gained since a stage ran, left at its default, says the stage would run as it did.
+    config, run_dir = pipeline
+    path = run_dir / "stages" / "eval-continuous" / "stage.json"
+    record = json.loads(path.read_text())
+    assert record["settings"]["seed_range"] == EvalConfig.seed_range
+    del record["settings"]["seed_range"]
+    record["key"] = pipeline_module._key(record["settings"], record["input_keys"])
+    path.write_text(json.dumps(record))
+    run(config, run_dir)
+    stages = json.loads((run_dir / "pipeline.json").read_text())
+    assert set(stages["skipped"]) == set(stages["stages"])
+    assert stages["stages"]["eval-continuous"] == record["key"]
+
+
+def test_a_missing_setting_away_from_its_default_reruns_the_stage():
+    settings = {"n_episodes": 3, "seed_range": "eval", "scenario": {"density": 1.0, "lanes": 4}}
+    defaults = {"n_episodes": 2500, "seed_range": "eval", "scenario": {"density": 1.0, "lanes": 4}}
+    record = {"drive": drive.__version__, "input_keys": ["a1"], "settings": {"n_episodes": 3, "scenario": {}}}
+    assert pipeline_module.recorded_as_now(record, settings, defaults, ["a1"])
+    assert not pipeline_module.recorded_as_now(
+        record, {**settings, "seed_range": "validation"}, defaults, ["a1"]
+    )
+    assert not pipeline_module.recorded_as_now(record, settings, defaults, ["b2"])  # its inputs changed
+    assert not pipeline_module.recorded_as_now({**record, "drive": "0.0.0"}, settings, defaults, ["a1"])
+    lacking = {"drive": drive.__version__, "input_keys": ["a1"], "settings": {"seed_range": "eval"}}
+    assert not pipeline_module.recorded_as_now(lacking, settings, defaults, ["a1"])  # 3 episodes, not 2,500
