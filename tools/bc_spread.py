@@ -6,7 +6,9 @@ same held-out seeds.
 Set k holds `--episodes` rule episodes from training seed k x 10,000 on (disjoint sets). Each set trains one
 BC policy per `--batch-size` (with `--patience` and `--lr-drops`), all other settings at drive's defaults;
 one `drive eval` then drives every policy on the same held-out seeds (counting mode), so the spread is the
-sets', not the seeds'. Everything goes through the CLI as a user runs it; finished steps are skipped when it runs again.
+sets', not the seeds'. Each spread comes with its 95% bootstrap interval over those seeds: how much of it the
+evaluation's own episodes could make. Everything goes through the CLI as a user runs it; finished steps are skipped
+when it runs again.
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+import numpy as np
+import pandas as pd
 
 DRIVE = [sys.executable, "-m", "drive"]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
@@ -68,6 +73,10 @@ def main() -> None:
                *[f"--policy={label}={args.out / label}" for label in runs], "--episodes", str(args.eval_episodes),
                "--autonomy-mode", "counting", "--videos", "0", "--workers", "2", "--out", str(report))  # fmt: skip
     summary = json.loads((report / "summary.json").read_text())["policies"]
+    episodes = pd.read_parquet(report / "episodes.parquet")
+    crashed = episodes[episodes["mode"] == "counting"].pivot(
+        index="seed", columns="policy", values="collision"
+    )
     print("| policy | epochs (best) | validation accuracy | collision rate | return |")
     print("|---|---|---|---|---|")
     rates: dict[int, list[float]] = {b: [] for b in args.batch_size}
@@ -83,9 +92,24 @@ def main() -> None:
     rule = summary["rule"]
     print(f"| rule | - | - | {100 * rule['collision_rate']:.1f}% | {rule['return_mean']:.2f} |")
     for batch, values in rates.items():
-        print(
-            f"batch {batch}: collision rates {min(values):.1f}-{max(values):.1f}%, spread {max(values) - min(values):.1f} points"
+        low, high = _spread_interval(
+            crashed[[label for label, (_, b) in runs.items() if b == batch]].to_numpy(float)
         )
+        print(
+            f"batch {batch}: collision rates {min(values):.1f}-{max(values):.1f}%, spread "
+            f"{max(values) - min(values):.1f} points [{low:.1f}, {high:.1f}] over {len(crashed)} seeds"
+        )
+
+
+def _spread_interval(crashed: np.ndarray, n_resamples: int = 2000) -> tuple[float, float]:
+    """95% percentile bootstrap interval, in points, of the largest minus the smallest collision rate, the seeds
+    (rows) resampled together so that every policy keeps the same episodes."""
+    rng = np.random.default_rng(0)
+    spreads = np.empty(n_resamples)
+    for i in range(n_resamples):
+        rates = crashed[rng.integers(0, len(crashed), len(crashed))].mean(axis=0)
+        spreads[i] = 100 * (rates.max() - rates.min())
+    return float(np.quantile(spreads, 0.025)), float(np.quantile(spreads, 0.975))
 
 
 if __name__ == "__main__":
