@@ -3,12 +3,12 @@ same held-out seeds.
 
     python tools/bc_spread.py --sets 5 --batch-size 64 --batch-size 256 --eval-episodes 2000 --out /tmp/bc-spread
 
-Set k holds `--episodes` rule episodes from training seed k x 10,000 on (disjoint sets). Each set trains one
-BC policy per `--batch-size` (with `--patience` and `--lr-drops`), all other settings at drive's defaults;
-one `drive eval` then drives every policy on the same held-out seeds (counting mode), so the spread is the
-sets', not the seeds'. Each spread comes with its 95% bootstrap interval over those seeds: how much of it the
-evaluation's own episodes could make. Everything goes through the CLI as a user runs it; finished steps are skipped
-when it runs again.
+Set k holds `--episodes` rule episodes from training seed k x 10,000 on (disjoint sets), collected with
+`--action-noise` and `--noise-actions` as `drive collect` takes them. Each set trains one BC policy per
+`--batch-size` (with `--patience` and `--lr-drops`), all other settings at drive's defaults; one `drive eval` then
+drives every policy on the same held-out seeds (counting mode), so the spread is the sets', not the seeds'. Each
+spread comes with its 95% bootstrap interval over those seeds: how much of it the evaluation's own episodes could
+make. Everything goes through the CLI as a user runs it; finished steps are skipped when it runs again.
 """
 
 from __future__ import annotations
@@ -43,18 +43,29 @@ def main() -> None:
     parser.add_argument(
         "--lr-drops", type=int, default=0, help="BC's learning-rate drops at a stall (drive's default: 0)"
     )
+    parser.add_argument(
+        "--action-noise", type=float, default=0.0, help="DART noise while collecting (drive collect's option)"
+    )
+    parser.add_argument(
+        "--noise-actions", help="the meta-actions the noise draws from (drive collect's option)"
+    )
     parser.add_argument("--eval-episodes", type=int, default=2000)
     parser.add_argument("--jobs", type=int, default=2, help="BC trainings at once (one thread each)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    datasets = [args.out / f"rule-{k}" for k in range(args.sets)]
+    noise = [] if not args.action_noise else ["--action-noise", str(args.action_noise)]
+    noise += [] if not args.noise_actions else ["--noise-actions", args.noise_actions]
+    noise_tag = "".join(f"-{part.lower().replace(',', '')}" for part in noise[1::2])
+    datasets = [args.out / f"rule-{k}{noise_tag}" for k in range(args.sets)]
     for k, dataset in enumerate(datasets):
         if not dataset.exists():
             _drive("collect", "--scenario", "highway-fast", "--expert", "rule", "--episodes", str(args.episodes),
-                   "--seed", str(k * 10_000), "--workers", "2", "--out", str(dataset))  # fmt: skip
-    tag = ("" if args.patience == 10 else f"-p{args.patience}") + (
-        "" if not args.lr_drops else f"-d{args.lr_drops}"
+                   "--seed", str(k * 10_000), *noise, "--workers", "2", "--out", str(dataset))  # fmt: skip
+    tag = (
+        noise_tag
+        + ("" if args.patience == 10 else f"-p{args.patience}")
+        + ("" if not args.lr_drops else f"-d{args.lr_drops}")
     )
     runs = {f"set{k}-bs{b}{tag}": (dataset, b) for k, dataset in enumerate(datasets) for b in args.batch_size}
 
