@@ -78,7 +78,8 @@ def main() -> None:
 
     with ThreadPoolExecutor(args.jobs) as pool:
         list(pool.map(train, runs))
-    report = args.out / ("report-" + "-".join(runs))
+    # Named by its episodes too: a report of fewer episodes is not one to reuse.
+    report = args.out / (f"report-{args.eval_episodes}-" + "-".join(runs))
     if not (report / "summary.json").exists():
         _drive("eval", "--scenario", "highway-fast", "--policy", "rule",
                *[f"--policy={label}={args.out / label}" for label in runs], "--episodes", str(args.eval_episodes),
