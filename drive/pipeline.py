@@ -234,7 +234,7 @@ def _settings(config: Any) -> dict[str, Any]:
     settings = identity(config, tuple(f for f in _NOT_SETTINGS if f in config.__dataclass_fields__))
     # Not on the simulation core, whose results are identical.
     settings.get("scenario", {}).pop("sim", None)
-    return _canonical(settings)
+    return settings
 
 
 def _canonical(data: dict[str, Any]) -> dict[str, Any]:
@@ -409,7 +409,8 @@ class _Runner:
         record = out / STAGE_FILE
         recorded = read_json(record) if record.is_file() else {}
         if recorded.get("key") == key or (
-            recorded and recorded_as_now(recorded, settings, _settings(type(config)()), input_keys)
+            recorded
+            and recorded_as_now(recorded, settings, _canonical(_settings(type(config)())), input_keys)
         ):
             # Downstream stages were keyed on the recorded key: keep it, so they match too.
             self.keys[name] = recorded["key"]
