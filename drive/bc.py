@@ -422,18 +422,24 @@ def decision_index(episode_index: np.ndarray) -> np.ndarray:
 
 
 def _sample_weights(
-    actions: np.ndarray, episode_index: np.ndarray, train_idx: np.ndarray, config: FitConfig
+    actions: np.ndarray,
+    episode_index: np.ndarray,
+    train_idx: np.ndarray,
+    config: FitConfig,
+    frame_weights: np.ndarray | None = None,
 ) -> torch.Tensor:
-    """(N,) loss weight of each sample: its class weight (discrete actions) times its start weight, scaled so that
-    the training samples' weights average 1."""
+    """(N,) loss weight of each sample: its class weight (discrete actions) times its start weight times its
+    frame weight, scaled so that the training samples' weights average 1."""
     import torch
 
     discrete = actions.ndim == 1
     weights = _class_weights(actions, train_idx, config.class_balance if discrete else 0.0)
-    if config.start_weight == 1.0:
+    if config.start_weight == 1.0 and frame_weights is None:
         return weights
     early = decision_index(episode_index) < config.start_decisions
     weights = weights * torch.as_tensor(np.where(early, config.start_weight, 1.0), dtype=torch.float32)
+    if frame_weights is not None:
+        weights = weights * torch.as_tensor(frame_weights, dtype=torch.float32)
     return weights / weights[torch.as_tensor(train_idx)].mean()
 
 
@@ -451,6 +457,7 @@ def fit_policy(
     progress: bool = True,
     targets: np.ndarray | None = None,
     affordances: np.ndarray | None = None,
+    frame_weights: np.ndarray | None = None,
 ) -> FitResult:
     """Fit the model's policy to the actions by maximum likelihood, with early stopping on held-out episodes.
 
@@ -464,6 +471,7 @@ def fit_policy(
             accuracy is still measured against `actions`.
         affordances: (N, len(AFFORDANCES)) from `affordance_targets`, for `config.affordance_weight`; the
             validation figures then include how much of their variance the features explain (R^2).
+        frame_weights: (N,) further loss weight of each sample (DAgger's critical frames), or None.
     """
     import torch
 
@@ -484,7 +492,7 @@ def fit_policy(
     obs_all = torch.as_tensor(observations)
     act_all = torch.as_tensor(actions)
     discrete = actions.ndim == 1
-    sample_weight = _sample_weights(actions, episode_index, train_idx, config)
+    sample_weight = _sample_weights(actions, episode_index, train_idx, config, frame_weights)
     soft_all = torch.as_tensor(targets) if targets is not None else None
 
     def likelihood_terms(batch: np.ndarray, obs: torch.Tensor, for_training: bool = False):

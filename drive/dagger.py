@@ -10,6 +10,7 @@ reference for the schedules.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from drive.bc import FitConfig, check_demonstrations, fit_affordances, fit_policy
+from drive.bc import FitConfig, check_demonstrations, decision_index, fit_affordances, fit_policy
 from drive.dataset import (
     DatasetError,
     DatasetSpec,
@@ -96,6 +97,13 @@ class DAggerConfig:
     """Decay factor of the exponential schedule, or the constant beta."""
     n_eval_episodes: int = 100
     """Validation episodes of each round's closed-loop evaluation (seeds no report uses)."""
+    critical_weight: float = 1.0
+    """Loss weight of the critical frames against the others' 1 (discrete actions): the states where the
+    learner's action, with the expert driving on, crashes within `critical_horizon` decisions and the expert's
+    own label does not (found by replaying each round's episodes, as AggreVaTe rolls out the expert). Most of a
+    learner's disagreements cost nothing; these few are the crashes that are its own."""
+    critical_horizon: int = 5
+    """Decisions after a disagreement within which its crash counts for `critical_weight`."""
     fit: FitConfig = field(default_factory=lambda: FitConfig(class_balance=CLASS_BALANCE))
     n_workers: int = 1
     """Worker processes for rollouts and evaluation."""
@@ -124,6 +132,12 @@ class DAggerConfig:
                 raise ValueError(
                     f"{name.removeprefix('n_').replace('_', ' ')} is {getattr(self, name)}: use at least 1"
                 )
+        if not (math.isfinite(self.critical_weight) and self.critical_weight >= 1.0):
+            raise ValueError(f"critical weight is {self.critical_weight}: use 1 (off) or more")
+        if self.critical_weight != 1.0 and self.scenario.action != "discrete":
+            raise ValueError("--critical-weight compares meta-actions: use it with discrete actions")
+        if self.critical_horizon < 1:
+            raise ValueError(f"critical horizon is {self.critical_horizon}: use 1 or more decisions")
         if not 0.0 <= self.beta_value <= 1.0:
             raise ValueError(f"beta value is {self.beta_value}: use a probability in [0, 1]")
         if self.fit.affordance_weight and self.scenario.observation != "image":
@@ -183,6 +197,94 @@ class MixtureSource:
             self.round_number,
             np.random.default_rng([seed, self.round_number, 0xDA66E]),
         )
+
+
+class ReplayPolicy(LabellingPolicy):
+    """Executes recorded actions, then the expert's labels from where they end."""
+
+    def __init__(self, expert: Any, actions: tuple[int, ...]) -> None:
+        super().__init__(expert, round_number=0)
+        self.actions = actions
+
+    def choose(self, obs: Any, label: Any) -> tuple[Any, bool]:
+        decision = len(self.labels) - 1
+        if decision < len(self.actions):
+            return np.asarray(self.actions[decision]).reshape(np.shape(label)), True
+        return label, False
+
+
+@dataclass(frozen=True)
+class ReplaySource:
+    """Picklable recipe for replays: each seed's episode repeats its recorded prefix, then the expert drives."""
+
+    expert: str
+    prefixes: dict[int, tuple[int, ...]]
+
+    def build(self, scenario: ScenarioConfig, env: Any, seed: int) -> ReplayPolicy:
+        return ReplayPolicy(ExpertSource(self.expert).build(scenario, env, seed), self.prefixes[seed])
+
+
+def critical_frames(demos: Demonstrations, round_number: int, config: DAggerConfig) -> list[tuple[int, int]]:
+    """(seed, decision) of each critical frame of a round: the learner acted against the label, and with the
+    expert driving from the next decision the episode crashes within `critical_horizon` decisions, while with
+    the expert taking the decision itself it does not.
+
+    Each disagreement at decision t costs two replays of the recorded episode (its first t and t + 1 executed
+    actions, the expert after), and an episode's replays share their prefixes; the simulation depends on the
+    seed and the actions alone, so the replays rebuild the learner's states exactly."""
+    in_round = np.flatnonzero(demos.rounds == round_number)
+    decisions = decision_index(demos.episode_index)
+    executed = demos.executed_actions.reshape(-1)
+    disagreements: dict[int, list[int]] = {}
+    for i in in_round:
+        if demos.learner_acted[i] and executed[i] != demos.actions[i]:
+            disagreements.setdefault(int(demos.seeds[i]), []).append(int(decisions[i]))
+    if not disagreements:
+        return []
+    recorded = {
+        int(seed): tuple(int(a) for a in executed[in_round][demos.seeds[in_round] == seed])
+        for seed in disagreements
+    }
+    # Each seed's prefix lengths to replay, run as slots that hold every seed at most once.
+    lengths = {seed: sorted({n for t in ts for n in (t, t + 1)}) for seed, ts in disagreements.items()}
+    crash_at: dict[tuple[int, int], int | None] = {}
+    for slot in range(max(len(v) for v in lengths.values())):
+        prefixes = {seed: recorded[seed][: v[slot]] for seed, v in lengths.items() if slot < len(v)}
+        for episode in run_episodes(
+            config.scenario,
+            ReplaySource(config.expert, prefixes),
+            sorted(prefixes),
+            n_workers=config.n_workers,
+            num_envs=config.n_envs,
+            record_frames=False,
+            backend=config.backend,
+            ray_address=config.ray_address,
+        ):
+            crash_at[(episode.seed, len(prefixes[episode.seed]))] = (
+                len(episode) - 1 if episode.crashed else None
+            )
+
+    def crashes_by(seed: int, prefix: int, last: int) -> bool:
+        decision = crash_at[(seed, prefix)]
+        return decision is not None and decision <= last
+
+    return [
+        (seed, t)
+        for seed, ts in sorted(disagreements.items())
+        for t in ts
+        if crashes_by(seed, t + 1, t + config.critical_horizon)
+        and not crashes_by(seed, t, t + config.critical_horizon)
+    ]
+
+
+def _critical_mask(demos: Demonstrations, critical: dict[str, list[list[int]]]) -> np.ndarray:
+    """(N,) True at the frames that `critical_frames` found, over every round so far."""
+    marked = {(seed, t) for frames in critical.values() for seed, t in frames}
+    decisions = decision_index(demos.episode_index)
+    in_rounds = demos.rounds > 0  # the demonstrations of round 0 were the expert's own
+    return np.array(
+        [bool(r) and (int(s), int(t)) in marked for r, s, t in zip(in_rounds, demos.seeds, decisions)]
+    )
 
 
 def _round_figures(demos: Demonstrations, round_number: int, discrete: bool) -> tuple[float, float]:
@@ -327,6 +429,15 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         learner_share, agreement = _round_figures(demos, round_number, discrete)
         model = load_model(Path(state["policy"]), resolve_device(config.device))
         check_demonstrations(demos, config.scenario, model, algorithm, str(dataset))
+        critical = state.setdefault("critical_frames", {})
+        if config.critical_weight != 1.0 and str(round_number) not in critical:
+            critical[str(round_number)] = [list(f) for f in critical_frames(demos, round_number, config)]
+            run.save()  # a resumed round does not replay again
+        frame_weights = (
+            np.where(_critical_mask(demos, critical), config.critical_weight, 1.0)
+            if config.critical_weight != 1.0
+            else None
+        )
         fit = fit_policy(
             model,
             algorithm,
@@ -338,6 +449,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             log_prefix=f"dagger/round_{round_number}",
             progress=False,
             affordances=fit_affordances(demos, config.scenario, config.fit),
+            frame_weights=frame_weights,
         )
         round_dir = out / "rounds" / f"round-{round_number}"
         card = model_card(
@@ -373,6 +485,9 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             "dataset_frames": len(demos.actions),
             "learner_share": learner_share,
             "expert_agreement" if discrete else "expert_action_mae": agreement,
+            **(
+                {"critical_frames": len(critical[str(round_number)])} if config.critical_weight != 1.0 else {}
+            ),
             "val_loss": fit.best_val_loss,
             **evaluation,
             "rollout_s": rollout_s,

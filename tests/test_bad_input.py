@@ -420,6 +420,19 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
         (
             [
                 "train",
+                "dagger",
+                "--init",
+                data["policy"],
+                "--critical-weight",
+                "0.5",
+                "--out",
+                tmp_path / "new",
+            ],
+            "critical weight is 0.5",
+        ),
+        (
+            [
+                "train",
                 "bc",
                 "--dataset",
                 data["dataset"],

@@ -366,6 +366,14 @@ def test_start_weight_makes_the_first_decisions_count(tmp_path):
     weights = _sample_weights(labels, episodes, np.arange(len(labels)), FitConfig(start_weight=5.0)).numpy()
     assert weights.mean() == pytest.approx(1.0, rel=1e-5)
     assert weights[early][0] / weights[~early][0] == pytest.approx(5.0, rel=1e-5)
+    marked = np.zeros(len(labels))
+    marked[[3, 40]] = 1.0
+    weighted = _sample_weights(
+        labels, episodes, np.arange(len(labels)), FitConfig(), frame_weights=np.where(marked > 0, 20.0, 1.0)
+    ).numpy()
+    assert weighted.mean() == pytest.approx(1.0, rel=1e-5) and weighted[3] / weighted[4] == pytest.approx(
+        20.0
+    )
     predicted = []
     for start_weight in (1.0, 5.0):
         model = _fit_mlp(

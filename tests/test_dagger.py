@@ -197,3 +197,67 @@ def test_a_dagger_start_without_demonstrations_writes_nothing_and_the_fixed_comm
     demos = str(bc_policy.parent / "demos")
     run("train", "dagger", "--init", str(bc_policy), "--dataset", demos, *DAGGER, "--out", str(out))
     assert (out / "model.zip").is_file()
+
+
+def _crash_decision(scenario, seed: int, prefix: list[int]) -> int | None:
+    """The decision at which the episode of `seed` crashes when it executes `prefix` and the rule drives on,
+    stepped on one env by hand."""
+    from drive.envs import make_env
+    from drive.experts import make_expert
+
+    env = make_env(scenario)
+    try:
+        obs, _ = env.reset(seed=seed)
+        expert, state = make_expert("rule", scenario, env, rng=np.random.default_rng([seed, 0x5EED])), None
+        for decision in range(10_000):
+            label, state = expert.predict(obs, state=state, deterministic=True)
+            action = prefix[decision] if decision < len(prefix) else int(label)
+            obs, _, terminated, truncated, info = env.step(action)
+            if info.get("crashed"):
+                return decision
+            if terminated or truncated:
+                return None
+    finally:
+        env.close()
+    raise AssertionError("the episode did not end")
+
+
+def test_critical_frames_are_the_disagreements_whose_crash_the_label_avoids(bc_policy, tmp_path):
+    """Every disagreement of the learner, checked by hand: critical exactly where its action, with the rule
+    driving on, crashes within the horizon and the rule's own label does not."""
+    from drive.bc import decision_index
+    from drive.envs import ScenarioConfig
+
+    out = tmp_path / "critical"
+    args = ["--rounds", "1", "--episodes-per-round", "24", "--beta", "constant", "--beta-value", "0"]
+    run(
+        "train",
+        "dagger",
+        "--init",
+        str(bc_policy),
+        *DAGGER,
+        *args,
+        "--critical-weight",
+        "20",
+        "--out",
+        str(out),
+    )
+    found = json.loads((out / "dagger-state.json").read_text())["critical_frames"]["1"]
+    assert int(next(csv.DictReader((out / "rounds.csv").open()))["critical_frames"]) == len(found)
+    demos = load_demonstrations(out / "dataset")
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    decisions, executed = decision_index(demos.episode_index), demos.executed_actions.reshape(-1)
+    expected = []
+    for seed in np.unique(demos.seeds[demos.rounds == 1]):
+        frames = np.flatnonzero(demos.seeds == seed)
+        actions = [int(a) for a in executed[frames]]
+        for i in frames[executed[frames] != demos.actions[frames]]:
+            t = int(decisions[i])
+            own, label = (
+                _crash_decision(scenario, int(seed), actions[: t + 1]),
+                _crash_decision(scenario, int(seed), actions[:t]),
+            )
+            if own is not None and own <= t + 5 and not (label is not None and label <= t + 5):
+                expected.append([int(seed), t])
+    assert expected, "the learner made no costly mistake to find: the test checks nothing"
+    assert sorted(found) == sorted(expected)
