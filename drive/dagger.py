@@ -429,15 +429,13 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         learner_share, agreement = _round_figures(demos, round_number, discrete)
         model = load_model(Path(state["policy"]), resolve_device(config.device))
         check_demonstrations(demos, config.scenario, model, algorithm, str(dataset))
-        critical = state.setdefault("critical_frames", {})
-        if config.critical_weight != 1.0 and str(round_number) not in critical:
-            critical[str(round_number)] = [list(f) for f in critical_frames(demos, round_number, config)]
-            run.save()  # a resumed round does not replay again
-        frame_weights = (
-            np.where(_critical_mask(demos, critical), config.critical_weight, 1.0)
-            if config.critical_weight != 1.0
-            else None
-        )
+        frame_weights, critical = None, state.get("critical_frames", {})
+        if config.critical_weight != 1.0:
+            if str(round_number) not in critical:
+                critical[str(round_number)] = [list(f) for f in critical_frames(demos, round_number, config)]
+                state["critical_frames"] = critical
+                run.save()  # a resumed round does not replay again
+            frame_weights = np.where(_critical_mask(demos, critical), config.critical_weight, 1.0)
         fit = fit_policy(
             model,
             algorithm,
