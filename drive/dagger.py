@@ -224,6 +224,29 @@ class ReplaySource:
         return ReplayPolicy(ExpertSource(self.expert).build(scenario, env, seed), self.prefixes[seed])
 
 
+def replay_crashes(
+    scenario: ScenarioConfig,
+    expert: str,
+    recorded: dict[int, tuple[int, ...]],
+    lengths: dict[int, list[int]],
+    **engine: Any,
+) -> dict[tuple[int, int], int | None]:
+    """(seed, n) -> the decision at which the episode of `seed` crashes when it executes its first n recorded
+    actions and the expert drives on (None: it does not crash), for every n in `lengths[seed]`.
+
+    The replays run as slots that hold every seed at most once; `engine` goes to `run_episodes`."""
+    crash_at: dict[tuple[int, int], int | None] = {}
+    for slot in range(max((len(v) for v in lengths.values()), default=0)):
+        prefixes = {seed: recorded[seed][: v[slot]] for seed, v in lengths.items() if slot < len(v)}
+        for episode in run_episodes(
+            scenario, ReplaySource(expert, prefixes), sorted(prefixes), record_frames=False, **engine
+        ):
+            crash_at[(episode.seed, len(prefixes[episode.seed]))] = (
+                len(episode) - 1 if episode.crashed else None
+            )
+    return crash_at
+
+
 def critical_frames(demos: Demonstrations, round_number: int, config: DAggerConfig) -> list[tuple[int, int]]:
     """(seed, decision) of each critical frame of a round: the learner acted against the label, and with the
     expert driving from the next decision the episode crashes within `critical_horizon` decisions, while with
@@ -245,24 +268,17 @@ def critical_frames(demos: Demonstrations, round_number: int, config: DAggerConf
         int(seed): tuple(int(a) for a in executed[in_round][demos.seeds[in_round] == seed])
         for seed in disagreements
     }
-    # Each seed's prefix lengths to replay, run as slots that hold every seed at most once.
     lengths = {seed: sorted({n for t in ts for n in (t, t + 1)}) for seed, ts in disagreements.items()}
-    crash_at: dict[tuple[int, int], int | None] = {}
-    for slot in range(max(len(v) for v in lengths.values())):
-        prefixes = {seed: recorded[seed][: v[slot]] for seed, v in lengths.items() if slot < len(v)}
-        for episode in run_episodes(
-            config.scenario,
-            ReplaySource(config.expert, prefixes),
-            sorted(prefixes),
-            n_workers=config.n_workers,
-            num_envs=config.n_envs,
-            record_frames=False,
-            backend=config.backend,
-            ray_address=config.ray_address,
-        ):
-            crash_at[(episode.seed, len(prefixes[episode.seed]))] = (
-                len(episode) - 1 if episode.crashed else None
-            )
+    crash_at = replay_crashes(
+        config.scenario,
+        config.expert,
+        recorded,
+        lengths,
+        n_workers=config.n_workers,
+        num_envs=config.n_envs,
+        backend=config.backend,
+        ray_address=config.ray_address,
+    )
 
     def crashes_by(seed: int, prefix: int, last: int) -> bool:
         decision = crash_at[(seed, prefix)]

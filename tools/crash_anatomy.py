@@ -17,7 +17,7 @@ import statistics
 
 import numpy as np
 
-from drive.dagger import MixtureSource, ReplaySource
+from drive.dagger import MixtureSource, replay_crashes
 from drive.envs import ScenarioConfig
 from drive.rollout import ExpertSource, run_episodes
 
@@ -36,14 +36,18 @@ def decided_at(
 ) -> dict[int, int]:
     """seed -> the latest k from which the expert, taking over after the first k executed actions, avoids the
     crash (-1 where it never does)."""
-    latest = {seed: -1 for seed in executed}
-    for k in range(max(len(a) for a in executed.values()) + 1):
-        prefixes = {seed: tuple(a[:k]) for seed, a in executed.items() if k <= len(a)}
-        crashed = crash_seeds(scenario, ReplaySource(expert, prefixes), sorted(prefixes), workers)
-        for seed in prefixes:
-            if seed not in crashed:
-                latest[seed] = k
-    return latest
+    recorded = {seed: tuple(a) for seed, a in executed.items()}
+    crash_at = replay_crashes(
+        scenario,
+        expert,
+        recorded,
+        {seed: list(range(len(a) + 1)) for seed, a in recorded.items()},
+        n_workers=workers,
+    )
+    return {
+        seed: max((k for k in range(len(a) + 1) if crash_at[(seed, k)] is None), default=-1)
+        for seed, a in recorded.items()
+    }
 
 
 def main() -> None:
