@@ -14,7 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -138,6 +138,10 @@ class BCConfig:
     recorded frame, are the targets instead of the expert's labels (as Roach and learning-by-cheating train
     camera policies)."""
     fit: FitConfig = field(default_factory=FitConfig)
+    ensemble: int = 1
+    """Members fitted before the policy (discrete actions): from seeds `fit.seed` on, on the same split, and the
+    saved policy is one more network fitted to their mean action probabilities. Where one fit lands depends on its
+    seed as well as on its demonstrations (docs/RESULTS.md); 1 fits the policy to the labels alone."""
     overwrite: bool = False
     """Replace an existing policy at `out`."""
     resume: bool = False
@@ -157,6 +161,15 @@ class BCConfig:
             raise ValueError(
                 f"--teacher distils action probabilities into PPO's policy: {self.algorithm.upper()}'s has none, "
                 "so drop --for or --teacher"
+            )
+        if self.ensemble < 1:
+            raise ValueError(f"ensemble is {self.ensemble}: use 1 (no members) or more, e.g. 5")
+        if self.ensemble > 1 and self.teacher is not None:
+            raise ValueError("--ensemble and --teacher each give the targets to fit: pick one")
+        if self.ensemble > 1 and ALGORITHMS[self.algorithm].bc_loss != "likelihood":
+            raise ValueError(
+                f"--ensemble distils action probabilities into PPO's policy: {self.algorithm.upper()}'s has none, "
+                "so drop --for or --ensemble"
             )
         check_device(self.device)
 
@@ -329,8 +342,6 @@ def _replayed_kinematics(
 def teacher_targets(demos: Demonstrations, scenario: ScenarioConfig, teacher: Path) -> np.ndarray:
     """(N, actions) probabilities of the teacher's actions at every recorded frame, on the kinematics view of the
     same world."""
-    import torch
-
     if scenario.action != "discrete":
         raise PolicyError("--teacher distils onto discrete actions: the dataset holds continuous ones")
     model = load_model(teacher)
@@ -340,12 +351,29 @@ def teacher_targets(demos: Demonstrations, scenario: ScenarioConfig, teacher: Pa
     finally:
         env.close()
     targets = np.empty((len(demos.actions), int(model.action_space.n)), dtype=np.float32)
-    policy = actor_network(model, "ppo")
     for frames, views in _replayed_kinematics(demos, scenario):
-        with torch.no_grad():
-            batch = torch.as_tensor(views, device=model.device)
-            targets[frames] = policy.get_distribution(batch).distribution.probs.cpu().numpy()
+        targets[frames] = action_probabilities(model, views)
     return targets
+
+
+def action_probabilities(model: Any, observations: np.ndarray) -> np.ndarray:
+    """(N, actions) float32 probabilities of a discrete PPO policy's actions at each observation."""
+    import torch
+
+    policy = actor_network(model, "ppo")
+    policy.set_training_mode(False)
+    chunk = 256 if observations.dtype == np.uint8 else 4096
+    with torch.no_grad():
+        return np.concatenate(
+            [
+                policy.get_distribution(
+                    torch.as_tensor(observations[start : start + chunk], device=model.device)
+                )
+                .distribution.probs.cpu()
+                .numpy()
+                for start in range(0, len(observations), chunk)
+            ]
+        ).astype(np.float32)
 
 
 def affordance_targets(demos: Demonstrations, scenario: ScenarioConfig) -> np.ndarray:
@@ -458,6 +486,7 @@ def fit_policy(
     targets: np.ndarray | None = None,
     affordances: np.ndarray | None = None,
     frame_weights: np.ndarray | None = None,
+    split_seed: int | None = None,
 ) -> FitResult:
     """Fit the model's policy to the actions by maximum likelihood, with early stopping on held-out episodes.
 
@@ -472,13 +501,14 @@ def fit_policy(
         affordances: (N, len(AFFORDANCES)) from `affordance_targets`, for `config.affordance_weight`; the
             validation figures then include how much of their variance the features explain (R^2).
         frame_weights: (N,) further loss weight of each sample (DAgger's critical frames), or None.
+        split_seed: seed of the train/validation split where it is not `config.seed` (an ensemble's fits share it).
     """
     import torch
 
     set_training_threads()
-    rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
-    train_idx, val_idx = _split(episode_index, config.val_fraction, rng)
+    split_rng = np.random.default_rng(config.seed if split_seed is None else split_seed)
+    train_idx, val_idx = _split(episode_index, config.val_fraction, split_rng)
     network = actor_network(model, algorithm)
     head = (
         _AffordanceHead(network, affordances, train_idx)
@@ -658,6 +688,61 @@ def fit_policy(
     )
 
 
+def _member_checkpoint(k: int) -> str:
+    return f"member-{k}-{CHECKPOINT_FILE}"
+
+
+def _ensemble_targets(
+    config: BCConfig,
+    demos: Demonstrations,
+    env: Any,
+    affordances: np.ndarray | None,
+    sb3_logger: Any,
+    work: Path,
+) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """(N, actions) mean action probabilities of `config.ensemble` networks fitted to the labels from seeds
+    `config.fit.seed` on, all on the split of `config.fit.seed`, and each one's fit record. Each member keeps its
+    checkpoint, so a resumed training refits none that had finished."""
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    mean = np.zeros((len(demos.actions), int(env.action_space.n)), dtype=np.float64)
+    records = []
+    for k in range(config.ensemble):
+        fit = replace(config.fit, seed=config.fit.seed + k)
+        member = new_model(
+            scenario,
+            config.algorithm,
+            env,
+            seed=fit.seed,
+            network=config.network,
+            for_bc=True,
+            device=resolve_device(config.device),
+        )
+        result = fit_policy(
+            member,
+            config.algorithm,
+            demos.observations,
+            demos.actions,
+            demos.episode_index,
+            fit,
+            sb3_logger=sb3_logger,
+            log_prefix=f"bc-member-{k}",
+            checkpoint=work / _member_checkpoint(k),
+            progress=config.progress,
+            affordances=affordances,
+            split_seed=config.fit.seed,
+        )
+        logger.info(
+            "ensemble member %d of %d: best epoch %d, val loss %.4f",
+            k + 1,
+            config.ensemble,
+            result.best_epoch,
+            result.best_val_loss,
+        )
+        mean += action_probabilities(member, demos.observations)
+        records.append({"seed": fit.seed, **result.record()})
+    return (mean / config.ensemble).astype(np.float32), records
+
+
 def _save_checkpoint(saved: dict[str, Any], path: Path) -> None:
     import torch
 
@@ -671,6 +756,10 @@ def train_bc(config: BCConfig) -> BCResult:
     env = make_env(scenario)
     try:
         check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))
+        if config.ensemble > 1 and scenario.action != "discrete":
+            raise PolicyError(
+                "--ensemble averages action probabilities: the dataset holds continuous actions, so drop --ensemble"
+            )
         targets = None if config.teacher is None else teacher_targets(demos, scenario, Path(config.teacher))
         affordances = fit_affordances(demos, scenario, config.fit)
         run = open_run(
@@ -685,11 +774,19 @@ def train_bc(config: BCConfig) -> BCResult:
             inputs=(Path(config.dataset),),
             what="a BC policy",
         )
+        sb3_logger = make_sb3_logger(run.work / "logs")
+        members: list[dict[str, Any]] = []
+        fit = config.fit
+        if config.ensemble > 1:
+            targets, members = _ensemble_targets(config, demos, env, affordances, sb3_logger, run.work)
+            fit = replace(
+                fit, seed=fit.seed + config.ensemble
+            )  # the policy's own start, apart from the members'
         model = new_model(
             scenario,
             config.algorithm,
             env,
-            seed=config.fit.seed,
+            seed=fit.seed,
             network=config.network,
             for_bc=True,
             device=resolve_device(config.device),
@@ -701,19 +798,20 @@ def train_bc(config: BCConfig) -> BCResult:
             demos.observations,
             demos.actions,
             demos.episode_index,
-            config.fit,
-            sb3_logger=make_sb3_logger(run.work / "logs"),
+            fit,
+            sb3_logger=sb3_logger,
             checkpoint=checkpoint,
             progress=config.progress,
             targets=targets,
             affordances=affordances,
+            split_seed=config.fit.seed,
         )
     finally:
         env.close()
     dataset = provenance_of(demos, config.dataset)
     if config.teacher is not None:
         dataset["teacher"] = str(config.teacher)  # the targets were its action probabilities, not the labels
-    training = {**asdict(config.fit), **result.record()}
+    training = {**asdict(config.fit), **result.record(), **({"ensemble_members": members} if members else {})}
     card = model_card(
         "bc",
         model,
@@ -725,8 +823,9 @@ def train_bc(config: BCConfig) -> BCResult:
         history=result.history,
     )
     save_policy(model, run.work, card)
+    for name in (CHECKPOINT_FILE, *(_member_checkpoint(k) for k in range(config.ensemble))):
+        (run.work / name).unlink(missing_ok=True)  # before a staged run's folder becomes `out`
     run.finish()
-    checkpoint.unlink(missing_ok=True)
     logger.info(
         "BC policy saved to %s (best epoch %d, val loss %.4f)",
         run.out,

@@ -407,6 +407,7 @@ def _cmd_train_bc(args: argparse.Namespace) -> int:
         algorithm=args.algorithm,
         network=args.network,
         teacher=Path(args.teacher) if args.teacher else None,
+        ensemble=args.ensemble,
         fit=_fit_from_args(args),
         overwrite=args.overwrite,
         resume=args.resume,
@@ -688,6 +689,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(bc, "--for", BCConfig, "algorithm", dest="algorithm")
     _option(bc, "--network", BCConfig, "network")
     _option(bc, "--teacher", BCConfig, "teacher", metavar="POLICY", type=str)
+    _option(bc, "--ensemble", BCConfig, "ensemble", metavar="K")
     _option(bc, "--overwrite", BCConfig, "overwrite")
     _option(bc, "--resume", BCConfig, "resume")
     _option(bc, "--device", BCConfig, "device")

@@ -225,6 +225,86 @@ def test_bc_for_the_value_based_algorithms_fits_what_their_load_opens(datasets, 
     assert f'{algorithm.upper()}.load("model.zip")' in (result.out / "README.md").read_text()
 
 
+def test_an_ensemble_policy_fits_the_mean_of_members_fitted_on_one_split(datasets, tmp_path):
+    """--ensemble 2: members from seeds 0 and 1, both on seed 0's split, then the policy, from seed 2's start on
+    the same split, fitted to their mean action probabilities; member 0 is the plain fit of seed 0."""
+    from stable_baselines3.common.logger import Logger
+
+    from drive.bc import action_probabilities
+
+    result = train_bc(
+        BCConfig(dataset=datasets["discrete"], out=tmp_path / "ens", ensemble=2, fit=QUICK, progress=False)
+    )
+    plain = train_bc(
+        BCConfig(dataset=datasets["discrete"], out=tmp_path / "plain", fit=QUICK, progress=False)
+    )
+    members = json.loads((result.out / "model_card.json").read_text())["training"]["ensemble_members"]
+    assert [m["seed"] for m in members] == [0, 1]
+    assert members[0]["best_val_loss"] == plain.fit.best_val_loss != members[1]["best_val_loss"]
+    assert sorted(p.name for p in result.out.iterdir()) == ["README.md", "bc-state.json", "logs", "model.zip",
+                                                            "model_card.json"]  # fmt: skip
+
+    demos = load_demonstrations(datasets["discrete"])
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    env = make_env(scenario)
+
+    def fitted(seed: int, targets: np.ndarray | None = None):
+        model = new_model(scenario, "ppo", env, seed=seed, for_bc=True)
+        fit_policy(model, "ppo", demos.observations, demos.actions, demos.episode_index,
+                   dataclasses.replace(QUICK, seed=seed), sb3_logger=Logger(None, []), progress=False,
+                   targets=targets, split_seed=0)  # fmt: skip
+        return model
+
+    mean = (action_probabilities(fitted(0), demos.observations).astype(np.float64)
+            + action_probabilities(fitted(1), demos.observations)) / 2  # fmt: skip
+    by_hand = fitted(2, mean.astype(np.float32)).policy.state_dict()
+    _, saved = _weights(result.out)
+    assert all(torch.equal(saved[k], by_hand[k]) for k in saved)
+
+
+def test_a_killed_ensemble_resumes_to_the_same_policy(datasets, tmp_path, monkeypatch):
+    import drive.bc
+
+    def config(out: str, resume: bool = False) -> BCConfig:
+        return BCConfig(dataset=datasets["discrete"], out=tmp_path / out, ensemble=3, fit=QUICK, resume=resume,
+                        progress=False)  # fmt: skip
+
+    straight = train_bc(config("straight"))
+    real, calls = drive.bc.action_probabilities, []
+
+    def killed_after_two_members(model, observations):
+        calls.append(model)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(model, observations)
+
+    monkeypatch.setattr(drive.bc, "action_probabilities", killed_after_two_members)
+    with pytest.raises(KeyboardInterrupt):
+        train_bc(config("killed"))
+    monkeypatch.setattr(drive.bc, "action_probabilities", real)
+    assert not (tmp_path / "killed" / "model.zip").exists()
+    resumed = train_bc(config("killed", resume=True))
+    _, a = _weights(straight.out)
+    _, b = _weights(resumed.out)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_an_ensemble_needs_discrete_actions_and_no_teacher(datasets, tmp_path):
+    with pytest.raises(ValueError, match="--ensemble and --teacher each give the targets to fit: pick one"):
+        BCConfig(ensemble=2, teacher=Path("policies/highway-fast-dagger"))
+    with pytest.raises(ValueError, match="ensemble is 0: use 1"):
+        BCConfig(ensemble=0)
+    with pytest.raises(
+        PolicyError, match="--ensemble averages action probabilities: the dataset holds continuous"
+    ):
+        train_bc(
+            BCConfig(
+                dataset=datasets["continuous"], out=tmp_path / "c", ensemble=2, fit=QUICK, progress=False
+            )
+        )
+    assert not (tmp_path / "c").exists()
+
+
 def test_distillation_needs_a_policy_with_action_probabilities():
     with pytest.raises(ValueError, match="--teacher distils action probabilities into PPO's policy: DQN's"):
         BCConfig(algorithm="dqn", teacher=Path("policies/highway-fast-dagger"))

@@ -5,7 +5,7 @@ same held-out seeds.
 
 Set k holds `--episodes` rule episodes from training seed k x 10,000 on (disjoint sets), collected with
 `--action-noise` and `--noise-actions` as `drive collect` takes them. Each set trains one BC policy per
-`--batch-size` (with `--patience` and `--lr-drops`), all other settings at drive's defaults; one `drive eval` then
+`--batch-size` (with `--patience`, `--lr-drops` and `--ensemble`), all other settings at drive's defaults; one `drive eval` then
 drives every policy on the same held-out seeds (counting mode), so the spread is the sets', not the seeds'. Each
 spread comes with its 95% bootstrap interval over those seeds: how much of it the evaluation's own episodes could
 make. Everything goes through the CLI as a user runs it; finished steps are skipped when it runs again.
@@ -44,6 +44,9 @@ def main() -> None:
         "--lr-drops", type=int, default=0, help="BC's learning-rate drops at a stall (drive's default: 0)"
     )
     parser.add_argument(
+        "--ensemble", type=int, default=1, help="BC's ensemble members before the policy (drive's default: 1)"
+    )
+    parser.add_argument(
         "--action-noise", type=float, default=0.0, help="DART noise while collecting (drive collect's option)"
     )
     parser.add_argument(
@@ -66,6 +69,7 @@ def main() -> None:
         noise_tag
         + ("" if args.patience == 10 else f"-p{args.patience}")
         + ("" if not args.lr_drops else f"-d{args.lr_drops}")
+        + ("" if args.ensemble == 1 else f"-e{args.ensemble}")
     )
     runs = {f"set{k}-bs{b}{tag}": (dataset, b) for k, dataset in enumerate(datasets) for b in args.batch_size}
 
@@ -74,7 +78,7 @@ def main() -> None:
         if not (args.out / label / "model_card.json").exists():
             _drive("train", "bc", "--dataset", str(dataset), "--out", str(args.out / label),
                    "--batch-size", str(batch), "--patience", str(args.patience),
-                   "--lr-drops", str(args.lr_drops), "--overwrite")  # fmt: skip
+                   "--lr-drops", str(args.lr_drops), "--ensemble", str(args.ensemble), "--overwrite")  # fmt: skip
 
     with ThreadPoolExecutor(args.jobs) as pool:
         list(pool.map(train, runs))
