@@ -138,10 +138,12 @@ class BCConfig:
     recorded frame, are the targets instead of the expert's labels (as Roach and learning-by-cheating train
     camera policies)."""
     fit: FitConfig = field(default_factory=FitConfig)
-    ensemble: int = 1
-    """Members fitted before the policy (discrete actions): from seeds `fit.seed` on, on the same split, and the
-    saved policy is one more network fitted to their mean action probabilities. Where one fit lands depends on its
-    seed as well as on its demonstrations (docs/RESULTS.md); 1 fits the policy to the labels alone."""
+    ensemble: int | None = None
+    """Members fitted before the policy (discrete PPO policies): from seeds `fit.seed` on, on the same split, and
+    the saved policy is one more network fitted to their mean action probabilities. One fit's crashes depend on its
+    seed as well as its demonstrations: five members bring five demonstration sets' policies within half a point,
+    where single fits spread 2-3 points (docs/RESULTS.md). None: 5 on kinematics, 1 on images (where one fit takes
+    tens of minutes) and wherever the targets are not the labels' probabilities; 1 fits the policy to the labels."""
     overwrite: bool = False
     """Replace an existing policy at `out`."""
     resume: bool = False
@@ -162,11 +164,11 @@ class BCConfig:
                 f"--teacher distils action probabilities into PPO's policy: {self.algorithm.upper()}'s has none, "
                 "so drop --for or --teacher"
             )
-        if self.ensemble < 1:
+        if self.ensemble is not None and self.ensemble < 1:
             raise ValueError(f"ensemble is {self.ensemble}: use 1 (no members) or more, e.g. 5")
-        if self.ensemble > 1 and self.teacher is not None:
+        if (self.ensemble or 1) > 1 and self.teacher is not None:
             raise ValueError("--ensemble and --teacher each give the targets to fit: pick one")
-        if self.ensemble > 1 and ALGORITHMS[self.algorithm].bc_loss != "likelihood":
+        if (self.ensemble or 1) > 1 and ALGORITHMS[self.algorithm].bc_loss != "likelihood":
             raise ValueError(
                 f"--ensemble distils action probabilities into PPO's policy: {self.algorithm.upper()}'s has none, "
                 "so drop --for or --ensemble"
@@ -692,21 +694,33 @@ def _member_checkpoint(k: int) -> str:
     return f"member-{k}-{CHECKPOINT_FILE}"
 
 
+def ensemble_size(config: BCConfig, scenario: ScenarioConfig) -> int:
+    """The members `config.ensemble = None` stands for: 5 where the policy fits the labels' discrete action
+    probabilities from kinematics, 1 elsewhere."""
+    fits_label_probabilities = (
+        scenario.action == "discrete"
+        and config.teacher is None
+        and ALGORITHMS[config.algorithm].bc_loss == "likelihood"
+    )
+    return 5 if fits_label_probabilities and scenario.observation != "image" else 1
+
+
 def _ensemble_targets(
     config: BCConfig,
+    ensemble: int,
     demos: Demonstrations,
     env: Any,
     affordances: np.ndarray | None,
     sb3_logger: Any,
     work: Path,
 ) -> tuple[np.ndarray, list[dict[str, Any]]]:
-    """(N, actions) mean action probabilities of `config.ensemble` networks fitted to the labels from seeds
+    """(N, actions) mean action probabilities of `ensemble` networks fitted to the labels from seeds
     `config.fit.seed` on, all on the split of `config.fit.seed`, and each one's fit record. Each member keeps its
     checkpoint, so a resumed training refits none that had finished."""
     scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
     mean = np.zeros((len(demos.actions), int(env.action_space.n)), dtype=np.float64)
     records = []
-    for k in range(config.ensemble):
+    for k in range(ensemble):
         fit = replace(config.fit, seed=config.fit.seed + k)
         member = new_model(
             scenario,
@@ -734,13 +748,13 @@ def _ensemble_targets(
         logger.info(
             "ensemble member %d of %d: best epoch %d, val loss %.4f",
             k + 1,
-            config.ensemble,
+            ensemble,
             result.best_epoch,
             result.best_val_loss,
         )
         mean += action_probabilities(member, demos.observations)
         records.append({"seed": fit.seed, **result.record()})
-    return (mean / config.ensemble).astype(np.float32), records
+    return (mean / ensemble).astype(np.float32), records
 
 
 def _save_checkpoint(saved: dict[str, Any], path: Path) -> None:
@@ -756,10 +770,11 @@ def train_bc(config: BCConfig) -> BCResult:
     env = make_env(scenario)
     try:
         check_demonstrations(demos, scenario, env, config.algorithm, str(config.dataset))
-        if config.ensemble > 1 and scenario.action != "discrete":
+        if (config.ensemble or 1) > 1 and scenario.action != "discrete":
             raise PolicyError(
                 "--ensemble averages action probabilities: the dataset holds continuous actions, so drop --ensemble"
             )
+        ensemble = config.ensemble or ensemble_size(config, scenario)
         targets = None if config.teacher is None else teacher_targets(demos, scenario, Path(config.teacher))
         affordances = fit_affordances(demos, scenario, config.fit)
         run = open_run(
@@ -777,11 +792,11 @@ def train_bc(config: BCConfig) -> BCResult:
         sb3_logger = make_sb3_logger(run.work / "logs")
         members: list[dict[str, Any]] = []
         fit = config.fit
-        if config.ensemble > 1:
-            targets, members = _ensemble_targets(config, demos, env, affordances, sb3_logger, run.work)
-            fit = replace(
-                fit, seed=fit.seed + config.ensemble
-            )  # the policy's own start, apart from the members'
+        if ensemble > 1:
+            targets, members = _ensemble_targets(
+                config, ensemble, demos, env, affordances, sb3_logger, run.work
+            )
+            fit = replace(fit, seed=fit.seed + ensemble)  # the policy's own start, apart from the members'
         model = new_model(
             scenario,
             config.algorithm,
@@ -811,7 +826,12 @@ def train_bc(config: BCConfig) -> BCResult:
     dataset = provenance_of(demos, config.dataset)
     if config.teacher is not None:
         dataset["teacher"] = str(config.teacher)  # the targets were its action probabilities, not the labels
-    training = {**asdict(config.fit), **result.record(), **({"ensemble_members": members} if members else {})}
+    training = {
+        **asdict(config.fit),
+        **result.record(),
+        "ensemble": ensemble,
+        **({"ensemble_members": members} if members else {}),
+    }
     card = model_card(
         "bc",
         model,
@@ -823,7 +843,7 @@ def train_bc(config: BCConfig) -> BCResult:
         history=result.history,
     )
     save_policy(model, run.work, card)
-    for name in (CHECKPOINT_FILE, *(_member_checkpoint(k) for k in range(config.ensemble))):
+    for name in (CHECKPOINT_FILE, *(_member_checkpoint(k) for k in range(ensemble))):
         (run.work / name).unlink(missing_ok=True)  # before a staged run's folder becomes `out`
     run.finish()
     logger.info(

@@ -689,7 +689,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(bc, "--for", BCConfig, "algorithm", dest="algorithm")
     _option(bc, "--network", BCConfig, "network")
     _option(bc, "--teacher", BCConfig, "teacher", metavar="POLICY", type=str)
-    _option(bc, "--ensemble", BCConfig, "ensemble", metavar="K")
+    _option(bc, "--ensemble", BCConfig, "ensemble", metavar="K", default_text="5 on kinematics, 1 on images")
     _option(bc, "--overwrite", BCConfig, "overwrite")
     _option(bc, "--resume", BCConfig, "resume")
     _option(bc, "--device", BCConfig, "device")

@@ -118,6 +118,11 @@ class PipelineConfig:
             raise ValueError(f"{path}: {error}") from None
         return config
 
+    def bc_fit(self) -> dict[str, Any]:
+        """[bc]'s fitting keys (FitConfig's), which DAgger's refits share: all but `ensemble`, the discrete BC's
+        own."""
+        return {k: v for k, v in self.bc.items() if k != "ensemble"}
+
     def dagger_settings(self) -> tuple[dict[str, Any], dict[str, Any]]:
         """[dagger]'s own keys, and the fitting keys (FitConfig's) that override [bc]'s for DAgger's refits:
         an aggregate ten times BC's dataset fits at a larger batch in the same time."""
@@ -128,7 +133,7 @@ class PipelineConfig:
 
     def stage_configs(self) -> list[Any]:
         """The configs of every stage, with placeholder paths: building them runs their checks."""
-        from drive.bc import FitConfig
+        from drive.bc import BCConfig, FitConfig
         from drive.collect import CollectConfig
         from drive.dagger import CLASS_BALANCE, DAggerConfig
         from drive.evaluate import EvalConfig
@@ -155,12 +160,20 @@ class PipelineConfig:
                 seed=self.seed,
                 n_workers=self.workers,
             ),
+            BCConfig(
+                dataset=here,
+                out=here,
+                ensemble=self.bc.get("ensemble"),
+                fit=FitConfig(seed=self.seed, **self.bc_fit()),
+            ),
             DAggerConfig(
                 scenario=scenario,
                 expert=teacher,
                 init=here,
                 out=here,
-                fit=FitConfig(seed=self.seed, **{"class_balance": CLASS_BALANCE, **self.bc, **dagger_fit}),
+                fit=FitConfig(
+                    seed=self.seed, **{"class_balance": CLASS_BALANCE, **self.bc_fit(), **dagger_fit}
+                ),
                 n_workers=self.workers,
                 **dagger,
             ),
@@ -263,7 +276,7 @@ def _section_keys() -> dict[str, set[str]]:
     )
     return {
         "collect": {"expert", "episodes", "action_noise"},
-        "bc": fields(FitConfig, "seed"),
+        "bc": fields(FitConfig, "seed") | {"ensemble"},
         "dagger": fields(
             DAggerConfig,
             "scenario",
@@ -316,7 +329,7 @@ def _field_types() -> dict[str, dict[str, Any]]:
         "": {"name": str, "seed": int, "workers": int},
         "scenario": get_type_hints(ScenarioConfig),
         "collect": collect,
-        "bc": hints[FitConfig],
+        "bc": {**hints[FitConfig], "ensemble": int},
         "dagger": {**hints[DAggerConfig], **hints[FitConfig]},
         "ppo": {**hints[FinetuneConfig], "init": str},
         "continuous": {**collect, "enabled": bool},
@@ -500,7 +513,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             dataset=runner.folder(data_stage) / "dataset",
             out=runner.folder(name) / "policy",
             algorithm=algorithm,
-            fit=fit(config.bc),
+            ensemble=config.bc.get("ensemble") if algorithm == "ppo" else None,  # only discrete BC averages
+            fit=fit(config.bc_fit()),
             progress=progress,
         )
         # A stage killed before BC opened its folder has nothing to resume.
@@ -537,7 +551,7 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         expert=teacher,
         init=bc / "policy",
         out=runner.folder("dagger") / "policy",
-        fit=fit({"class_balance": CLASS_BALANCE, **config.bc, **dagger_fit}),
+        fit=fit({"class_balance": CLASS_BALANCE, **config.bc_fit(), **dagger_fit}),
         n_workers=workers,
         progress=progress,
         **dagger_settings,

@@ -414,6 +414,10 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
             "lr drops is -1",
         ),
         (
+            ["train", "bc", "--dataset", data["dataset"], "--ensemble", "0", "--out", tmp_path / "new"],
+            "ensemble is 0",
+        ),
+        (
             ["train", "dagger", "--init", data["policy"], "--start-weight", "0", "--out", tmp_path / "new"],
             "start weight is 0.0",
         ),

@@ -236,7 +236,7 @@ def test_an_ensemble_policy_fits_the_mean_of_members_fitted_on_one_split(dataset
         BCConfig(dataset=datasets["discrete"], out=tmp_path / "ens", ensemble=2, fit=QUICK, progress=False)
     )
     plain = train_bc(
-        BCConfig(dataset=datasets["discrete"], out=tmp_path / "plain", fit=QUICK, progress=False)
+        BCConfig(dataset=datasets["discrete"], out=tmp_path / "plain", ensemble=1, fit=QUICK, progress=False)
     )
     members = json.loads((result.out / "model_card.json").read_text())["training"]["ensemble_members"]
     assert [m["seed"] for m in members] == [0, 1]
@@ -287,6 +287,17 @@ def test_a_killed_ensemble_resumes_to_the_same_policy(datasets, tmp_path, monkey
     _, a = _weights(straight.out)
     _, b = _weights(resumed.out)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_the_default_ensemble_is_five_where_members_can_be_averaged_and_fit_in_minutes():
+    from drive.bc import ensemble_size
+
+    kinematics = ScenarioConfig(name="highway-fast")
+    assert ensemble_size(BCConfig(), kinematics) == 5
+    assert ensemble_size(BCConfig(), kinematics.replace(observation="image")) == 1
+    assert ensemble_size(BCConfig(), kinematics.replace(action="continuous")) == 1
+    assert ensemble_size(BCConfig(algorithm="dqn"), kinematics) == 1
+    assert ensemble_size(BCConfig(teacher=Path("policies/highway-fast-dagger")), kinematics) == 1
 
 
 def test_an_ensemble_needs_discrete_actions_and_no_teacher(datasets, tmp_path):

@@ -122,7 +122,8 @@ def run_chain(root: Path) -> dict[str, Any]:
             progress=False,
         )
     )
-    train_bc(BCConfig(dataset=root / "rule", out=root / "bc", fit=quick, progress=False))
+    # The recorded figures are of a single fit, from before an ensemble was BC's default.
+    train_bc(BCConfig(dataset=root / "rule", out=root / "bc", ensemble=1, fit=quick, progress=False))
     train_bc(
         BCConfig(dataset=root / "pursuit", out=root / "sac-bc", algorithm="sac", fit=quick, progress=False)
     )

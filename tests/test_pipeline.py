@@ -291,6 +291,20 @@ def test_dagger_fitting_keys_override_bcs_for_the_refits_only(tmp_path):
     assert "patience" in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
 
+def test_bcs_ensemble_key_sets_the_discrete_bcs_members_and_nothing_of_daggers_refits(tmp_path):
+    from drive.bc import BCConfig
+
+    path = tmp_path / "ensemble.toml"
+    path.write_text(TINY.replace("[bc]\nn_epochs = 2\n", "[bc]\nn_epochs = 2\nensemble = 3\n"))
+    config = PipelineConfig.from_toml(path)
+    cloning = next(c for c in config.stage_configs() if isinstance(c, BCConfig))
+    aggregation = next(c for c in config.stage_configs() if isinstance(c, DAggerConfig))
+    assert cloning.ensemble == 3 and cloning.fit.n_epochs == aggregation.fit.n_epochs == 2
+    path.write_text(TINY.replace("[bc]\nn_epochs = 2\n", "[bc]\nn_epochs = 2\nensemble = 0\n"))
+    result = run(path, tmp_path / "run", rc=2)
+    assert "ensemble is 0" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
 def test_a_bad_config_is_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(TINY.replace("[scratch]", "[scratchh]"))
