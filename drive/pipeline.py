@@ -25,7 +25,7 @@ from typing import Any
 import drive
 from drive.envs import ScenarioConfig
 from drive.experts import expert_settings
-from drive.policies import Algorithm
+from drive.policies import ALGORITHMS, Algorithm
 from drive.runs import (
     FolderLock,
     RunError,
@@ -513,7 +513,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
             dataset=runner.folder(data_stage) / "dataset",
             out=runner.folder(name) / "policy",
             algorithm=algorithm,
-            ensemble=config.bc.get("ensemble") if algorithm == "ppo" else None,  # only discrete BC averages
+            # Only a fit of action probabilities averages members: the discrete BC's [bc] ensemble key.
+            ensemble=config.bc.get("ensemble") if ALGORITHMS[algorithm].bc_loss == "likelihood" else None,
             fit=fit(config.bc_fit()),
             progress=progress,
         )

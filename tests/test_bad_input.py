@@ -504,6 +504,8 @@ def test_a_killed_bc_is_refused_without_resume_and_resumes_with_the_whole_log(da
         "300",
         "--patience",
         "300",
+        "--ensemble",  # one fit's log; an ensemble's resume is test_bc's
+        "1",
         "--no-progress",
     ]
     log = out / "logs" / "progress.csv"

@@ -75,6 +75,8 @@ def bc_policy(tmp_path_factory) -> Path:
         str(root / "bc"),
         "--epochs",
         "3",
+        "--ensemble",  # one rough fit: a learner that still makes the mistakes DAgger's tests look for
+        "1",
         "--no-progress",
     )
     return root / "bc"
