@@ -141,9 +141,10 @@ class BCConfig:
     ensemble: int | None = None
     """Members fitted before the policy (discrete PPO policies): from seeds `fit.seed` on, on the same split, and
     the saved policy is one more network fitted to their mean action probabilities. One fit's crashes depend on its
-    seed as well as its demonstrations: five members bring five demonstration sets' policies within half a point,
-    where single fits spread 2-3 points (docs/RESULTS.md). None: 5 on kinematics, 1 on images (where one fit takes
-    tens of minutes) and wherever the targets are not the labels' probabilities; 1 fits the policy to the labels."""
+    seed as well as its demonstrations: with five members, five demonstration sets' policies crash within 0.4
+    points of each other, where single fits spread 3.8 points (docs/RESULTS.md). None: 5 on kinematics, 1 on
+    images (where one fit takes tens of minutes) and wherever the targets are not the labels' probabilities; 1
+    fits the policy to the labels."""
     overwrite: bool = False
     """Replace an existing policy at `out`."""
     resume: bool = False
