@@ -706,6 +706,46 @@ def ensemble_size(config: BCConfig, scenario: ScenarioConfig) -> int:
     return 5 if fits_label_probabilities and scenario.observation != "image" else 1
 
 
+def _fit_new_policy(
+    config: BCConfig,
+    fit: FitConfig,
+    demos: Demonstrations,
+    env: Any,
+    *,
+    sb3_logger: Any,
+    log_prefix: str,
+    checkpoint: Path,
+    affordances: np.ndarray | None,
+    targets: np.ndarray | None = None,
+) -> tuple[Any, FitResult]:
+    """A new network from `fit.seed`, fitted on the split of `config.fit.seed`, which an ensemble's fits share."""
+    model = new_model(
+        ScenarioConfig.from_dict(demos.metadata["scenario"]),
+        config.algorithm,
+        env,
+        seed=fit.seed,
+        network=config.network,
+        for_bc=True,
+        device=resolve_device(config.device),
+    )
+    result = fit_policy(
+        model,
+        config.algorithm,
+        demos.observations,
+        demos.actions,
+        demos.episode_index,
+        fit,
+        sb3_logger=sb3_logger,
+        log_prefix=log_prefix,
+        checkpoint=checkpoint,
+        progress=config.progress,
+        targets=targets,
+        affordances=affordances,
+        split_seed=config.fit.seed,
+    )
+    return model, result
+
+
 def _ensemble_targets(
     config: BCConfig,
     ensemble: int,
@@ -718,33 +758,19 @@ def _ensemble_targets(
     """(N, actions) mean action probabilities of `ensemble` networks fitted to the labels from seeds
     `config.fit.seed` on, all on the split of `config.fit.seed`, and each one's fit record. Each member keeps its
     checkpoint, so a resumed training refits none that had finished."""
-    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
     mean = np.zeros((len(demos.actions), int(env.action_space.n)), dtype=np.float64)
     records = []
     for k in range(ensemble):
         fit = replace(config.fit, seed=config.fit.seed + k)
-        member = new_model(
-            scenario,
-            config.algorithm,
-            env,
-            seed=fit.seed,
-            network=config.network,
-            for_bc=True,
-            device=resolve_device(config.device),
-        )
-        result = fit_policy(
-            member,
-            config.algorithm,
-            demos.observations,
-            demos.actions,
-            demos.episode_index,
+        member, result = _fit_new_policy(
+            config,
             fit,
+            demos,
+            env,
             sb3_logger=sb3_logger,
             log_prefix=f"bc-member-{k}",
             checkpoint=work / _member_checkpoint(k),
-            progress=config.progress,
             affordances=affordances,
-            split_seed=config.fit.seed,
         )
         logger.info(
             "ensemble member %d of %d: best epoch %d, val loss %.4f",
@@ -798,29 +824,16 @@ def train_bc(config: BCConfig) -> BCResult:
                 config, ensemble, demos, env, affordances, sb3_logger, run.work
             )
             fit = replace(fit, seed=fit.seed + ensemble)  # the policy's own start, apart from the members'
-        model = new_model(
-            scenario,
-            config.algorithm,
-            env,
-            seed=fit.seed,
-            network=config.network,
-            for_bc=True,
-            device=resolve_device(config.device),
-        )
-        checkpoint = run.work / CHECKPOINT_FILE
-        result = fit_policy(
-            model,
-            config.algorithm,
-            demos.observations,
-            demos.actions,
-            demos.episode_index,
+        model, result = _fit_new_policy(
+            config,
             fit,
+            demos,
+            env,
             sb3_logger=sb3_logger,
-            checkpoint=checkpoint,
-            progress=config.progress,
-            targets=targets,
+            log_prefix="bc",
+            checkpoint=run.work / CHECKPOINT_FILE,
             affordances=affordances,
-            split_seed=config.fit.seed,
+            targets=targets,
         )
     finally:
         env.close()
