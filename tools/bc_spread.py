@@ -5,10 +5,11 @@ same held-out seeds.
 
 Set k holds `--episodes` rule episodes from training seed k x 10,000 on (disjoint sets), collected with
 `--action-noise` and `--noise-actions` as `drive collect` takes them. Each set trains one BC policy per
-`--batch-size` (with `--patience`, `--lr-drops` and `--ensemble`), all other settings at drive's defaults; one `drive eval` then
-drives every policy on the same held-out seeds (counting mode), so the spread is the sets', not the seeds'. Each
-spread comes with its 95% bootstrap interval over those seeds: how much of it the evaluation's own episodes could
-make. Everything goes through the CLI as a user runs it; finished steps are skipped when it runs again.
+`--batch-size` (with `--patience`, `--lr-drops` and `--ensemble`), all other settings at drive's defaults; one
+`drive eval` then drives every policy on the same held-out seeds (counting mode), so the spread is the sets', not
+the seeds'. Each spread comes with its 95% bootstrap interval over those seeds: how much of it the evaluation's
+own episodes could make. Everything goes through the CLI as a user runs it; finished steps are skipped when it
+runs again.
 """
 
 from __future__ import annotations
@@ -44,7 +45,10 @@ def main() -> None:
         "--lr-drops", type=int, default=0, help="BC's learning-rate drops at a stall (drive's default: 0)"
     )
     parser.add_argument(
-        "--ensemble", type=int, default=1, help="BC's ensemble members before the policy (drive's default: 1)"
+        "--ensemble",
+        type=int,
+        default=1,
+        help="BC's ensemble members before the policy (here 1, one fit; drive's default is 5 on kinematics)",
     )
     parser.add_argument(
         "--action-noise", type=float, default=0.0, help="DART noise while collecting (drive collect's option)"
