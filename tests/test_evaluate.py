@@ -537,5 +537,13 @@ def test_paired_tests_pair_reports_only_on_the_episodes_they_share(tmp_path):
     paired = subprocess.run([*tool, "--also", str(old), "a:b"], capture_output=True, text=True, env=env)
     assert paired.returncode == 0, paired.stderr
     assert "a vs b: collisions 30.0% vs 10.0%" in paired.stdout
+    pooled = subprocess.run([*tool, "--also", str(old), "a:b", "a:rule", "--pooled"], capture_output=True,
+                            text=True, env=env)  # fmt: skip
+    # a's 12 crashes twice against b's 4 and the rule's 2: 24 of 80 against 6, each pair on its own seeds (one
+    # seed's rows mixed across the pairs would pair a with the rule alone: 5%).
+    pooled_line = (
+        "pooled over 2 pairs, the firsts vs the seconds: collisions 30.0% vs 7.5% (worse, McNemar p<0.001)"
+    )
+    assert pooled_line in pooled.stdout, pooled.stdout
     refused = subprocess.run([*tool, "--also", str(other), "a:rule"], capture_output=True, text=True, env=env)
     assert refused.returncode == 2 and "rule drove other episodes" in refused.stderr

@@ -2,10 +2,12 @@
 
     python tools/paired_tests.py reports/highway-fast dqfd-0:bc-dqn dqfd-0:ppo-finetuned
     python tools/paired_tests.py new-eval --also old-eval new:old      # policies of two reports on the same seeds
+    python tools/paired_tests.py ens --also one set0-e5:set0 set1-e5:set1 --pooled   # and all pairs as one
 
 For each A:B, on the seeds both drove (counting mode): collision rates with McNemar's exact p-value and mean
 returns with the paired bootstrap's. A report compares every policy with its first one only; this compares
-the pairs asked for.
+the pairs asked for. `--pooled` then tests the pairs together, each pair's seeds its own episodes: the first
+policy of every pair against the second (five BC fits against their five ensembles, say).
 """
 
 from __future__ import annotations
@@ -30,6 +32,11 @@ def main() -> None:
         action="append",
         default=[],
         help="another report's policies too; a label in both must have driven the same episodes",
+    )
+    parser.add_argument(
+        "--pooled",
+        action="store_true",
+        help="also test the first of every pair against the second, all together",
     )
     args = parser.parse_args()
     frames: dict[str, pd.DataFrame] = {}
@@ -56,6 +63,15 @@ def main() -> None:
             )
     for first, second in pairs:
         print(f"{first} {paired_verdict(rows, first, second)}")
+    if args.pooled:
+        # A pair's seeds keyed by the pair, so that a seed of one pair meets only itself in that pair.
+        pooled = {
+            side: [{**row, "seed": (i, row["seed"])} for i, pair in enumerate(pairs) for row in rows[pair[k]]]
+            for k, side in enumerate(("the firsts", "the seconds"))
+        }
+        print(
+            f"pooled over {len(pairs)} pairs, the firsts {paired_verdict(pooled, 'the firsts', 'the seconds')}"
+        )
 
 
 if __name__ == "__main__":
