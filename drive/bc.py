@@ -359,13 +359,18 @@ def teacher_targets(demos: Demonstrations, scenario: ScenarioConfig, teacher: Pa
     return targets
 
 
+def _frames_per_pass(observations: np.ndarray) -> int:
+    """Frames per forward pass outside training: fewer for images, whose activations are the larger."""
+    return 256 if observations.dtype == np.uint8 else 4096
+
+
 def action_probabilities(model: Any, observations: np.ndarray) -> np.ndarray:
     """(N, actions) float32 probabilities of a discrete PPO policy's actions at each observation."""
     import torch
 
     policy = actor_network(model, "ppo")
     policy.set_training_mode(False)
-    chunk = 256 if observations.dtype == np.uint8 else 4096
+    chunk = _frames_per_pass(observations)
     with torch.no_grad():
         return np.concatenate(
             [
@@ -556,7 +561,7 @@ def fit_policy(
     # The training figures of each epoch come from an evenly spaced subset: a full pass over the training
     # frames cost image BC a third of its epoch (the validation figures, which stop training, use every frame).
     train_probe = train_idx[:: max(1, len(train_idx) // TRAIN_PROBE_FRAMES)]
-    chunk = 256 if image else 4096  # frames per forward pass when evaluating
+    chunk = _frames_per_pass(observations)
 
     def evaluate(indices: np.ndarray) -> dict[str, float]:
         network.eval()
