@@ -532,6 +532,34 @@ def test_a_killed_bc_is_refused_without_resume_and_resumes_with_the_whole_log(da
     )
 
 
+def test_a_killed_ensemble_resumes_without_refitting_a_finished_member(data, tmp_path):
+    """kill -9 while the second member fits: the resumed run logs the first member's epochs once and saves the
+    policy an unkilled run saves."""
+    import torch
+    from stable_baselines3 import PPO
+
+    args = ["train", "bc", "--dataset", data["dataset"], "--epochs", "100", "--patience", "100",
+            "--ensemble", "2", "--no-progress"]  # fmt: skip
+    out = tmp_path / "killed"
+    process = start(*args, "--out", out)
+    wait_for(lambda: (out / "member-1-bc-checkpoint.pt").is_file())
+    process.send_signal(signal.SIGKILL)
+    assert process.wait() == -signal.SIGKILL, "the run finished before it was killed"
+    refused = drive(*args, "--out", out)
+    assert refused.returncode == 2 and "--resume" in one_line(refused)
+    assert drive(*args, "--out", out, "--resume").returncode == 0
+    assert drive(*args, "--out", tmp_path / "straight").returncode == 0
+    rows = (out / "logs" / "progress.csv").read_text().splitlines()
+    column = rows[0].split(",").index("bc-member-0/epoch")
+    first_member = [int(float(r.split(",")[column])) for r in rows[1:] if r.split(",")[column]]
+    assert first_member == list(range(1, 101)), first_member
+    killed, straight = (
+        PPO.load(path / "model.zip", device="cpu").policy.state_dict()
+        for path in (out, tmp_path / "straight")
+    )
+    assert all(torch.equal(killed[k], straight[k]) for k in straight)
+
+
 def test_a_zip_inside_a_policy_folder_reads_that_folders_card(data):
     from drive.policies import read_card
 
