@@ -123,6 +123,18 @@ class PipelineConfig:
         own."""
         return {k: v for k, v in self.bc.items() if k != "ensemble"}
 
+    def collection(self, section: str) -> dict[str, Any]:
+        """CollectConfig's keywords from [collect] or [continuous]; the continuous track records as many
+        episodes as [collect] unless it says otherwise."""
+        keys = getattr(self, section)
+        noise_actions = keys.get("noise_actions")
+        return {
+            "expert": keys.get("expert", "rule" if section == "collect" else "pursuit"),
+            "n_episodes": keys.get("episodes", self.collect.get("episodes")),
+            "action_noise": keys.get("action_noise", 0.0),
+            "noise_actions": None if noise_actions is None else tuple(noise_actions),
+        }
+
     def dagger_settings(self) -> tuple[dict[str, Any], dict[str, Any]]:
         """[dagger]'s own keys, and the fitting keys (FitConfig's) that override [bc]'s for DAgger's refits:
         an aggregate ten times BC's dataset fits at a larger batch in the same time."""
@@ -141,7 +153,7 @@ class PipelineConfig:
 
         scenario = ScenarioConfig(**self.scenario)
         continuous = scenario.replace(action="continuous")
-        teacher = self.collect.get("expert", "rule")
+        teacher = self.collection("collect")["expert"]
         if "episodes" not in self.collect:
             raise ValueError("[collect] needs episodes, the number of demonstrations to record")
         ppo = {k: v for k, v in self.ppo.items() if k != "init"}
@@ -153,12 +165,7 @@ class PipelineConfig:
         dagger, dagger_fit = self.dagger_settings()
         configs = [
             CollectConfig(
-                scenario=scenario,
-                expert=teacher,
-                n_episodes=self.collect["episodes"],
-                action_noise=self.collect.get("action_noise", 0.0),
-                seed=self.seed,
-                n_workers=self.workers,
+                scenario=scenario, seed=self.seed, n_workers=self.workers, **self.collection("collect")
             ),
             BCConfig(
                 dataset=here,
@@ -181,14 +188,8 @@ class PipelineConfig:
             EvalConfig(scenario=scenario, n_workers=self.workers, **self.eval),
         ]
         if self.continuous.get("enabled", True):
-            expert = self.continuous.get("expert", "pursuit")
             configs += [
-                CollectConfig(
-                    scenario=continuous,
-                    expert=expert,
-                    n_episodes=self.continuous.get("episodes", self.collect["episodes"]),
-                    action_noise=self.continuous.get("action_noise", 0.0),
-                ),
+                CollectConfig(scenario=continuous, **self.collection("continuous")),
                 FinetuneConfig(
                     algorithm="sac", scenario=continuous, init=here, out=here, seed=self.seed, **self.sac
                 ),
@@ -275,7 +276,7 @@ def _section_keys() -> dict[str, set[str]]:
         "progress",
     )
     return {
-        "collect": {"expert", "episodes", "action_noise"},
+        "collect": {"expert", "episodes", "action_noise", "noise_actions"},
         "bc": fields(FitConfig, "seed") | {"ensemble"},
         "dagger": fields(
             DAggerConfig,
@@ -324,7 +325,7 @@ def _field_types() -> dict[str, dict[str, Any]]:
         cls: get_type_hints(cls)
         for cls in (FitConfig, CollectConfig, DAggerConfig, EvalConfig, FinetuneConfig)
     }
-    collect = {"expert": str, "episodes": int, "action_noise": float}
+    collect = {"expert": str, "episodes": int, "action_noise": float, "noise_actions": tuple[str, ...]}
     return {
         "": {"name": str, "seed": int, "workers": int},
         "scenario": get_type_hints(ScenarioConfig),
@@ -487,13 +488,13 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
     workers = config.workers
     fit = lambda section: FitConfig(seed=config.seed, **section)
 
-    def collect_stage(name: str, expert: str, on: ScenarioConfig, settings: dict[str, Any]) -> Path:
+    def collect_stage(name: str, section: str, on: ScenarioConfig) -> Path:
+        settings = config.collection(section)
+        expert = settings["expert"]
         collection = CollectConfig(
             scenario=on,
-            expert=expert,
-            n_episodes=settings["episodes"],
             seed=config.seed,
-            action_noise=settings.get("action_noise", 0.0),
+            **settings,
             out=runner.folder(name) / "dataset",
             n_workers=workers,
             progress=progress,
@@ -543,8 +544,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         inputs = [init_stage] if init_stage else []
         return runner.stage(name, tuning, inputs, lambda out, resume: finetune(tuning))
 
-    teacher = config.collect.get("expert", "rule")
-    collect_stage("collect", teacher, scenario, config.collect)
+    teacher = config.collection("collect")["expert"]
+    collect_stage("collect", "collect", scenario)
     bc = bc_stage("bc", "collect", "ppo")
     dagger_settings, dagger_fit = config.dagger_settings()
     aggregation = DAggerConfig(
@@ -579,11 +580,8 @@ def run_pipeline(config: PipelineConfig, root: Path | None = None, *, progress: 
         scratch = finetune_stage("ppo-scratch", "ppo", scenario, None, ppo_settings)
         policies["discrete"].append(f"ppo-scratch={scratch / 'policy'}")
     if config.continuous.get("enabled", True):
-        expert = config.continuous.get("expert", "pursuit")
-        settings = {"episodes": config.continuous.get("episodes", config.collect["episodes"])}
-        if "action_noise" in config.continuous:
-            settings["action_noise"] = config.continuous["action_noise"]
-        collect_stage("collect-continuous", expert, continuous, settings)
+        expert = config.collection("continuous")["expert"]
+        collect_stage("collect-continuous", "continuous", continuous)
         cont_bc = bc_stage("bc-continuous", "collect-continuous", "sac")
         sac = finetune_stage("sac-finetune", "sac", continuous, "bc-continuous", config.sac)
         policies["continuous"] = [

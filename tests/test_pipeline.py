@@ -305,6 +305,37 @@ def test_bcs_ensemble_key_sets_the_discrete_bcs_members_and_nothing_of_daggers_r
     assert "ensemble is 0" in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
 
+def test_collects_noise_actions_key_disturbs_the_discrete_demonstrations_alone(tmp_path, monkeypatch):
+    import drive.collect
+    from drive.collect import CollectConfig
+
+    path = tmp_path / "noise.toml"
+    speed = 'action_noise = 0.2\nnoise_actions = ["IDLE", "FASTER", "SLOWER"]\n'
+    path.write_text(TINY.replace("episodes = 4\n", "episodes = 4\n" + speed, 1))
+    config = PipelineConfig.from_toml(path)
+    discrete, continuous = (c for c in config.stage_configs() if isinstance(c, CollectConfig))
+    assert (discrete.action_noise, discrete.noise_actions) == (0.2, ("IDLE", "FASTER", "SLOWER"))
+    assert (continuous.action_noise, continuous.noise_actions) == (0.0, None)
+
+    class Collected(Exception):
+        pass
+
+    def stop(collection: CollectConfig) -> None:  # the run's own collect stage, stopped before it records
+        raise Collected(collection)
+
+    monkeypatch.setattr(drive.collect, "collect", stop)
+    with pytest.raises(Collected) as stopped:
+        pipeline_module.run_pipeline(config, tmp_path / "run", progress=False)
+    assert stopped.value.args[0].noise_actions == ("IDLE", "FASTER", "SLOWER")
+    path.write_text(TINY.replace("episodes = 4\n", 'episodes = 4\nnoise_actions = ["FASTER"]\n', 1))
+    result = run(path, tmp_path / "bad", rc=2)
+    assert "--action-noise" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    path.write_text(TINY.replace("episodes = 3\n", 'episodes = 3\nnoise_actions = ["FASTER"]\n', 1))
+    result = run(path, tmp_path / "bad", rc=2)
+    assert "unknown key noise_actions in [continuous]" in result.stderr
+    assert not (tmp_path / "bad" / "stages").exists()
+
+
 def test_a_bad_config_is_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(TINY.replace("[scratch]", "[scratchh]"))
