@@ -360,7 +360,11 @@ def _expected(hint: Any) -> tuple[str, Callable[[Any], bool]] | None:
     if hint in (str, Path):
         return "a string", lambda v: isinstance(v, str)
     if get_origin(hint) is tuple:
-        return "a list", lambda v: isinstance(v, list)
+        item = _expected(get_args(hint)[0])
+        if item is None:
+            return "a list", lambda v: isinstance(v, list)
+        name, fits = item
+        return f"a list of items each {name}", lambda v: isinstance(v, list) and all(map(fits, v))
     return None
 
 

@@ -330,6 +330,12 @@ def test_collects_noise_actions_key_disturbs_the_discrete_demonstrations_alone(t
     path.write_text(TINY.replace("episodes = 4\n", 'episodes = 4\nnoise_actions = ["FASTER"]\n', 1))
     result = run(path, tmp_path / "bad", rc=2)
     assert "--action-noise" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    path.write_text(
+        TINY.replace("episodes = 4\n", "episodes = 4\naction_noise = 0.2\nnoise_actions = [1]\n", 1)
+    )
+    result = run(path, tmp_path / "bad", rc=2)
+    assert "[collect] noise_actions = [1] is not a list of items each a string" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
     path.write_text(TINY.replace("episodes = 3\n", 'episodes = 3\nnoise_actions = ["FASTER"]\n', 1))
     result = run(path, tmp_path / "bad", rc=2)
     assert "unknown key noise_actions in [continuous]" in result.stderr
