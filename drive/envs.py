@@ -365,14 +365,15 @@ def make_vector_env(scenario: ScenarioConfig, num_envs: int) -> gym.vector.Vecto
     return gym.vector.SyncVectorEnv([lambda: gym.make(scenario.env_id, **fields) for _ in range(num_envs)])
 
 
-def make_sb3_vec_env(scenario: ScenarioConfig, num_envs: int) -> Any:
-    """The batched core as an SB3 VecEnv of `num_envs` envs (`PPO("MlpPolicy", venv)` trains on it)."""
+def make_sb3_vec_env(scenario: ScenarioConfig, num_envs: int, crash_replay: Any = None) -> Any:
+    """The batched core as an SB3 VecEnv of `num_envs` envs (`PPO("MlpPolicy", venv)` trains on it), replaying
+    crashed episodes' traffic with a `CrashReplay` if one is given."""
     if scenario.sim != "batch":
         raise ValueError(f"make_sb3_vec_env runs the batched core: got sim={scenario.sim!r}")
     from drive.sim.batch.env import spaces_of
     from drive.sim.batch.vec_env import BatchVecEnv
 
-    return BatchVecEnv(make_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()))
+    return BatchVecEnv(make_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()), crash_replay)
 
 
 def make_batch_core(scenario: ScenarioConfig, num_envs: int) -> Any:

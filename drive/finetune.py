@@ -68,6 +68,8 @@ from drive.seeding import SEED_RANGES
 if TYPE_CHECKING:
     import torch
 
+    from drive.sim.batch.vec_env import CrashReplay
+
 logger = logging.getLogger(__name__)
 
 CURVE_FILE = "curve.csv"
@@ -134,6 +136,10 @@ class FinetuneConfig:
     demonstrations are charged alike). Both rewards charge a crash little more than the decisions it cuts off
     (about 4 at gamma 0.8), while a faster policy earns a few hundredths per decision, so PPO buys speed with
     collisions once the KL pull fades (docs/RESULTS.md)."""
+    crash_replay: float = 0.0
+    """Share of the training episodes that drive the traffic of a recent training episode that crashed again,
+    each crash up to 3 times (0: off; the batched core). Crashes come about once in 2,000 decisions on the
+    training traffic; replays put the learner back where it failed (drive.sim.batch.vec_env.CrashReplay)."""
     critic_warmup_steps: int | None = None
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off);
     default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch and for DQN, whose Q
@@ -195,6 +201,10 @@ class FinetuneConfig:
         check_reward_fits(self.reward, self.scenario)
         if not (self.collision_penalty >= 0 and math.isfinite(self.collision_penalty)):
             raise ValueError(f"collision penalty is {self.collision_penalty}: use a value >= 0, e.g. 50")
+        if not 0.0 <= self.crash_replay <= 1.0:
+            raise ValueError(f"crash replay is {self.crash_replay}: use a share in [0, 1], e.g. 0.5")
+        if self.crash_replay and self.scenario.sim != "batch":
+            raise ValueError("--crash-replay replays traffic on the batched core: add --sim batch")
         warmup = self.critic_warmup_steps
         value_based = ALGORITHMS[self.algorithm].critic_head is None
         if warmup and value_based:
@@ -463,6 +473,9 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network
         copy_policy(checkpoint, out / "best")
     state["next_eval"] = step + config.eval_every
     state["last_checkpoint"] = str(checkpoint)
+    replay = _crash_replay(model)
+    if replay is not None:
+        state["crash_replay"] = replay.state_dict()
     if ALGORITHMS[config.algorithm].off_policy:
         save_replay_buffer(model, out / "checkpoints" / REPLAY_BUFFER_FILE)
     write_csv(out / CURVE_FILE, state["curve"])
@@ -494,7 +507,10 @@ def _vec_env(config: FinetuneConfig) -> Any:
     n_envs = config.n_envs
     assert n_envs is not None  # settled by the config
     if config.scenario.sim == "batch":  # all envs in lockstep in this process; the same episodes
-        venv = make_sb3_vec_env(config.scenario, n_envs)
+        from drive.sim.batch.vec_env import CrashReplay
+
+        replay = CrashReplay(config.crash_replay, config.seed) if config.crash_replay else None
+        venv = make_sb3_vec_env(config.scenario, n_envs, crash_replay=replay)
     else:
         venv = make_vec_env(
             functools.partial(make_env, config.scenario),
@@ -505,6 +521,11 @@ def _vec_env(config: FinetuneConfig) -> Any:
     venv = reward_vec_env(venv, config.scenario, config.reward, config.collision_penalty)
     # SB3 logs the episodes' returns in the reward RL optimises (make_vec_env's Monitors: highway-env's).
     return VecMonitor(venv) if config.scenario.sim == "batch" or config.pays_other_reward else venv
+
+
+def _crash_replay(model: Any) -> CrashReplay | None:
+    """The training env's crash replay (None: off, or not the batched core)."""
+    return getattr(model.env.unwrapped, "crash_replay", None)
 
 
 def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
@@ -708,6 +729,9 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     if demos is not None:
         model.replay_buffer.demos, model.replay_buffer.demo_ratio = demos[0], config.demo_ratio
     _seed_episodes(model, config)
+    replay = _crash_replay(model)
+    if replay is not None and "crash_replay" in state:
+        replay.load_state_dict(state["crash_replay"])
     model.set_logger(make_sb3_logger(out / "logs"))
     if not resuming and config.pretrain_steps:  # a checkpoint comes after the pretraining
         _pretrain(config, model)

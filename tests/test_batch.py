@@ -1,6 +1,7 @@
 """The batched core is exact: the same seed and actions give the exact core's episodes bit for bit; envs in
 lockstep do not see each other; its vector interfaces follow gymnasium's and SB3's conventions."""
 
+import json
 from typing import Any
 
 import gymnasium as gym
@@ -164,6 +165,39 @@ def test_the_sb3_vec_env_resets_in_the_same_step_and_keeps_the_terminal_observat
     assert np.array_equal(infos[1]["terminal_observation"], last)
     assert infos[1]["TimeLimit.truncated"]
     assert np.array_equal(obs[1], single.reset()[0])
+
+
+def test_crash_replay_drives_a_crashed_episodes_traffic_again_then_the_fresh_ones():
+    """Always FASTER in dense traffic crashes: with every ended episode replaying when it can, each crash's
+    traffic comes back REPLAYS_PER_CRASH times (crashing again, as the actions are the same), and the fresh
+    episodes between are those the env drives without replays."""
+    from drive.sim.batch.vec_env import CrashReplay
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=8, vehicles_density=2.0, sim="batch")
+
+    def episodes(venv: Any, n_steps: int) -> list[tuple[bytes, bool]]:
+        venv.seed(5)
+        obs, started, found = venv.reset(), 0, []
+        for step in range(1, n_steps + 1):
+            first = obs[0].tobytes() if step - 1 == started else None
+            obs, _, dones, infos = venv.step(np.array([3]))  # FASTER
+            if first is not None:
+                found.append([first, None])
+            if dones[0]:
+                found[-1][1] = bool(infos[0]["crashed"])
+                started = step
+        return [(first, crashed) for first, crashed in found if crashed is not None]
+
+    plain = episodes(make_sb3_vec_env(scenario, 1), 120)
+    replay = CrashReplay(1.0, seed=0)
+    replayed = episodes(make_sb3_vec_env(scenario, 1, crash_replay=replay), 120)
+    assert any(crashed for _, crashed in plain) and not all(crashed for _, crashed in plain)
+    expected = [e for episode in plain for e in [episode] * (1 + CrashReplay.REPLAYS_PER_CRASH * episode[1])]
+    assert len(replayed) >= len(plain) // 2
+    assert replayed == expected[: len(replayed)]
+    restored = CrashReplay(1.0, seed=1)
+    restored.load_state_dict(json.loads(json.dumps(replay.state_dict())))
+    assert restored.queue == replay.queue and restored.rng.random() == replay.rng.random()
 
 
 def test_ppo_trains_on_the_sb3_vec_env():

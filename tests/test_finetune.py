@@ -326,6 +326,18 @@ def test_finetuning_on_the_batched_core_trains_the_same_policy(policies, tmp_pat
     assert (tmp_path / "fast" / "curve.csv").read_text() == (tmp_path / "batch" / "curve.csv").read_text()
 
 
+def test_crash_replay_is_a_share_on_the_batched_core_and_a_run_keeps_its_queue(policies, tmp_path):
+    with pytest.raises(ValueError, match="crash replay is 1.5"):
+        _small(scenario=TINY.replace(sim="batch"), crash_replay=1.5)
+    with pytest.raises(ValueError, match="add --sim batch"):
+        _small(scenario=TINY.replace(sim="fast"), crash_replay=0.5)
+    dense = TINY.replace(sim="batch", vehicles_density=2.0)
+    out = tmp_path / "replay"
+    finetune(_small(scenario=dense, init=policies["bc"], out=out, n_envs=4, crash_replay=1.0))
+    state = json.loads((out / "finetune-state.json").read_text())
+    assert state["crash_replay"]["queue"], "dense traffic crashes, so some crash waits for its replays"
+
+
 def _policy_weights(run: Path) -> Path:
     import zipfile
 

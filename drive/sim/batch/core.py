@@ -140,6 +140,9 @@ class BatchCore:
         self.time = np.zeros(n)
         self.trace = np.zeros((n, 0, v, 6))
         self.generators: list[np.random.Generator | None] = [None] * n
+        # Each env's generator state just before its episode's spawn: all an episode's randomness, so
+        # `reset(replays=...)` can drive the same traffic again.
+        self.spawn_states: list[dict[str, Any] | None] = [None] * n
         if self.images:
             from drive.sim.batch.raster import Rasteriser
 
@@ -148,16 +151,29 @@ class BatchCore:
 
     # -- reset -------------------------------------------------------------------------------------------
 
-    def reset(self, mask: np.ndarray | None = None, seeds: list[int | None] | None = None) -> np.ndarray:
+    def reset(
+        self,
+        mask: np.ndarray | None = None,
+        seeds: list[int | None] | None = None,
+        replays: list[dict[str, Any] | None] | None = None,
+    ) -> np.ndarray:
         """Start a new episode in each env of `mask` (all by default); `seeds[e]` reseeds env e's generator
-        as `env.reset(seed=...)` does, None continues it. Returns every env's observation."""
+        as `env.reset(seed=...)` does, None continues it. `replays[e]`, an earlier episode's `spawn_states`
+        entry, drives that episode's traffic again and leaves env e's generator where it was. Returns every
+        env's observation."""
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         for e in np.flatnonzero(mask).tolist():
-            seed = None if seeds is None else seeds[e]
-            if seed is not None or self.generators[e] is None:
-                self.generators[e] = seeding.np_random(seed)[0]
-            generator = self.generators[e]
-            assert generator is not None
+            replay = None if replays is None else replays[e]
+            if replay is not None:
+                generator = np.random.Generator(getattr(np.random, replay["bit_generator"])())
+                generator.bit_generator.state = replay
+            else:
+                seed = None if seeds is None else seeds[e]
+                if seed is not None or self.generators[e] is None:
+                    self.generators[e] = seeding.np_random(seed)[0]
+                generator = self.generators[e]
+                assert generator is not None
+            self.spawn_states[e] = dict(generator.bit_generator.state)
             self._spawn(e, generator)
         return self.observe(mask, restart=True)
 

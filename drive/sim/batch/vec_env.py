@@ -3,6 +3,8 @@
 SB3's conventions: an env whose episode ends is reset in the same step; the last observation of the
 ended episode is `infos[i]["terminal_observation"]` and `infos[i]["TimeLimit.truncated"]` says it was
 cut by the time limit. `seed(s)` seeds env i with s + i at the next `reset()`, as DummyVecEnv does.
+
+With a `CrashReplay`, an env whose episode crashed may start its next episodes on the same traffic again.
 """
 
 from __future__ import annotations
@@ -17,15 +19,71 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 from drive.sim.batch.core import BatchCore
 
 
+class CrashReplay:
+    """Which traffic the next training episodes drive: a share of them replay an episode that crashed.
+
+    Crashes are what RL fine-tuning must learn from, and on the training traffic they come about once in
+    2,000 decisions. Replaying the traffic of the episodes that crashed, as prioritised level replay (Jiang et
+    al. 2021) replays the levels with the most to learn, puts the learner back where it failed. Each crash is
+    replayed at most `REPLAYS_PER_CRASH` times, so traffic where no action escapes cannot fill the runs; a
+    replay that crashes again is not queued again. The other episodes are each env's fresh ones, the episodes
+    it would drive without replays."""
+
+    REPLAYS_PER_CRASH = 3
+
+    def __init__(self, share: float, seed: int):
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"crash replay share is {share}: use a share in [0, 1], e.g. 0.5")
+        self.share = share
+        self.rng = np.random.default_rng(seed)
+        self.queue: list[tuple[dict[str, Any], int]] = []  # (spawn state, replays left), oldest first
+        self.replaying: list[bool] = []  # per env: whether its current episode is a replay
+
+    def choose(self, core: BatchCore, ended: np.ndarray, crashed: np.ndarray) -> list[dict[str, Any] | None]:
+        """Queue the crashes among the `ended` episodes; the spawn state each ended env replays (None: fresh)."""
+        if len(self.replaying) != core.num_envs:
+            self.replaying = [False] * core.num_envs
+        replays: list[dict[str, Any] | None] = [None] * core.num_envs
+        for e in np.flatnonzero(ended).tolist():
+            state = core.spawn_states[e]
+            if crashed[e] and not self.replaying[e] and state is not None:
+                self.queue.append((state, self.REPLAYS_PER_CRASH))
+        for e in np.flatnonzero(ended).tolist():
+            self.replaying[e] = bool(self.queue) and self.rng.random() < self.share
+            if self.replaying[e]:
+                state, left = self.queue.pop(0)
+                if left > 1:
+                    self.queue.append((state, left - 1))
+                replays[e] = state
+        return replays
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a resumed run needs to go on replaying: the queue and the generator (JSON-friendly)."""
+        return {"queue": [[state, left] for state, left in self.queue], "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, saved: dict[str, Any]) -> None:
+        self.queue = [(state, int(left)) for state, left in saved["queue"]]
+        self.rng.bit_generator.state = saved["rng"]
+
+
 class BatchVecEnv(VecEnv):
-    def __init__(self, core: BatchCore, observation_space: gym.Space, action_space: gym.Space):
+    def __init__(
+        self,
+        core: BatchCore,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        crash_replay: CrashReplay | None = None,
+    ):
         self.core = core
+        self.crash_replay = crash_replay
         self.render_mode = None
         super().__init__(core.num_envs, observation_space, action_space)
         self._actions: np.ndarray | None = None
 
     def reset(self) -> np.ndarray:
         observations = self.core.reset(seeds=list(self._seeds))
+        if self.crash_replay is not None:
+            self.crash_replay.replaying = [False] * self.num_envs
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
@@ -48,8 +106,15 @@ class BatchVecEnv(VecEnv):
             infos.append(info)
         observations = result.observations
         if done.any():
+            replays = (
+                None
+                if self.crash_replay is None
+                else self.crash_replay.choose(self.core, done, self.core.crashed[:, 0])
+            )
             observations = np.where(
-                done.reshape(-1, *[1] * (observations.ndim - 1)), self.core.reset(done), observations
+                done.reshape(-1, *[1] * (observations.ndim - 1)),
+                self.core.reset(done, replays=replays),
+                observations,
             )
         return observations, result.rewards.astype(np.float32), done, infos
 
