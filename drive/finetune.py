@@ -476,6 +476,16 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network
     replay = _crash_replay(model)
     if replay is not None:
         state["crash_replay"] = replay.state_dict()
+        counts = replay.counts
+        logger.log(
+            logging.DEBUG if config.progress else logging.INFO,
+            "crash replay: %d of %d training episodes so far were replays, %d of them crashed again "
+            "(fresh episodes: %d crashed)",
+            counts["replayed"],
+            counts["replayed"] + counts["fresh"],
+            counts["replayed_crashed"],
+            counts["fresh_crashed"],
+        )
     if ALGORITHMS[config.algorithm].off_policy:
         save_replay_buffer(model, out / "checkpoints" / REPLAY_BUFFER_FILE)
     write_csv(out / CURVE_FILE, state["curve"])

@@ -335,7 +335,9 @@ def test_crash_replay_is_a_share_on_the_batched_core_and_a_run_keeps_its_queue(p
     out = tmp_path / "replay"
     finetune(_small(scenario=dense, init=policies["bc"], out=out, n_envs=4, crash_replay=1.0))
     state = json.loads((out / "finetune-state.json").read_text())
+    counts = state["crash_replay"]["counts"]
     assert state["crash_replay"]["queue"], "dense traffic crashes, so some crash waits for its replays"
+    assert counts["fresh_crashed"] > 0 and counts["replayed"] > 0, counts
 
 
 def _policy_weights(run: Path) -> Path:

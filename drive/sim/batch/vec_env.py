@@ -38,6 +38,8 @@ class CrashReplay:
         self.rng = np.random.default_rng(seed)
         self.queue: list[tuple[dict[str, Any], int]] = []  # (spawn state, replays left), oldest first
         self.replaying: list[bool] = []  # per env: whether its current episode is a replay
+        # Ended episodes so far, fresh and replayed, and how many of each crashed.
+        self.counts = {"fresh": 0, "fresh_crashed": 0, "replayed": 0, "replayed_crashed": 0}
 
     def choose(self, core: BatchCore, ended: np.ndarray, crashed: np.ndarray) -> list[dict[str, Any] | None]:
         """Queue the crashes among the `ended` episodes; the spawn state each ended env replays (None: fresh)."""
@@ -45,6 +47,9 @@ class CrashReplay:
             self.replaying = [False] * core.num_envs
         replays: list[dict[str, Any] | None] = [None] * core.num_envs
         for e in np.flatnonzero(ended).tolist():
+            kind = "replayed" if self.replaying[e] else "fresh"
+            self.counts[kind] += 1
+            self.counts[f"{kind}_crashed"] += bool(crashed[e])
             state = core.spawn_states[e]
             if crashed[e] and not self.replaying[e] and state is not None:
                 self.queue.append((state, self.REPLAYS_PER_CRASH))
@@ -59,11 +64,16 @@ class CrashReplay:
 
     def state_dict(self) -> dict[str, Any]:
         """What a resumed run needs to go on replaying: the queue and the generator (JSON-friendly)."""
-        return {"queue": [[state, left] for state, left in self.queue], "rng": self.rng.bit_generator.state}
+        return {
+            "queue": [[state, left] for state, left in self.queue],
+            "rng": self.rng.bit_generator.state,
+            "counts": dict(self.counts),
+        }
 
     def load_state_dict(self, saved: dict[str, Any]) -> None:
         self.queue = [(state, int(left)) for state, left in saved["queue"]]
         self.rng.bit_generator.state = saved["rng"]
+        self.counts = dict(saved["counts"])
 
 
 class BatchVecEnv(VecEnv):
