@@ -365,15 +365,24 @@ def make_vector_env(scenario: ScenarioConfig, num_envs: int) -> gym.vector.Vecto
     return gym.vector.SyncVectorEnv([lambda: gym.make(scenario.env_id, **fields) for _ in range(num_envs)])
 
 
-def make_sb3_vec_env(scenario: ScenarioConfig, num_envs: int, crash_replay: Any = None) -> Any:
-    """The batched core as an SB3 VecEnv of `num_envs` envs (`PPO("MlpPolicy", venv)` trains on it), replaying
-    crashed episodes' traffic with a `CrashReplay` if one is given."""
+def make_sb3_vec_env(
+    scenario: ScenarioConfig, num_envs: int, crash_replay: float = 0.0, replay_seed: int = 0
+) -> Any:
+    """The batched core as an SB3 VecEnv of `num_envs` envs (`PPO("MlpPolicy", venv)` trains on it); a share
+    `crash_replay` of its episodes drive a crashed episode's traffic again (`CrashReplay`, seeded by
+    `replay_seed`)."""
     if scenario.sim != "batch":
         raise ValueError(f"make_sb3_vec_env runs the batched core: got sim={scenario.sim!r}")
     from drive.sim.batch.env import spaces_of
-    from drive.sim.batch.vec_env import BatchVecEnv
+    from drive.sim.batch.vec_env import BatchVecEnv, CrashReplay
 
-    return BatchVecEnv(make_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()), crash_replay)
+    replay = CrashReplay(crash_replay, replay_seed) if crash_replay else None
+    return BatchVecEnv(make_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()), replay)
+
+
+def crash_replay_of(venv: Any) -> Any:
+    """The `CrashReplay` of an SB3 VecEnv on the batched core, through its wrappers (None: it has none)."""
+    return getattr(venv.unwrapped, "crash_replay", None)
 
 
 def make_batch_core(scenario: ScenarioConfig, num_envs: int) -> Any:

@@ -35,7 +35,7 @@ from drive.demo_replay import (
     demo_transitions,
     pretrain_dqfd,
 )
-from drive.envs import ScenarioConfig, make_env, make_sb3_vec_env
+from drive.envs import ScenarioConfig, crash_replay_of, make_env, make_sb3_vec_env
 from drive.evaluate import ROW_FIGURES, validation_row
 from drive.policies import (
     ALGORITHMS,
@@ -67,8 +67,6 @@ from drive.seeding import SEED_RANGES
 
 if TYPE_CHECKING:
     import torch
-
-    from drive.sim.batch.vec_env import CrashReplay
 
 logger = logging.getLogger(__name__)
 
@@ -473,7 +471,7 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network
         copy_policy(checkpoint, out / "best")
     state["next_eval"] = step + config.eval_every
     state["last_checkpoint"] = str(checkpoint)
-    replay = _crash_replay(model)
+    replay = crash_replay_of(model.env)
     if replay is not None:
         state["crash_replay"] = replay.state_dict()
         counts = replay.counts
@@ -517,10 +515,7 @@ def _vec_env(config: FinetuneConfig) -> Any:
     n_envs = config.n_envs
     assert n_envs is not None  # settled by the config
     if config.scenario.sim == "batch":  # all envs in lockstep in this process; the same episodes
-        from drive.sim.batch.vec_env import CrashReplay
-
-        replay = CrashReplay(config.crash_replay, config.seed) if config.crash_replay else None
-        venv = make_sb3_vec_env(config.scenario, n_envs, crash_replay=replay)
+        venv = make_sb3_vec_env(config.scenario, n_envs, config.crash_replay, replay_seed=config.seed)
     else:
         venv = make_vec_env(
             functools.partial(make_env, config.scenario),
@@ -531,11 +526,6 @@ def _vec_env(config: FinetuneConfig) -> Any:
     venv = reward_vec_env(venv, config.scenario, config.reward, config.collision_penalty)
     # SB3 logs the episodes' returns in the reward RL optimises (make_vec_env's Monitors: highway-env's).
     return VecMonitor(venv) if config.scenario.sim == "batch" or config.pays_other_reward else venv
-
-
-def _crash_replay(model: Any) -> CrashReplay | None:
-    """The training env's crash replay (None: off, or not the batched core)."""
-    return getattr(model.env.unwrapped, "crash_replay", None)
 
 
 def _seed_episodes(model: Any, config: FinetuneConfig) -> None:
@@ -739,7 +729,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     if demos is not None:
         model.replay_buffer.demos, model.replay_buffer.demo_ratio = demos[0], config.demo_ratio
     _seed_episodes(model, config)
-    replay = _crash_replay(model)
+    replay = crash_replay_of(model.env)
     if replay is not None and "crash_replay" in state:
         replay.load_state_dict(state["crash_replay"])
     model.set_logger(make_sb3_logger(out / "logs"))

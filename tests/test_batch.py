@@ -189,8 +189,9 @@ def test_crash_replay_drives_a_crashed_episodes_traffic_again_then_the_fresh_one
         return [(first, crashed) for first, crashed in found if crashed is not None]
 
     plain = episodes(make_sb3_vec_env(scenario, 1), 120)
-    replay = CrashReplay(1.0, seed=0)
-    replayed = episodes(make_sb3_vec_env(scenario, 1, crash_replay=replay), 120)
+    replaying = make_sb3_vec_env(scenario, 1, crash_replay=1.0)
+    replayed = episodes(replaying, 120)
+    replay = replaying.crash_replay
     assert any(crashed for _, crashed in plain) and not all(crashed for _, crashed in plain)
     expected = [e for episode in plain for e in [episode] * (1 + CrashReplay.REPLAYS_PER_CRASH * episode[1])]
     assert len(replayed) >= len(plain) // 2
