@@ -340,6 +340,35 @@ def test_crash_replay_is_a_share_on_the_batched_core_and_a_run_keeps_its_queue(p
     assert counts["fresh_crashed"] > 0 and counts["replayed"] > 0, counts
 
 
+def test_a_resumed_run_goes_on_with_the_crash_replay_it_checkpointed(policies, tmp_path, monkeypatch):
+    import drive.finetune as module
+    from drive.sim.batch.vec_env import CrashReplay
+
+    real_evaluate_now, real_load = module._evaluate_now, CrashReplay.load_state_dict
+    loaded: list[dict] = []
+
+    def killed_after_step_64(config, model, *rest):
+        real_evaluate_now(config, model, *rest)
+        if model.num_timesteps >= 64:
+            raise RuntimeError("killed")
+
+    def recording_load(self, saved):
+        loaded.append(saved)
+        real_load(self, saved)
+
+    monkeypatch.setattr(module, "_evaluate_now", killed_after_step_64)
+    monkeypatch.setattr(CrashReplay, "load_state_dict", recording_load)
+    dense = TINY.replace(sim="batch", vehicles_density=2.0)
+    config = _small(scenario=dense, init=policies["bc"], out=tmp_path / "replay", n_envs=4, crash_replay=1.0)
+    with pytest.raises(RuntimeError, match="killed"):
+        finetune(config)
+    checkpointed = json.loads((tmp_path / "replay" / "finetune-state.json").read_text())["crash_replay"]
+    assert not loaded and checkpointed["counts"]["fresh"] > 0
+    monkeypatch.setattr(module, "_evaluate_now", real_evaluate_now)
+    finetune(config)
+    assert loaded == [checkpointed]
+
+
 def _policy_weights(run: Path) -> Path:
     import zipfile
 
