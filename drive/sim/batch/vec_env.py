@@ -41,10 +41,12 @@ class CrashReplay:
         # Ended episodes so far, fresh and replayed, and how many of each crashed.
         self.counts = {"fresh": 0, "fresh_crashed": 0, "replayed": 0, "replayed_crashed": 0}
 
+    def restart(self, num_envs: int) -> None:
+        """Every env starts a fresh episode (a reset of all envs)."""
+        self.replaying = [False] * num_envs
+
     def choose(self, core: BatchCore, ended: np.ndarray, crashed: np.ndarray) -> list[dict[str, Any] | None]:
         """Queue the crashes among the `ended` episodes; the spawn state each ended env replays (None: fresh)."""
-        if len(self.replaying) != core.num_envs:
-            self.replaying = [False] * core.num_envs
         replays: list[dict[str, Any] | None] = [None] * core.num_envs
         for e in np.flatnonzero(ended).tolist():
             kind = "replayed" if self.replaying[e] else "fresh"
@@ -93,7 +95,7 @@ class BatchVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         observations = self.core.reset(seeds=list(self._seeds))
         if self.crash_replay is not None:
-            self.crash_replay.replaying = [False] * self.num_envs
+            self.crash_replay.restart(self.num_envs)
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
