@@ -62,7 +62,7 @@ from drive.policies import (
     set_training_threads,
 )
 from drive.rewards import RewardName, check_reward_fits, paid_rewards_of, reward_vec_env
-from drive.runs import Progress, Run, identity, open_run, write_csv
+from drive.runs import Progress, Run, RunError, identity, open_run, write_csv
 from drive.seeding import SEED_RANGES
 
 if TYPE_CHECKING:
@@ -731,7 +731,12 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     _seed_episodes(model, config)
     replay = crash_replay_of(model.env)
     if replay is not None and "crash_replay" in state:
-        replay.load_state_dict(state["crash_replay"])
+        try:
+            replay.load_state_dict(state["crash_replay"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise RunError(
+                f"{run.out}: its saved crash replay is unreadable ({error!r}): pass --overwrite to start again"
+            ) from error
     model.set_logger(make_sb3_logger(out / "logs"))
     if not resuming and config.pretrain_steps:  # a checkpoint comes after the pretraining
         _pretrain(config, model)

@@ -369,6 +369,32 @@ def test_a_resumed_run_goes_on_with_the_crash_replay_it_checkpointed(policies, t
     assert loaded == [checkpointed]
 
 
+def test_an_unreadable_crash_replay_in_a_run_is_one_line_and_loses_nothing(policies, tmp_path, monkeypatch):
+    import drive.finetune as module
+    from drive.runs import RunError
+
+    real_evaluate_now = module._evaluate_now
+
+    def killed_after_step_0(config, model, *rest):
+        real_evaluate_now(config, model, *rest)
+        raise RuntimeError("killed")
+
+    monkeypatch.setattr(module, "_evaluate_now", killed_after_step_0)
+    dense = TINY.replace(sim="batch", vehicles_density=2.0)
+    config = _small(scenario=dense, init=policies["bc"], out=tmp_path / "replay", n_envs=4, crash_replay=1.0)
+    with pytest.raises(RuntimeError, match="killed"):
+        finetune(config)
+    state_file = tmp_path / "replay" / "finetune-state.json"
+    state = json.loads(state_file.read_text())
+    del state["crash_replay"]["counts"]
+    state_file.write_text(json.dumps(state))
+    before = state_file.read_text()
+    monkeypatch.setattr(module, "_evaluate_now", real_evaluate_now)
+    with pytest.raises(RunError, match="crash replay is unreadable.*--overwrite"):
+        finetune(config)
+    assert state_file.read_text() == before
+
+
 def _policy_weights(run: Path) -> Path:
     import zipfile
 
