@@ -448,6 +448,7 @@ def _cmd_train_dagger(args: argparse.Namespace) -> int:
         n_eval_episodes=args.eval_episodes,
         critical_weight=args.critical_weight,
         critical_horizon=args.critical_horizon,
+        escape_labels=args.escape_labels,
         fit=_fit_from_args(args),
         n_workers=args.workers,
         n_envs=args.envs,
@@ -714,6 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(dagger, "--eval-episodes", DAggerConfig, "n_eval_episodes", dest="eval_episodes")
     _option(dagger, "--critical-weight", DAggerConfig, "critical_weight")
     _option(dagger, "--critical-horizon", DAggerConfig, "critical_horizon")
+    _option(dagger, "--escape-labels", DAggerConfig, "escape_labels")
     _option(dagger, "--workers", DAggerConfig, "n_workers", dest="workers")
     _option(dagger, "--envs", DAggerConfig, "n_envs", dest="envs")
     _option(dagger, "--overwrite", DAggerConfig, "overwrite")

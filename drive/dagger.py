@@ -31,6 +31,7 @@ from drive.dataset import (
 from drive.envs import ScenarioConfig, make_env
 from drive.evaluate import validation_row
 from drive.experts import check_expert_fits, expert_settings
+from drive.experts.rule import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
 from drive.policies import (
     Device,
     PolicySource,
@@ -59,6 +60,8 @@ ROUNDS_FILE = "rounds.csv"
 # car. Weighting labels by frequency**-0.5 cut held-out collisions from 5.6% to 4.2% over 5 rounds of 200
 # episodes, level with the expert on 500 further seeds (docs/RESULTS.md).
 CLASS_BALANCE = 0.5
+# Of the meta-actions that escape a crash, the calmest: IDLE, SLOWER, LANE_LEFT, LANE_RIGHT, FASTER.
+ESCAPE_ORDER = (IDLE, SLOWER, LANE_LEFT, LANE_RIGHT, FASTER)
 
 
 def beta_for_round(schedule: BetaSchedule, round_number: int, n_rounds: int, value: float) -> float:
@@ -104,6 +107,11 @@ class DAggerConfig:
     learner's disagreements cost nothing; these few are the crashes that are its own."""
     critical_horizon: int = 5
     """Decisions after a disagreement within which its crash counts for `critical_weight`."""
+    escape_labels: bool = False
+    """Relabel the states the expert itself does not drive out of (discrete actions): in every crashed episode of
+    the aggregate, the demonstrations' included, where the expert's label crashes within `critical_horizon`
+    decisions and another meta-action, the expert driving on after it, does not crash at all, that action
+    becomes the label, and the frame weighs `critical_weight`. A teacher one replay better than the expert."""
     fit: FitConfig = field(default_factory=lambda: FitConfig(class_balance=CLASS_BALANCE))
     n_workers: int = 1
     """Worker processes for rollouts and evaluation."""
@@ -136,6 +144,8 @@ class DAggerConfig:
             raise ValueError(f"critical weight is {self.critical_weight}: use 1 (off) or more")
         if self.critical_weight != 1.0 and self.scenario.action != "discrete":
             raise ValueError("--critical-weight compares meta-actions: use it with discrete actions")
+        if self.escape_labels and self.scenario.action != "discrete":
+            raise ValueError("--escape-labels tries every meta-action: use it with discrete actions")
         if self.critical_horizon < 1:
             raise ValueError(f"critical horizon is {self.critical_horizon}: use 1 or more decisions")
         if not 0.0 <= self.beta_value <= 1.0:
@@ -224,6 +234,29 @@ class ReplaySource:
         return ReplayPolicy(ExpertSource(self.expert).build(scenario, env, seed), self.prefixes[seed])
 
 
+def replay_prefixes(
+    scenario: ScenarioConfig, expert: str, tasks: list[tuple[int, tuple[int, ...]]], **engine: Any
+) -> list[int | None]:
+    """For each (seed, actions) of `tasks`: the decision at which the episode of `seed` crashes when it executes
+    `actions` and the expert drives on (None: it does not crash).
+
+    The replays run as slots that hold every seed at most once; `engine` goes to `run_episodes`."""
+    crash_at: list[int | None] = [None] * len(tasks)
+    pending = list(range(len(tasks)))
+    while pending:
+        slot: dict[int, int] = {}
+        for i in pending:
+            slot.setdefault(tasks[i][0], i)
+        prefixes = {seed: tasks[i][1] for seed, i in slot.items()}
+        for episode in run_episodes(
+            scenario, ReplaySource(expert, prefixes), sorted(prefixes), record_frames=False, **engine
+        ):
+            crash_at[slot[episode.seed]] = len(episode) - 1 if episode.crashed else None
+        taken = set(slot.values())
+        pending = [i for i in pending if i not in taken]
+    return crash_at
+
+
 def replay_crashes(
     scenario: ScenarioConfig,
     expert: str,
@@ -232,19 +265,10 @@ def replay_crashes(
     **engine: Any,
 ) -> dict[tuple[int, int], int | None]:
     """(seed, n) -> the decision at which the episode of `seed` crashes when it executes its first n recorded
-    actions and the expert drives on (None: it does not crash), for every n in `lengths[seed]`.
-
-    The replays run as slots that hold every seed at most once; `engine` goes to `run_episodes`."""
-    crash_at: dict[tuple[int, int], int | None] = {}
-    for slot in range(max((len(v) for v in lengths.values()), default=0)):
-        prefixes = {seed: recorded[seed][: v[slot]] for seed, v in lengths.items() if slot < len(v)}
-        for episode in run_episodes(
-            scenario, ReplaySource(expert, prefixes), sorted(prefixes), record_frames=False, **engine
-        ):
-            crash_at[(episode.seed, len(prefixes[episode.seed]))] = (
-                len(episode) - 1 if episode.crashed else None
-            )
-    return crash_at
+    actions and the expert drives on (None: it does not crash), for every n in `lengths[seed]`."""
+    keys = [(seed, n) for seed, ns in lengths.items() for n in ns]
+    tasks = [(seed, recorded[seed][:n]) for seed, n in keys]
+    return dict(zip(keys, replay_prefixes(scenario, expert, tasks, **engine)))
 
 
 def critical_frames(demos: Demonstrations, round_number: int, config: DAggerConfig) -> list[tuple[int, int]]:
@@ -301,6 +325,69 @@ def _critical_mask(demos: Demonstrations, critical: dict[str, list[list[int]]]) 
     return np.array(
         [bool(r) and (int(s), int(t)) in marked for r, s, t in zip(in_rounds, demos.seeds, decisions)]
     )
+
+
+def escape_labels(
+    demos: Demonstrations, round_number: int, config: DAggerConfig
+) -> list[tuple[int, int, int]]:
+    """(seed, decision, action) of each escape in a round's crashed episodes: a state within the episode's last
+    `critical_horizon` decisions where the expert's label, with the expert driving on, crashes within
+    `critical_horizon` decisions, while another meta-action, with the expert driving on after it, does not crash
+    in the rest of the episode; the action is the first of ESCAPE_ORDER that escapes.
+
+    Such a label is one step of policy improvement on the expert (Bertsekas's rollout algorithm), at the states
+    where the expert itself fails: the rule's own crashes, and those the learner drove into. Each state costs a
+    replay per meta-action, like the critical frames'."""
+    in_round = demos.rounds == round_number
+    executed = demos.executed_actions.reshape(-1)
+    horizon = config.critical_horizon
+    tasks: list[tuple[int, tuple[int, ...]]] = []
+    states: list[tuple[int, int, list[int]]] = []  # (seed, decision, the actions tried: the label first)
+    for seed in np.unique(demos.seeds[in_round & demos.crashed]):
+        frames = np.flatnonzero(in_round & (demos.seeds == seed))
+        actions = tuple(int(a) for a in executed[frames])
+        crash = int(np.flatnonzero(demos.crashed[frames])[0])  # frames are in decision order
+        for t in range(max(0, crash - horizon + 1), crash + 1):
+            label = int(demos.actions[frames[t]])
+            tried = [label, *(a for a in ESCAPE_ORDER if a != label)]
+            states.append((int(seed), t, tried))
+            tasks += [(int(seed), actions[:t] + (a,)) for a in tried]
+    if not tasks:
+        return []
+    crash_at = iter(
+        replay_prefixes(
+            config.scenario,
+            config.expert,
+            tasks,
+            n_workers=config.n_workers,
+            num_envs=config.n_envs,
+            backend=config.backend,
+            ray_address=config.ray_address,
+        )
+    )
+    escapes = []
+    for seed, t, tried in states:
+        outcomes = [next(crash_at) for _ in tried]
+        if outcomes[0] is None or outcomes[0] > t + horizon:
+            continue  # the expert's own label does not crash here
+        escape = next((a for a, crash in zip(tried[1:], outcomes[1:]) if crash is None), None)
+        if escape is not None:
+            escapes.append((seed, t, escape))
+    return escapes
+
+
+def _escape_overrides(
+    demos: Demonstrations, escapes: dict[str, list[list[int]]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) labels with the escapes that `escape_labels` found in place, and (N,) True at the frames they
+    replace, over every round so far."""
+    found = {(int(r), s, t): a for r, frames in escapes.items() for s, t, a in frames}
+    decisions = decision_index(demos.episode_index)
+    labels, marked = demos.actions.copy(), np.zeros(len(demos.actions), dtype=bool)
+    for i, key in enumerate(zip(demos.rounds.tolist(), demos.seeds.tolist(), decisions.tolist())):
+        if key in found:
+            labels[i], marked[i] = found[key], True
+    return labels, marked
 
 
 def _round_figures(demos: Demonstrations, round_number: int, discrete: bool) -> tuple[float, float]:
@@ -445,18 +532,29 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
         learner_share, agreement = _round_figures(demos, round_number, discrete)
         model = load_model(Path(state["policy"]), resolve_device(config.device))
         check_demonstrations(demos, config.scenario, model, algorithm, str(dataset))
-        frame_weights, critical = None, state.get("critical_frames", {})
+        labels, weighted = demos.actions, np.zeros(len(demos.actions), dtype=bool)
+        critical, escapes = state.get("critical_frames", {}), state.get("escape_labels", {})
         if config.critical_weight != 1.0:
             if str(round_number) not in critical:
                 critical[str(round_number)] = [list(f) for f in critical_frames(demos, round_number, config)]
                 state["critical_frames"] = critical
                 run.save()  # a resumed round does not replay again
-            frame_weights = np.where(_critical_mask(demos, critical), config.critical_weight, 1.0)
+            weighted |= _critical_mask(demos, critical)
+        if config.escape_labels:
+            for r in range(round_number + 1):  # round 0, the expert's own demonstrations, with round 1
+                if str(r) not in escapes:
+                    escapes[str(r)] = [list(f) for f in escape_labels(demos, r, config)]
+                    logger.info("round %d: %d escape labels", r, len(escapes[str(r)]))
+            state["escape_labels"] = escapes
+            run.save()
+            labels, relabelled = _escape_overrides(demos, escapes)
+            weighted |= relabelled
+        frame_weights = np.where(weighted, config.critical_weight, 1.0) if weighted.any() else None
         fit = fit_policy(
             model,
             algorithm,
             demos.observations,
-            demos.actions,
+            labels,
             demos.episode_index,
             config.fit,
             sb3_logger=sb3_logger,
@@ -502,6 +600,7 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             **(
                 {"critical_frames": len(critical[str(round_number)])} if config.critical_weight != 1.0 else {}
             ),
+            **({"escape_labels": len(escapes[str(round_number)])} if config.escape_labels else {}),
             "val_loss": fit.best_val_loss,
             **evaluation,
             "rollout_s": rollout_s,

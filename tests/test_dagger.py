@@ -224,13 +224,10 @@ def _crash_decision(scenario, seed: int, prefix: list[int]) -> int | None:
     raise AssertionError("the episode did not end")
 
 
-def test_critical_frames_are_the_disagreements_whose_crash_the_label_avoids(bc_policy, tmp_path):
-    """Every disagreement of the learner, checked by hand: critical exactly where its action, with the rule
-    driving on, crashes within the horizon and the rule's own label does not."""
-    from drive.bc import decision_index
-    from drive.envs import ScenarioConfig
-
-    out = tmp_path / "critical"
+@pytest.fixture(scope="module")
+def replayed_run(bc_policy, tmp_path_factory) -> Path:
+    """One DAgger round of the learner alone, with critical frames and escape labels."""
+    out = tmp_path_factory.mktemp("replayed") / "run"
     args = ["--rounds", "1", "--episodes-per-round", "24", "--beta", "constant", "--beta-value", "0"]
     run(
         "train",
@@ -241,9 +238,20 @@ def test_critical_frames_are_the_disagreements_whose_crash_the_label_avoids(bc_p
         *args,
         "--critical-weight",
         "20",
+        "--escape-labels",
         "--out",
         str(out),
     )
+    return out
+
+
+def test_critical_frames_are_the_disagreements_whose_crash_the_label_avoids(replayed_run):
+    """Every disagreement of the learner, checked by hand: critical exactly where its action, with the rule
+    driving on, crashes within the horizon and the rule's own label does not."""
+    from drive.bc import decision_index
+    from drive.envs import ScenarioConfig
+
+    out = replayed_run
     found = json.loads((out / "dagger-state.json").read_text())["critical_frames"]["1"]
     assert int(next(csv.DictReader((out / "rounds.csv").open()))["critical_frames"]) == len(found)
     demos = load_demonstrations(out / "dataset")
@@ -263,3 +271,41 @@ def test_critical_frames_are_the_disagreements_whose_crash_the_label_avoids(bc_p
                 expected.append([int(seed), t])
     assert expected, "the learner made no costly mistake to find: the test checks nothing"
     assert sorted(found) == sorted(expected)
+
+
+def test_escape_labels_are_the_actions_that_leave_the_rule_no_crash(replayed_run):
+    """Every state in the last five decisions of every crashed episode, the rule's demonstrations' and the
+    learner's, checked by hand: an escape exactly where the rule's label, with the rule driving on, crashes
+    within the horizon, labelled with the first action of ESCAPE_ORDER after which the rule does not crash."""
+    from drive.bc import decision_index
+    from drive.dagger import ESCAPE_ORDER
+    from drive.envs import ScenarioConfig
+
+    found = json.loads((replayed_run / "dagger-state.json").read_text())["escape_labels"]
+    assert int(next(csv.DictReader((replayed_run / "rounds.csv").open()))["escape_labels"]) == len(found["1"])
+    demos = load_demonstrations(replayed_run / "dataset")
+    scenario = ScenarioConfig.from_dict(demos.metadata["scenario"])
+    decisions, executed = decision_index(demos.episode_index), demos.executed_actions.reshape(-1)
+    expected: dict[str, list[list[int]]] = {"0": [], "1": []}
+    for r in (0, 1):
+        for seed in np.unique(demos.seeds[(demos.rounds == r) & demos.crashed]):
+            frames = np.flatnonzero((demos.rounds == r) & (demos.seeds == seed))
+            actions = [int(a) for a in executed[frames]]
+            crash = int(decisions[frames[demos.crashed[frames]][0]])
+            for t in range(max(0, crash - 4), crash + 1):
+                label = int(demos.actions[frames[t]])
+                own = _crash_decision(scenario, int(seed), [*actions[:t], label])
+                if own is None or own > t + 5:
+                    continue
+                escape = next(
+                    (
+                        a
+                        for a in ESCAPE_ORDER
+                        if a != label and _crash_decision(scenario, int(seed), [*actions[:t], a]) is None
+                    ),
+                    None,
+                )
+                if escape is not None:
+                    expected[str(r)].append([int(seed), t, escape])
+    assert expected["1"], "no state the rule fails to escape: the test checks nothing"
+    assert {r: sorted(f) for r, f in found.items()} == {r: sorted(f) for r, f in expected.items()}
