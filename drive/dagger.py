@@ -327,44 +327,29 @@ def _critical_mask(demos: Demonstrations, critical: dict[str, list[list[int]]]) 
     )
 
 
-def escape_labels(
-    demos: Demonstrations, round_number: int, config: DAggerConfig
+def find_escapes(
+    scenario: ScenarioConfig,
+    expert: str,
+    crashed: list[tuple[int, tuple[int, ...], tuple[int, ...]]],
+    horizon: int,
+    **engine: Any,
 ) -> list[tuple[int, int, int]]:
-    """(seed, decision, action) of each escape in a round's crashed episodes: a state within the episode's last
-    `critical_horizon` decisions where the expert's label, with the expert driving on, crashes within
-    `critical_horizon` decisions, while another meta-action, with the expert driving on after it, does not crash
-    in the rest of the episode; the action is the first of ESCAPE_ORDER that escapes.
+    """(seed, decision, action) of each escape in crashed episodes, given as (seed, executed actions, the expert's
+    labels), each ending at its crash: a state within the last `horizon` decisions where the expert's label, with
+    the expert driving on, crashes within `horizon` decisions, while another meta-action, with the expert driving
+    on after it, does not crash in the rest of the episode; the action is the first of ESCAPE_ORDER that escapes.
 
     Such a label is one step of policy improvement on the expert (Bertsekas's rollout algorithm), at the states
-    where the expert itself fails: the rule's own crashes, and those the learner drove into. Each state costs a
-    replay per meta-action, like the critical frames'."""
-    in_round = demos.rounds == round_number
-    executed = demos.executed_actions.reshape(-1)
-    horizon = config.critical_horizon
+    where the expert itself fails. Each state costs a replay per meta-action; `engine` goes to `run_episodes`."""
     tasks: list[tuple[int, tuple[int, ...]]] = []
     states: list[tuple[int, int, list[int]]] = []  # (seed, decision, the actions tried: the label first)
-    for seed in np.unique(demos.seeds[in_round & demos.crashed]):
-        frames = np.flatnonzero(in_round & (demos.seeds == seed))
-        actions = tuple(int(a) for a in executed[frames])
-        crash = int(np.flatnonzero(demos.crashed[frames])[0])  # frames are in decision order
+    for seed, actions, labels in crashed:
+        crash = len(actions) - 1
         for t in range(max(0, crash - horizon + 1), crash + 1):
-            label = int(demos.actions[frames[t]])
-            tried = [label, *(a for a in ESCAPE_ORDER if a != label)]
-            states.append((int(seed), t, tried))
-            tasks += [(int(seed), actions[:t] + (a,)) for a in tried]
-    if not tasks:
-        return []
-    crash_at = iter(
-        replay_prefixes(
-            config.scenario,
-            config.expert,
-            tasks,
-            n_workers=config.n_workers,
-            num_envs=config.n_envs,
-            backend=config.backend,
-            ray_address=config.ray_address,
-        )
-    )
+            tried = [labels[t], *(a for a in ESCAPE_ORDER if a != labels[t])]
+            states.append((seed, t, tried))
+            tasks += [(seed, actions[:t] + (a,)) for a in tried]
+    crash_at = iter(replay_prefixes(scenario, expert, tasks, **engine) if tasks else [])
     escapes = []
     for seed, t, tried in states:
         outcomes = [next(crash_at) for _ in tried]
@@ -374,6 +359,33 @@ def escape_labels(
         if escape is not None:
             escapes.append((seed, t, escape))
     return escapes
+
+
+def escape_labels(
+    demos: Demonstrations, round_number: int, config: DAggerConfig
+) -> list[tuple[int, int, int]]:
+    """`find_escapes` in the crashed episodes of a round (round 0: the demonstrations), within
+    `critical_horizon` decisions of each crash: the states the expert itself does not drive out of, from the
+    rule's own crashes to those the learner drove into."""
+    in_round = demos.rounds == round_number
+    executed = demos.executed_actions.reshape(-1)
+    crashed = []
+    for seed in np.unique(demos.seeds[in_round & demos.crashed]):
+        frames = np.flatnonzero(in_round & (demos.seeds == seed))  # in decision order, the crash last
+        frames = frames[: int(np.flatnonzero(demos.crashed[frames])[0]) + 1]
+        crashed.append(
+            (int(seed), tuple(int(a) for a in executed[frames]), tuple(int(a) for a in demos.actions[frames]))
+        )
+    return find_escapes(
+        config.scenario,
+        config.expert,
+        crashed,
+        config.critical_horizon,
+        n_workers=config.n_workers,
+        num_envs=config.n_envs,
+        backend=config.backend,
+        ray_address=config.ray_address,
+    )
 
 
 def _escape_overrides(

@@ -5,7 +5,9 @@ seed where the expert, driving alone, crashes too is the expert's own. For every
 replayed with the expert taking over after the learner's first k decisions, for every k: the latest k from
 which the expert still avoids the crash is where the learner decided it. Decided within `--horizon` decisions
 of the crash, it is a mistake DAgger's `--critical-weight` can find; decided earlier, the expert itself could
-not save the state the learner left it many decisions on.
+not save the state the learner left it many decisions on. The expert's own crashes are searched for escapes:
+states within `--horizon` decisions of the crash where another meta-action, the expert driving on, avoids it
+(DAgger's `--escape-labels`).
 
     python tools/crash_anatomy.py --policy dagger=policies/highway-fast-dagger --first-seed 5000 --episodes 2500
 """
@@ -17,15 +19,15 @@ import statistics
 
 import numpy as np
 
-from drive.dagger import MixtureSource, replay_crashes
+from drive.dagger import MixtureSource, find_escapes, replay_crashes
 from drive.envs import ScenarioConfig
 from drive.rollout import ExpertSource, run_episodes
 
 
-def crash_seeds(scenario: ScenarioConfig, source, seeds, workers: int) -> dict[int, int]:
-    """seed -> decision of the crash, for the seeds whose episode crashes."""
+def crash_seeds(scenario: ScenarioConfig, source, seeds, workers: int) -> dict[int, tuple[int, ...]]:
+    """seed -> the executed actions, up to the crash, for the seeds whose episode crashes."""
     return {
-        e.seed: len(e) - 1
+        e.seed: tuple(int(a) for a in np.asarray(e.actions).reshape(-1))
         for e in run_episodes(scenario, source, seeds, n_workers=workers, record_frames=False)
         if e.crashed
     }
@@ -65,7 +67,17 @@ def main() -> None:
     scenario = ScenarioConfig(name=args.scenario)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     expert_crashes = crash_seeds(scenario, ExpertSource(args.expert), seeds, args.workers)
-    print(f"{args.expert} alone: {len(expert_crashes)} crashes in {args.episodes} episodes")
+    escapes = find_escapes(
+        scenario,
+        args.expert,
+        [(seed, actions, actions) for seed, actions in expert_crashes.items()],
+        args.horizon,
+        n_workers=args.workers,
+    )
+    print(
+        f"{args.expert} alone: {len(expert_crashes)} crashes in {args.episodes} episodes, "
+        f"{len({seed for seed, _, _ in escapes})} with an escape within the horizon ({len(escapes)} states)"
+    )
     print(
         "| policy | crashes | on the expert's crash seeds | own | decided within the horizon | decided earlier | "
         "decisions from deciding to crashing (earlier ones) |"
