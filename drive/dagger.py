@@ -561,7 +561,8 @@ def run_dagger(config: DAggerConfig) -> DAggerResult:
             run.save()
             labels, relabelled = _escape_overrides(demos, escapes)
             weighted |= relabelled
-        frame_weights = np.where(weighted, config.critical_weight, 1.0) if weighted.any() else None
+        replayed = config.critical_weight != 1.0 or config.escape_labels
+        frame_weights = np.where(weighted, config.critical_weight, 1.0) if replayed else None
         fit = fit_policy(
             model,
             algorithm,
