@@ -309,3 +309,15 @@ def test_escape_labels_are_the_actions_that_leave_the_rule_no_crash(replayed_run
                     expected[str(r)].append([int(seed), t, escape])
     assert expected["1"], "no state the rule fails to escape: the test checks nothing"
     assert {r: sorted(f) for r, f in found.items()} == {r: sorted(f) for r, f in expected.items()}
+
+
+def test_replays_that_compare_meta_actions_refuse_continuous_actions():
+    from drive.dagger import DAggerConfig
+    from drive.envs import ScenarioConfig
+
+    continuous = ScenarioConfig(action="continuous")
+    with pytest.raises(ValueError, match="--escape-labels tries every meta-action"):
+        DAggerConfig(scenario=continuous, expert="pursuit", escape_labels=True)
+    with pytest.raises(ValueError, match="--critical-weight compares meta-actions"):
+        DAggerConfig(scenario=continuous, expert="pursuit", critical_weight=20)
+    DAggerConfig(scenario=continuous, expert="pursuit")  # neither asked: fine
