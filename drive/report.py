@@ -21,7 +21,7 @@ import numpy as np
 
 from drive.envs import traffic_settings
 from drive.metrics import HIGHER_IS_BETTER, PAIRED_METRICS, MetricsConfig, summarize_report
-from drive.runs import open_run, read_json, write_json
+from drive.runs import check_not_an_input, open_run, read_json, write_json
 
 logger = logging.getLogger(__name__)
 
@@ -658,8 +658,9 @@ def compare_reports(
                 raise ReportError(
                     f"{folder} and {folders[0]} differ in {key}: compare reports of the same scenario, seeds and thresholds"
                 )
-    # Episodes are read once the summaries agree: a refusal then opens no Arrow reader, whose threads can abort
-    # the process at exit (see drive.cli.main).
+    check_not_an_input(out, list(folders), ReportError)
+    # Episodes are read once the summaries agree and --out is not an input: a refusal then opens no Arrow reader,
+    # whose threads can abort the process at exit (see drive.cli.main).
     tables = [pd.read_parquet(folder / "episodes.parquet") for folder in folders]
     identity = {"compared": [str(f) for f in folders], "across_action_kinds": across_action_kinds}
     run = open_run(
