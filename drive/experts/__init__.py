@@ -1,13 +1,14 @@
 """Scripted experts and reference policies, all behind SB3's `predict(obs, state, episode_start, deterministic)`.
 
-| name     | actions    | reads               | what it is                                              |
-|----------|------------|---------------------|---------------------------------------------------------|
-| rule     | discrete   | observation (*)     | IDM + MOBIL + gap/TTC check, mapped to meta-actions      |
-| pursuit  | continuous | observation (*)     | IDM + MOBIL + Stanley lateral control, rate-limited      |
-| planner  | discrete   | simulator (copies)  | look-ahead over meta-actions, rule driver as rollout     |
-| vi       | discrete   | simulator (TTC MDP) | value iteration on highway-env's finite MDP              |
-| idle     | both       | nothing             | keeps lane and speed                                     |
-| random   | both       | nothing             | uniform random actions                                   |
+| name          | actions    | reads               | what it is                                           |
+|---------------|------------|---------------------|------------------------------------------------------|
+| rule          | discrete   | observation (*)     | IDM + MOBIL + gap/TTC check, mapped to meta-actions  |
+| rule-far-lane | discrete   | observation (*)     | rule, waiting while a car is beside the target lane  |
+| pursuit       | continuous | observation (*)     | IDM + MOBIL + Stanley lateral control, rate-limited  |
+| planner       | discrete   | simulator (copies)  | look-ahead over meta-actions, rule driver as rollout |
+| vi            | discrete   | simulator (TTC MDP) | value iteration on highway-env's finite MDP          |
+| idle          | both       | nothing             | keeps lane and speed                                 |
+| random        | both       | nothing             | uniform random actions                               |
 
 (*) The kinematics observation. On an image scenario they read it through `KinematicsView`, which
 computes it from the simulator: there they are privileged, since the learner sees only images.
@@ -36,6 +37,9 @@ class ExpertSpec:
 EXPERTS: dict[str, ExpertSpec] = {
     "rule": ExpertSpec(
         ("discrete",), ("kinematics", "image"), False, "IDM + MOBIL + gap/TTC check (meta-actions)"
+    ),
+    "rule-far-lane": ExpertSpec(
+        ("discrete",), ("kinematics", "image"), False, "rule that waits while a car is beside the target lane"
     ),
     "pursuit": ExpertSpec(("continuous",), ("kinematics", "image"), False, "IDM + MOBIL + Stanley steering"),
     "planner": ExpertSpec(("discrete",), ("kinematics",), True, "look-ahead on simulator copies"),
@@ -78,10 +82,11 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
 def expert_config(name: str, scenario: ScenarioConfig) -> Any:
     """The thresholds expert `name` drives `scenario` with, or None for the experts without any. `make_expert`
     builds from these, so what a dataset records (`expert_settings`) is what drove."""
-    if name == "rule":
+    if name in ("rule", "rule-far-lane"):
         from drive.experts.rule import RuleConfig
 
-        return RuleConfig.for_set_points(scenario.target_speeds)
+        config = RuleConfig.for_set_points(scenario.target_speeds)
+        return config.watching_far_lane() if name == "rule-far-lane" else config
     if name == "pursuit":
         from drive.experts.pursuit import PursuitConfig
 
@@ -98,8 +103,8 @@ def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | Non
     config = expert_config(name, scenario)
     if config is None:
         return None
-    settings = asdict(config)
-    if name == "rule":
+    settings = _drop_unused_checks(asdict(config))
+    if name in ("rule", "rule-far-lane"):
         from drive.experts.rule import holds_lane_changes
 
         if holds_lane_changes(
@@ -111,11 +116,24 @@ def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | Non
     return json.loads(json.dumps(settings))
 
 
+def _drop_unused_checks(settings: dict[str, Any]) -> dict[str, Any]:
+    """`settings` without the lane-change checks added after datasets recorded settings, where they are off, so
+    those datasets resume and compare as before."""
+    out = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            value = _drop_unused_checks(value)
+        if key == "far_lane_behind_m" and value == 0.0:
+            continue
+        out[key] = value
+    return out
+
+
 def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.random.Generator) -> Any:
     """Build expert `name` for `scenario`; privileged experts keep a reference to `env`'s simulator."""
     check_expert_fits(name, scenario)
     lanes = scenario.effective_lanes_count
-    if name in ("rule", "pursuit"):
+    if name in ("rule", "rule-far-lane", "pursuit"):
         from drive.experts.pursuit import PursuitExpert
         from drive.experts.rule import RuleExpert
         from drive.experts.view import KinematicsView
@@ -123,7 +141,7 @@ def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.ra
         config = expert_config(name, scenario)
         expert = (
             RuleExpert(lanes, scenario.target_speeds, config, scenario.policy_dt_s)
-            if name == "rule"
+            if name != "pursuit"
             else PursuitExpert(lanes, scenario.policy_dt_s, config)
         )
         return KinematicsView(expert, env, scenario) if scenario.observation == "image" else expert
@@ -144,4 +162,6 @@ def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.ra
 
     if name == "idle":
         return IdlePolicy(env.action_space)
-    return RandomPolicy(env.action_space, rng=rng)
+    if name == "random":
+        return RandomPolicy(env.action_space, rng=rng)
+    raise ValueError(f"expert {name!r} is listed in EXPERTS but make_expert does not build it")

@@ -38,6 +38,9 @@ class LaneChoiceConfig:
     far_lane_window_m: float = 0.0
     """Refuse a lane change while a car in the lane beyond the target one is this far ahead or less (it may
     move into the target lane at the same time); 0: never."""
+    far_lane_behind_m: float = 0.0
+    """Refuse a lane change while a car in the lane beyond the target one is alongside or at most this far behind,
+    bumper to bumper (it may move into the target lane beside the ego); 0: never."""
     follower_check: Literal["idm", "kinematic"] = "idm"
     """How the new follower's safety is judged: "idm" (its IDM braking stays above -safe_decel_mps2) or
     "kinematic" (it can stop closing in on the ego with follower_brake_mps2 after follower_reaction_s)."""
@@ -72,6 +75,10 @@ def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bo
     if config.far_lane_window_m > 0.0 and 0 <= far < scene.lanes_count:
         far_leader = scene.leader(far)
         if far_leader is not None and far_leader.gap_m < config.far_lane_window_m:
+            return False
+    if config.far_lane_behind_m > 0.0 and 0 <= far < scene.lanes_count:
+        far_follower = scene.follower(far)
+        if far_follower is not None and far_follower.gap_m < config.far_lane_behind_m:
             return False
     follower = scene.follower(lane, config.merge_horizon_s)
     if follower is not None:

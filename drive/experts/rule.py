@@ -20,6 +20,9 @@ BRISK_BELOW_MPS = 20.0
 # A lane change is under way while the ego is this far from its lane's centre, or heading this far off the road.
 SETTLED_OFFSET_M = 0.3
 SETTLED_HEADING_RAD = 0.02
+# `rule-far-lane` waits while a car in the lane beyond the target one is alongside or this close behind: at 5 Hz,
+# 100 interventions in 1,000 validation episodes against 199 (autonomy 98.0% against 96.1%) at 0.4% less return.
+FAR_LANE_BEHIND_M = 5.0
 
 
 def holds_lane_changes(decision_period_s: float) -> bool:
@@ -105,6 +108,13 @@ class RuleConfig:
             dead_end_ttc_s=15.0,
             dead_end_neighbour_m=30.0,
         )
+
+    def watching_far_lane(self) -> RuleConfig:
+        """These thresholds, with lane changes refused while a car in the lane beyond the target one is alongside
+        or just behind. Such a car may move into the target lane beside the ego, and the ego's lane change heads
+        for its lane: the safety driver's box TTC (METRICS.md) falls below 1 s in most of the rule's
+        interventions at 5 Hz that way (docs/RESULTS.md)."""
+        return replace(self, lane_choice=replace(self.lane_choice, far_lane_behind_m=FAR_LANE_BEHIND_M))
 
     @classmethod
     def for_set_points(cls, target_speeds_mps: np.ndarray) -> RuleConfig:
