@@ -1,11 +1,13 @@
+import json
+
 import numpy as np
 import pytest
 
 from drive.envs import ScenarioConfig, make_env
-from drive.experts import check_expert_fits, expert_settings, make_expert
+from drive.experts import EXPERTS, check_expert_fits, expert_config, expert_settings, make_expert
 from drive.experts.lane_choice import LaneChoiceConfig, lane_change_is_safe
 from drive.experts.pursuit import ACCEL_RANGE_MPS2, STEER_RANGE_RAD
-from drive.experts.rule import RuleConfig, RuleExpert
+from drive.experts.rule import FAR_LANE_BEHIND_M, RuleConfig, RuleExpert
 from drive.experts.scene import Neighbour, Scene, idm_acceleration, time_to_collision_s
 from drive.experts.vi import DeterministicMDP, value_iteration
 from drive.rollout import ExpertSource, run_episode, run_episodes
@@ -83,6 +85,45 @@ def test_floored_rule_waits_while_a_car_beyond_the_target_lane_is_just_ahead():
     assert lane_change_is_safe(
         Scene.from_observation(obs, lanes_count=3), 1, RuleConfig.brisk_floored().lane_choice
     )
+
+
+def test_rule_far_lane_waits_while_a_car_beyond_the_target_lane_is_alongside():
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0, 0, 25 / 80, 0, 1]  # lane 0 at 25 m/s behind a 15 m/s leader 40 m ahead; lane 1 free
+    obs[1, :6] = [1, 45 / 200, 0, -10 / 80, 0, 1]
+    obs[2, :6] = [1, -2 / 200, 8 / 20, 0, 0, 1]  # lane 2: alongside, 2 m behind centre to centre
+    scenario = ScenarioConfig(name="highway-fast", target_speeds_mps=(10.0, 15.0, 20.0, 25.0, 30.0))
+    rule, far_lane = (
+        RuleExpert(3, scenario.target_speeds, expert_config(name, scenario))
+        for name in ("rule", "rule-far-lane")
+    )
+    assert rule.act(obs) == 2  # LANE_RIGHT, heading for the lane beside that car
+    assert far_lane.act(obs) != 2
+    obs[2, 1] = -11 / 200  # 6 m behind, bumper to bumper: past the window
+    assert far_lane.act(obs) == 2
+
+
+def test_rule_settings_record_the_far_lane_check_only_where_it_acts():
+    # Datasets recorded before the check existed compare equal to new `rule` ones, so they resume.
+    scenario = ScenarioConfig(
+        name="highway-fast", policy_frequency_hz=5, target_speeds_mps=(10.0, 20.0, 30.0)
+    )
+    rule, far_lane = expert_settings("rule", scenario), expert_settings("rule-far-lane", scenario)
+    assert "far_lane_behind_m" not in rule["lane_choice"] and "far_lane_behind_m" not in json.dumps(rule)
+    assert far_lane["lane_choice"]["far_lane_behind_m"] == FAR_LANE_BEHIND_M
+    assert {k: v for k, v in far_lane["lane_choice"].items() if k != "far_lane_behind_m"} == rule[
+        "lane_choice"
+    ]
+    assert far_lane["hold_lane_changes"] is True
+
+
+@pytest.mark.parametrize("name", sorted(EXPERTS))
+def test_every_listed_expert_is_built(name):
+    scenario = ScenarioConfig(name="highway-fast", action=EXPERTS[name].actions[0], duration_s=2, sim="fast")
+    env = make_env(scenario)
+    expert = make_expert(name, scenario, env, rng=np.random.default_rng(0))
+    assert (type(expert).__name__ == "RandomPolicy") == (name == "random")
+    env.close()
 
 
 def test_stuck_at_the_floor_the_rule_merges_behind_a_car_that_pulls_away():
@@ -197,7 +238,7 @@ def test_value_iteration_prefers_the_safe_branch():
         ("pilot", ScenarioConfig(), "unknown expert"),
         ("pursuit", ScenarioConfig(action="discrete"), "--action continuous"),
         ("rule", ScenarioConfig(action="continuous"), "--action discrete"),
-        ("planner", ScenarioConfig(observation="image"), "rule, vi, idle, random for image"),
+        ("planner", ScenarioConfig(observation="image"), "rule, rule-far-lane, vi, idle, random for image"),
     ],
 )
 def test_expert_must_fit_the_scenario(expert, scenario, message):
