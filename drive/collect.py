@@ -41,7 +41,7 @@ class CollectConfig:
 
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     expert: str = "rule"
-    """Who drives: rule, pursuit, planner, vi, idle or random."""
+    """Who drives: rule, rule-far-lane, pursuit, planner, vi, idle or random."""
     n_episodes: int = 200
     """Episodes in the finished dataset (with --resume: the total, counting those already recorded)."""
     seed: int = 0

@@ -83,7 +83,7 @@ class DAggerConfig:
 
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     expert: str = "rule"
-    """Expert that labels every visited state: rule, pursuit, planner or vi."""
+    """Expert that labels every visited state: rule, rule-far-lane, pursuit, planner or vi."""
     init: Path = Path("policies/highway-fast-bc")
     """Policy to start from (a drive BC policy folder); its dataset seeds the aggregate."""
     dataset: Path | None = None
@@ -133,7 +133,7 @@ class DAggerConfig:
         check_expert_fits(self.expert, self.scenario)
         if self.expert in ("idle", "random"):
             raise ValueError(
-                f"{self.expert} is a reference policy, not an expert: label with rule, pursuit, planner or vi"
+                f"{self.expert} is a reference policy, not an expert: label with rule, rule-far-lane, pursuit, planner or vi"
             )
         for name in ("n_rounds", "n_episodes_per_round", "n_eval_episodes", "n_workers", "n_envs"):
             if getattr(self, name) < 1:

@@ -59,7 +59,7 @@ class EvalConfig:
 
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     policies: tuple[str, ...] = ("rule",)
-    """Policies: expert names (rule, pursuit, planner, vi, idle, random), drive policy folders or SB3 zips; LABEL=PATH names one."""
+    """Policies: expert names (rule, rule-far-lane, pursuit, planner, vi, idle, random), drive policy folders or SB3 zips; LABEL=PATH names one."""
     n_episodes: int = 2500
     """Held-out episodes per policy: 2,500 tell the rule expert's 0.6% collision rate from 1.4% at 80% power
     (2,425 by stats.episodes_to_separate); a measured 1% has a 95% interval of 0.7-1.5%."""
