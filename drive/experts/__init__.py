@@ -3,7 +3,7 @@
 | name          | actions    | reads               | what it is                                           |
 |---------------|------------|---------------------|------------------------------------------------------|
 | rule          | discrete   | observation (*)     | IDM + MOBIL + gap/TTC check, mapped to meta-actions  |
-| rule-far-lane | discrete   | observation (*)     | rule, waiting while a car is beside the target lane  |
+| rule-far-lane | discrete   | observation (*)     | rule; waits while a car is alongside, a lane further |
 | pursuit       | continuous | observation (*)     | IDM + MOBIL + Stanley lateral control, rate-limited  |
 | planner       | discrete   | simulator (copies)  | look-ahead over meta-actions, rule driver as rollout |
 | vi            | discrete   | simulator (TTC MDP) | value iteration on highway-env's finite MDP          |
@@ -39,7 +39,10 @@ EXPERTS: dict[str, ExpertSpec] = {
         ("discrete",), ("kinematics", "image"), False, "IDM + MOBIL + gap/TTC check (meta-actions)"
     ),
     "rule-far-lane": ExpertSpec(
-        ("discrete",), ("kinematics", "image"), False, "rule that waits while a car is beside the target lane"
+        ("discrete",),
+        ("kinematics", "image"),
+        False,
+        "rule that waits while a car is alongside beyond the target lane",
     ),
     "pursuit": ExpertSpec(("continuous",), ("kinematics", "image"), False, "IDM + MOBIL + Stanley steering"),
     "planner": ExpertSpec(("discrete",), ("kinematics",), True, "look-ahead on simulator copies"),
