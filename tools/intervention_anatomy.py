@@ -21,7 +21,7 @@ import numpy as np
 from drive.envs import LANE_WIDTH_M, ScenarioConfig
 from drive.evaluate import scenario_for
 from drive.metrics import MetricsConfig, autonomy_triggers, count_interventions, time_to_collision
-from drive.policies import PolicySource
+from drive.policies import PolicySource, policy_settings
 from drive.rollout import run_episodes
 from drive.seeding import scenario_seeds
 
@@ -62,8 +62,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", action="append", required=True, help="an expert name or LABEL=PATH")
     parser.add_argument("--scenario", default="highway-fast")
-    parser.add_argument("--target-speeds", help="speed set-points in m/s, e.g. 10,15,20,25,30")
-    parser.add_argument("--policy-frequency", type=int, help="decisions per second (default: the scenario's)")
+    parser.add_argument(
+        "--target-speeds", help="speed set-points in m/s, e.g. 10,15,20,25,30 (default: the policies')"
+    )
+    parser.add_argument("--policy-frequency", type=int, help="decisions per second (default: the policies')")
     parser.add_argument("--observation", default="kinematics", choices=("kinematics", "image"))
     parser.add_argument("--sim", default="auto", choices=("auto", "batch", "fast", "stock"))
     parser.add_argument("--first-seed", type=int, default=0, help="offset into drive eval's held-out seeds")
@@ -71,14 +73,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args()
     try:
-        speeds = tuple(float(v) for v in args.target_speeds.split(",")) if args.target_speeds else None
-        scenario = ScenarioConfig(
-            name=args.scenario,
-            target_speeds_mps=speeds,
-            policy_frequency_hz=args.policy_frequency,
-            observation=args.observation,
-            sim=args.sim,
-        )
+        # Settings left unset are the policies' own (on images, the first image policy's camera), as in drive eval.
+        settings = policy_settings(args.policy, args.observation)
+        if args.target_speeds:
+            settings["target_speeds_mps"] = tuple(float(v) for v in args.target_speeds.split(","))
+        if args.policy_frequency:
+            settings["policy_frequency_hz"] = args.policy_frequency
+        scenario = ScenarioConfig(name=args.scenario, observation=args.observation, sim=args.sim, **settings)
     except ValueError as error:
         parser.error(str(error))
     seeds = scenario_seeds("eval", args.first_seed, args.episodes)
