@@ -54,6 +54,10 @@ EXPERTS: dict[str, ExpertSpec] = {
 }
 
 
+RULE_EXPERTS = ("rule", "rule-far-lane")
+"""The experts built from `RuleConfig` and driven by `RuleExpert`."""
+
+
 def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
     """Raise ValueError with what to do when `name` cannot drive `scenario`."""
     if name not in EXPERTS:
@@ -85,7 +89,7 @@ def check_expert_fits(name: str, scenario: ScenarioConfig) -> None:
 def expert_config(name: str, scenario: ScenarioConfig) -> Any:
     """The thresholds expert `name` drives `scenario` with, or None for the experts without any. `make_expert`
     builds from these, so what a dataset records (`expert_settings`) is what drove."""
-    if name in ("rule", "rule-far-lane"):
+    if name in RULE_EXPERTS:
         from drive.experts.rule import RuleConfig
 
         config = RuleConfig.for_set_points(scenario.target_speeds)
@@ -107,7 +111,7 @@ def expert_settings(name: str, scenario: ScenarioConfig) -> dict[str, Any] | Non
     if config is None:
         return None
     settings = _drop_unused_checks(asdict(config))
-    if name in ("rule", "rule-far-lane"):
+    if name in RULE_EXPERTS:
         from drive.experts.rule import holds_lane_changes
 
         if holds_lane_changes(
@@ -136,7 +140,7 @@ def make_expert(name: str, scenario: ScenarioConfig, env: gym.Env, *, rng: np.ra
     """Build expert `name` for `scenario`; privileged experts keep a reference to `env`'s simulator."""
     check_expert_fits(name, scenario)
     lanes = scenario.effective_lanes_count
-    if name in ("rule", "rule-far-lane", "pursuit"):
+    if name in (*RULE_EXPERTS, "pursuit"):
         from drive.experts.pursuit import PursuitExpert
         from drive.experts.rule import RuleExpert
         from drive.experts.view import KinematicsView

@@ -72,12 +72,11 @@ def lane_change_is_safe(scene: Scene, lane: int, config: LaneChoiceConfig) -> bo
         if time_to_collision_s(v, leader) < config.min_front_ttc_s:
             return False
     far = 2 * lane - scene.lane
-    if config.far_lane_window_m > 0.0 and 0 <= far < scene.lanes_count:
-        far_leader = scene.leader(far)
+    if 0 <= far < scene.lanes_count:
+        far_leader = scene.leader(far) if config.far_lane_window_m > 0.0 else None
         if far_leader is not None and far_leader.gap_m < config.far_lane_window_m:
             return False
-    if config.far_lane_behind_m > 0.0 and 0 <= far < scene.lanes_count:
-        far_follower = scene.follower(far)
+        far_follower = scene.follower(far) if config.far_lane_behind_m > 0.0 else None
         if far_follower is not None and far_follower.gap_m < config.far_lane_behind_m:
             return False
     follower = scene.follower(lane, config.merge_horizon_s)

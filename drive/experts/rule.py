@@ -21,7 +21,7 @@ BRISK_BELOW_MPS = 20.0
 SETTLED_OFFSET_M = 0.3
 SETTLED_HEADING_RAD = 0.02
 # `rule-far-lane` waits while a car in the lane beyond the target one is alongside or this close behind: at 5 Hz,
-# 100 interventions in 1,000 validation episodes against 199 (autonomy 98.0% against 96.1%) at 0.4% less return.
+# 100 interventions in 1,000 validation episodes against 199 (autonomy 98.0% against 96.1%) at 0.7% less speed.
 FAR_LANE_BEHIND_M = 5.0
 
 
