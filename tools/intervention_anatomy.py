@@ -21,7 +21,7 @@ import numpy as np
 from drive.envs import LANE_WIDTH_M, ScenarioConfig
 from drive.evaluate import scenario_for
 from drive.metrics import MetricsConfig, autonomy_triggers, count_interventions, time_to_collision
-from drive.policies import PolicySource, policy_settings
+from drive.policies import PolicyError, PolicySource, policy_settings
 from drive.rollout import run_episodes
 from drive.seeding import scenario_seeds
 
@@ -80,9 +80,11 @@ def main() -> None:
         if args.policy_frequency:
             settings["policy_frequency_hz"] = args.policy_frequency
         scenario = ScenarioConfig(name=args.scenario, observation=args.observation, sim=args.sim, **settings)
-    except ValueError as error:
+        seeds = scenario_seeds("eval", args.first_seed, args.episodes)
+        for spec in args.policy:
+            PolicySource(spec).validate(scenario_for(scenario, spec))
+    except (ValueError, PolicyError) as error:
         parser.error(str(error))
-    seeds = scenario_seeds("eval", args.first_seed, args.episodes)
     kinds = ("imminent_collision", "erratic_lateral", "stall", "lane_keeping", "road_departure", "collision")
     print(f"| policy | interventions | {' | '.join(kinds)} | imminent: {' / '.join(CAUSES)} |")
     print(f"|---|---|{'---|' * len(kinds)}---|")
