@@ -75,6 +75,12 @@ class FitConfig:
     """Discrete actions: weight each sample by its label's training frequency to the power -class_balance
     (0: plain likelihood, 1: every action counts alike), so that rare decisions such as lane changes weigh
     in the loss more than their share of the frames."""
+    prior_correction: bool = True
+    """Discrete actions with class balance: fit the action logits less class_balance · log(label count), so
+    that the saved policy decides by the labels' own frequencies while the loss still weighs rare labels up
+    (logit adjustment, Menon et al. 2021). Without it the balanced fit's decisions lean towards the rare
+    actions: a camera DAgger fitted without it changed lane back within 4 s three times as often as with the
+    correction applied afterwards (docs/RESULTS.md)."""
     start_weight: float = 1.0
     """Loss weight of each episode's first `start_decisions` frames against the others' 1: the learners' crashes
     come early, where the traffic spawns close around the ego and the rule changes lane three times as often,
@@ -309,11 +315,26 @@ def _nll_terms(
 
 
 def _soft_nll_terms(
-    model: Any, algorithm: Algorithm, obs: torch.Tensor, targets: torch.Tensor
+    model: Any, algorithm: Algorithm, obs: torch.Tensor, targets: torch.Tensor, logit_shift: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-sample expected log-likelihood under the target action distributions, and the policy's entropy."""
+    """Per-sample expected log-likelihood under the target action distributions (one-hot: the labels') of the
+    policy's logits less `logit_shift`, and the policy's own entropy."""
+    import torch
+
     distribution = actor_network(model, algorithm).get_distribution(obs).distribution
-    return (targets * distribution.logits).sum(dim=1), distribution.entropy()
+    log_probs = torch.log_softmax(distribution.logits - logit_shift, dim=1)
+    return (targets * log_probs).sum(dim=1), distribution.entropy()
+
+
+def logit_shift(
+    actions: np.ndarray, train_idx: np.ndarray, config: FitConfig, n_actions: int
+) -> np.ndarray | None:
+    """(n_actions,) what the fit takes off the logits so that the class-balanced loss's optimum is the labels' own
+    posterior (`FitConfig.prior_correction`), or None where nothing is taken off."""
+    if not (config.prior_correction and config.class_balance > 0):
+        return None
+    counts = np.bincount(actions[train_idx], minlength=n_actions).astype(float)
+    return config.class_balance * np.log(np.maximum(counts, 1.0))
 
 
 def _replayed_kinematics(
@@ -532,12 +553,23 @@ def fit_policy(
     discrete = actions.ndim == 1
     sample_weight = _sample_weights(actions, episode_index, train_idx, config, frame_weights)
     soft_all = torch.as_tensor(targets) if targets is not None else None
+    n_logits = int(model.action_space.n) if discrete else 0
+    shift = (
+        logit_shift(actions, train_idx, config, n_logits)
+        if discrete and ALGORITHMS[algorithm].bc_loss == "likelihood"
+        else None
+    )
+    if shift is not None and soft_all is None:  # the labels as one-hot targets, for the shifted logits
+        soft_all = torch.nn.functional.one_hot(act_all, n_logits).float()
+    logits_less = torch.as_tensor(np.zeros(n_logits) if shift is None else shift, dtype=torch.float32).to(
+        device
+    )
 
     def likelihood_terms(batch: np.ndarray, obs: torch.Tensor, for_training: bool = False):
         if soft_all is None:
             act = act_all[batch].to(device)
             return _nll_terms(model, algorithm, obs, act, for_training=for_training)
-        return _soft_nll_terms(model, algorithm, obs, soft_all[batch].to(device))
+        return _soft_nll_terms(model, algorithm, obs, soft_all[batch].to(device), logits_less)
 
     state: dict[str, Any] = {
         "epoch": 0,

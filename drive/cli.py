@@ -367,6 +367,11 @@ def _add_fit_options(parser: argparse.ArgumentParser, class_balance: float | Non
         _option(group, "--class-balance", FitConfig, "class_balance")
     else:
         _option(group, "--class-balance", FitConfig, "class_balance", default=class_balance)
+    group.add_argument(
+        "--no-prior-correction",
+        action="store_true",
+        help="with class balance, let the balanced loss lean the policy's decisions towards rare actions",
+    )
     _option(group, "--start-weight", FitConfig, "start_weight")
     _option(group, "--start-decisions", FitConfig, "start_decisions")
     _option(group, "--val-fraction", FitConfig, "val_fraction")
@@ -387,6 +392,7 @@ def _fit_from_args(args: argparse.Namespace):
         ent_weight=args.ent_weight,
         l2_weight=args.l2_weight,
         class_balance=args.class_balance,
+        prior_correction=not args.no_prior_correction,
         start_weight=args.start_weight,
         start_decisions=args.start_decisions,
         val_fraction=args.val_fraction,

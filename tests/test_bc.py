@@ -432,13 +432,40 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
     for balance in (0.0, 1.0):
         model = _fit_mlp(
             scenario, env, obs, labels, np.repeat(np.arange(40), n // 40),
-            FitConfig(n_epochs=8, patience=8, class_balance=balance),
+            FitConfig(n_epochs=8, patience=8, class_balance=balance, prior_correction=False),
         )  # fmt: skip
         predicted = model.predict(obs[labels == 0], deterministic=True)[0]
         recalls.append(float(np.mean(predicted == 0)))
     assert recalls[1] > recalls[0] + 0.2
     with pytest.raises(ValueError, match="class balance"):
         FitConfig(class_balance=2.0)
+
+
+def test_prior_correction_keeps_the_labels_own_frequencies_under_class_balance():
+    """One observation labelled 0 in a tenth of the frames and 1 in the rest: the fully balanced loss alone fits
+    even odds, with the prior correction the policy's probabilities are the labels' frequencies again."""
+    import torch
+
+    from drive.bc import logit_shift
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=4)
+    env = make_env(scenario)
+    n = 2000
+    obs = np.zeros((n, *env.observation_space.shape), dtype=np.float32)
+    labels = np.where(np.arange(n) % 10 == 0, 0, 1).astype(np.int64)
+    probabilities = {}
+    for corrected in (False, True):
+        config = FitConfig(n_epochs=30, patience=30, class_balance=1.0, prior_correction=corrected)
+        model = _fit_mlp(scenario, env, obs, labels, np.repeat(np.arange(20), n // 20), config)
+        with torch.no_grad():
+            distribution = model.policy.get_distribution(torch.as_tensor(obs[:1])).distribution
+        probabilities[corrected] = distribution.probs[0, :2].numpy()
+    assert probabilities[False] == pytest.approx([0.5, 0.5], abs=0.05), probabilities
+    assert probabilities[True] == pytest.approx([0.1, 0.9], abs=0.03), probabilities
+    shift = logit_shift(labels, np.arange(n), FitConfig(class_balance=0.5), 5)
+    assert shift == pytest.approx(0.5 * np.log([200, 1800, 1, 1, 1]))
+    assert logit_shift(labels, np.arange(n), FitConfig(class_balance=0.5, prior_correction=False), 5) is None
+    assert logit_shift(labels, np.arange(n), FitConfig(), 5) is None
 
 
 def test_start_weight_makes_the_first_decisions_count(tmp_path):
