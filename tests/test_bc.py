@@ -468,6 +468,55 @@ def test_prior_correction_keeps_the_labels_own_frequencies_under_class_balance()
     assert logit_shift(labels, np.arange(n), FitConfig(), 5) is None
 
 
+def test_correct_prior_shifts_an_old_balanced_policys_logits_once(tmp_path):
+    """`tools/correct_prior.py` adds class_balance · log(label count) to a policy's logits and records it; it
+    refuses a policy it has corrected already, with one line."""
+    from drive.bc import logit_shift
+    from drive.policies import load_model, model_card, read_card, save_policy
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=4)
+    collect(
+        CollectConfig(
+            scenario=scenario, expert="rule", n_episodes=4, seed=0, out=tmp_path / "d", progress=False
+        )
+    )
+    demos = load_demonstrations(tmp_path / "d")
+    model = new_model(scenario, "ppo", make_env(scenario), seed=0, network="mlp")
+    save_policy(
+        model,
+        tmp_path / "p",
+        model_card("bc", model, scenario, "ppo", "mlp", training={"class_balance": 0.5}),
+    )
+    tool = [
+        sys.executable,
+        str(Path(__file__).parents[1] / "tools" / "correct_prior.py"),
+        "--dataset",
+        str(tmp_path / "d"),
+    ]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    done = subprocess.run([*tool, "--policy", str(tmp_path / "p"), "--out", str(tmp_path / "c")], capture_output=True,
+                          text=True, env=env)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    obs = torch.as_tensor(demos.observations[:20])
+    with torch.no_grad():
+        before, after = (
+            load_model(path).policy.get_distribution(obs).distribution.logits.numpy()
+            for path in (tmp_path / "p", tmp_path / "c")
+        )
+    shift = logit_shift(demos.actions, np.arange(len(demos.actions)), FitConfig(class_balance=0.5), 5)
+    # Logits are log-probabilities: the shift shows up to each row's normalising constant.
+    difference = after - before - shift
+    assert difference - difference[:, :1] == pytest.approx(np.zeros_like(difference), abs=1e-5)
+    assert (
+        read_card(tmp_path / "c")["prior_correction"]["label_counts"]
+        == np.bincount(demos.actions, minlength=5).tolist()
+    )
+    again = subprocess.run([*tool, "--policy", str(tmp_path / "c"), "--out", str(tmp_path / "c2")], capture_output=True,
+                           text=True, env=env)  # fmt: skip
+    assert again.returncode == 2 and "corrected already" in again.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "c2").exists()
+
+
 def test_start_weight_makes_the_first_decisions_count(tmp_path):
     """The same observations labelled one way in each episode's first 10 decisions and another way after: the
     plain fit follows the later two thirds, the start-weighted one the first third."""

@@ -7,7 +7,7 @@ A class-balanced fit leans a policy's decisions towards its rare labels (lane ch
 fits the logits less class_balance · log(label count) so that the policy decides by the labels' own frequencies.
 For a policy fitted before that option, this adds the same shift to its action head's bias: the counts come from
 `--dataset`, a dataset of the policy's teacher's labels, and the class balance from its card. The new policy's card
-records the dataset and counts under `prior_correction`.
+records the dataset, the counts and the commit under `prior_correction`.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 from drive.bc import FitConfig, logit_shift
 from drive.dataset import DatasetError, load_demonstrations
 from drive.policies import PolicyError, load_model, read_card, save_policy
+from drive.runs import provenance
 
 
 def corrected(policy: Path, dataset: Path) -> tuple[object, dict]:
@@ -51,6 +52,7 @@ def corrected(policy: Path, dataset: Path) -> tuple[object, dict]:
         "label_counts": [int(c) for c in counts],
         "class_balance": balance,
         "logit_shift": [float(s) for s in shift],
+        "git_commit": provenance()["git_commit"],
     }
     return model, card
 
