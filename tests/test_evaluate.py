@@ -501,8 +501,9 @@ def test_the_reference_image_policy_has_not_collapsed_onto_one_action(tmp_path):
         for a, name in enumerate(META_ACTIONS)
         if np.any(demos.actions == a)
     }
-    # Measured: LANE_LEFT 0.63, LANE_RIGHT 0.73, FASTER 0.79, SLOWER 0.61; the image BC that crashed in 94% of
-    # episodes, 0.27, 0.21, 0.77 and 0.03 (docs/RESULTS.md, "The camera that reads the lanes").
+    # Measured: LANE_LEFT 0.53, LANE_RIGHT 0.70, FASTER 0.75, SLOWER 0.33 (its prior correction trades recall of
+    # the rare actions for IDLE's 0.94); the image BC that crashed in 94% of episodes, 0.27, 0.21, 0.77 and 0.03
+    # (docs/RESULTS.md, "The camera that reads the lanes").
     assert recall.keys() == set(META_ACTIONS), recall
     assert min(recall[name] for name in META_ACTIONS if name != "IDLE") > 0.3, recall
 
