@@ -76,8 +76,8 @@ class FitConfig:
     (0: plain likelihood, 1: every action counts alike), so that rare decisions such as lane changes weigh
     in the loss more than their share of the frames."""
     prior_correction: bool = True
-    """Discrete policies with action probabilities (not DQN's Q-values), with class balance: fit the action
-    logits less class_balance · log(label count), so that the saved policy decides by the labels' own frequencies
+    """Discrete policies with action probabilities (not DQN's Q-values) fitted to labels (not distillation
+    targets) with class balance: fit the action logits less class_balance · log(label count), so that the saved policy decides by the labels' own frequencies
     while the loss still weighs rare labels up (logit adjustment, Menon et al. 2021). Without it the balanced
     fit leans towards the rare actions and weaves: a camera DAgger crashed in 5.0% of 1,000 held-out episodes at
     92.3% autonomy, and with the correction applied to it 1.6% at 97.1% (docs/RESULTS.md)."""
@@ -554,9 +554,11 @@ def fit_policy(
     sample_weight = _sample_weights(actions, episode_index, train_idx, config, frame_weights)
     soft_all = torch.as_tensor(targets) if targets is not None else None
     n_logits = int(model.action_space.n) if discrete else 0
+    # Only labels need the shift: a sample's class weight scales a distillation target as a whole, which leaves
+    # the optimum at the target.
     shift = (
         logit_shift(actions, train_idx, config, n_logits)
-        if discrete and ALGORITHMS[algorithm].bc_loss == "likelihood"
+        if discrete and targets is None and ALGORITHMS[algorithm].bc_loss == "likelihood"
         else None
     )
     if shift is not None and soft_all is None:  # the labels as one-hot targets, for the shifted logits

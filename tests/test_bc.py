@@ -444,13 +444,13 @@ def test_class_balance_makes_rare_actions_count(tmp_path):
 def test_prior_correction_keeps_the_labels_own_frequencies_under_class_balance():
     """One observation labelled 0 in a tenth of the frames and 1 in the rest: the fully balanced loss alone fits
     even odds, with the prior correction the policy's probabilities are the labels' frequencies again."""
-    import torch
+    from stable_baselines3.common.logger import Logger
 
     from drive.bc import logit_shift
 
     scenario = ScenarioConfig(name="highway-fast", duration_s=4)
     env = make_env(scenario)
-    n = 2000
+    n = 1000
     obs = np.zeros((n, *env.observation_space.shape), dtype=np.float32)
     labels = np.where(np.arange(n) % 10 == 0, 0, 1).astype(np.int64)
     probabilities = {}
@@ -462,8 +462,16 @@ def test_prior_correction_keeps_the_labels_own_frequencies_under_class_balance()
         probabilities[corrected] = distribution.probs[0, :2].numpy()
     assert probabilities[False] == pytest.approx([0.5, 0.5], abs=0.05), probabilities
     assert probabilities[True] == pytest.approx([0.1, 0.9], abs=0.03), probabilities
+    # Distillation targets are fitted as they are: the class weights scale whole samples, not the target's classes.
+    model = new_model(scenario, "ppo", env, seed=0, network="mlp")
+    targets = np.tile(np.array([0.1, 0.9, 0.0, 0.0, 0.0], dtype=np.float32), (n, 1))
+    fit_policy(model, "ppo", obs, labels, np.repeat(np.arange(20), n // 20), config, sb3_logger=Logger(None, []),
+               progress=False, targets=targets)  # fmt: skip
+    with torch.no_grad():
+        distilled = model.policy.get_distribution(torch.as_tensor(obs[:1])).distribution.probs[0, :2].numpy()
+    assert distilled == pytest.approx([0.1, 0.9], abs=0.03), distilled
     shift = logit_shift(labels, np.arange(n), FitConfig(class_balance=0.5), 5)
-    assert shift == pytest.approx(0.5 * np.log([200, 1800, 1, 1, 1]))
+    assert shift == pytest.approx(0.5 * np.log([100, 900, 1, 1, 1]))
     assert logit_shift(labels, np.arange(n), FitConfig(class_balance=0.5, prior_correction=False), 5) is None
     assert logit_shift(labels, np.arange(n), FitConfig(), 5) is None
 
