@@ -36,6 +36,10 @@ def corrected(policy: Path, dataset: Path) -> tuple[object, dict]:
         raise PolicyError(
             f"{policy} was fitted without class balance or is corrected already: nothing to correct"
         )
+    if (card.get("dataset") or {}).get("teacher"):
+        raise PolicyError(
+            f"{policy} was distilled from a teacher's probabilities, which class balance leaves unbiased"
+        )
     model = load_model(policy)
     labels = load_demonstrations(dataset).actions
     if labels.ndim != 1:
@@ -67,6 +71,8 @@ def main() -> None:
         "--out", type=Path, required=True, help="the corrected policy's folder (must not exist)"
     )
     args = parser.parse_args()
+    if not (args.policy / "model_card.json").is_file():
+        parser.error(f"{args.policy} is not a drive policy folder (no model_card.json): name one")
     if args.out.exists():
         parser.error(f"{args.out} exists: name a new folder")
     try:
