@@ -315,14 +315,22 @@ def _nll_terms(
 
 
 def _soft_nll_terms(
-    model: Any, algorithm: Algorithm, obs: torch.Tensor, targets: torch.Tensor, logit_shift: torch.Tensor
+    model: Any,
+    algorithm: Algorithm,
+    obs: torch.Tensor,
+    targets: torch.Tensor,
+    logit_shift: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-sample expected log-likelihood under the target action distributions (one-hot: the labels') of the
-    policy's logits less `logit_shift`, and the policy's own entropy."""
+    policy's logits (less `logit_shift`, where given), and the policy's own entropy."""
     import torch
 
     distribution = actor_network(model, algorithm).get_distribution(obs).distribution
-    log_probs = torch.log_softmax(distribution.logits - logit_shift, dim=1)
+    log_probs = (
+        distribution.logits
+        if logit_shift is None
+        else torch.log_softmax(distribution.logits - logit_shift, dim=1)
+    )
     return (targets * log_probs).sum(dim=1), distribution.entropy()
 
 
@@ -563,9 +571,7 @@ def fit_policy(
     )
     if shift is not None and soft_all is None:  # the labels as one-hot targets, for the shifted logits
         soft_all = torch.nn.functional.one_hot(act_all, n_logits).float()
-    logits_less = torch.as_tensor(np.zeros(n_logits) if shift is None else shift, dtype=torch.float32).to(
-        device
-    )
+    logits_less = None if shift is None else torch.as_tensor(shift, dtype=torch.float32, device=device)
 
     def likelihood_terms(batch: np.ndarray, obs: torch.Tensor, for_training: bool = False):
         if soft_all is None:
