@@ -20,7 +20,7 @@ import numpy as np
 from drive.bc import FitConfig, logit_shift
 from drive.dataset import DatasetError, load_demonstrations
 from drive.policies import PolicyError, load_model, read_card, save_policy
-from drive.runs import provenance
+from drive.runs import RunError, open_run, provenance
 
 
 def corrected(policy: Path, dataset: Path) -> tuple[object, dict]:
@@ -67,19 +67,30 @@ def main() -> None:
     parser.add_argument(
         "--dataset", type=Path, required=True, help="a dataset of the policy's teacher's labels"
     )
-    parser.add_argument(
-        "--out", type=Path, required=True, help="the corrected policy's folder (must not exist)"
-    )
+    parser.add_argument("--out", type=Path, required=True, help="the corrected policy's folder")
+    parser.add_argument("--overwrite", action="store_true", help="replace a corrected policy at --out")
     args = parser.parse_args()
     if not (args.policy / "model_card.json").is_file():
         parser.error(f"{args.policy} is not a drive policy folder (no model_card.json): name one")
-    if args.out.exists():
-        parser.error(f"{args.out} exists: name a new folder")
+    run = None
     try:
+        # Staged and locked: a second writer is refused, and a killed run leaves no half-written policy at --out.
+        run = open_run(
+            args.out,
+            "prior-correction",
+            {"policy": str(args.policy), "dataset": str(args.dataset)},
+            staged=True,
+            overwrite=args.overwrite,
+            inputs=(args.policy, args.dataset),
+            what="a corrected policy",
+        )
         model, card = corrected(args.policy, args.dataset)
-    except (ValueError, PolicyError, DatasetError) as error:
+        save_policy(model, run.work, card)
+        run.finish()
+    except (ValueError, PolicyError, DatasetError, RunError) as error:
+        if run is not None:
+            run.abandon()  # refused inputs leave nothing behind
         parser.error(str(error))
-    save_policy(model, args.out, card)
     print(f"{args.out}: logit shift {card['prior_correction']['logit_shift']}")
 
 
