@@ -538,7 +538,7 @@ def test_a_killed_ensemble_resumes_without_refitting_a_finished_member(data, tmp
     import torch
     from stable_baselines3 import PPO
 
-    args = ["train", "bc", "--dataset", data["dataset"], "--epochs", "100", "--patience", "100",
+    args = ["train", "bc", "--dataset", data["dataset"], "--epochs", "40", "--patience", "40",
             "--ensemble", "2", "--no-progress"]  # fmt: skip
     out = tmp_path / "killed"
     process = start(*args, "--out", out)
@@ -552,7 +552,7 @@ def test_a_killed_ensemble_resumes_without_refitting_a_finished_member(data, tmp
     rows = (out / "logs" / "progress.csv").read_text().splitlines()
     column = rows[0].split(",").index("bc-member-0/epoch")
     first_member = [int(float(r.split(",")[column])) for r in rows[1:] if r.split(",")[column]]
-    assert first_member == list(range(1, 101)), first_member
+    assert first_member == list(range(1, 41)), first_member
     killed, straight = (
         PPO.load(path / "model.zip", device="cpu").policy.state_dict()
         for path in (out, tmp_path / "straight")

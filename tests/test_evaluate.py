@@ -404,6 +404,8 @@ def test_reference_policies_evaluate_after_install(policy, tmp_path):
         str(root / policy),
         "--episodes",
         "2",
+        "--duration",
+        "10",  # loading and driving is the claim; a whole episode of camera frames adds a minute
         "--autonomy-mode",
         "counting",
         "--videos",
