@@ -187,6 +187,19 @@ class BCConfig:
         return identity(self, ("out", "overwrite", "resume", "progress", "device"))
 
 
+# A run recorded before a setting existed ran as that setting's default does, save where the setting came in with a
+# default other than the old behaviour: fits before the prior correction had none.
+FIT_BEFORE_RECORDED = {"prior_correction": False}
+
+
+def recorded_defaults(identity: dict[str, Any]) -> dict[str, Any]:
+    """`identity` (a config's, defaults and all) as a run recorded before some of its fit settings existed ran:
+    what `open_run` and the pipeline fill a saved record's missing settings from."""
+    if "fit" not in identity:
+        return identity
+    return {**identity, "fit": {**identity["fit"], **FIT_BEFORE_RECORDED}}
+
+
 @dataclass(frozen=True)
 class FitResult:
     epochs: int
@@ -853,7 +866,7 @@ def train_bc(config: BCConfig) -> BCResult:
             config.out,
             "bc",
             config.identity(),
-            defaults=BCConfig().identity(),
+            defaults=recorded_defaults(BCConfig().identity()),
             overwrite=config.overwrite,
             resume=config.resume,
             must_resume=config.resume,

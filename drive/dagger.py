@@ -18,7 +18,14 @@ from typing import Any, Literal
 
 import numpy as np
 
-from drive.bc import FitConfig, check_demonstrations, decision_index, fit_affordances, fit_policy
+from drive.bc import (
+    FitConfig,
+    check_demonstrations,
+    decision_index,
+    fit_affordances,
+    fit_policy,
+    recorded_defaults,
+)
 from drive.dataset import (
     DatasetError,
     DatasetSpec,
@@ -474,7 +481,7 @@ def _start(config: DAggerConfig) -> tuple[Run, Path]:
         config.out,
         "dagger",
         config.identity(),
-        defaults=DAggerConfig().identity(),
+        defaults=recorded_defaults(DAggerConfig().identity()),
         overwrite=config.overwrite,
         inputs=inputs,
         what="a DAgger run",

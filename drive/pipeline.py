@@ -426,9 +426,13 @@ class _Runner:
         key = _key(settings, input_keys)
         record = out / STAGE_FILE
         recorded = read_json(record) if record.is_file() else {}
+        from drive.bc import recorded_defaults  # late, as the stage configs are: drive.bc brings torch
+
         if recorded.get("key") == key or (
             recorded
-            and recorded_as_now(recorded, settings, _canonical(_settings(type(config)())), input_keys)
+            and recorded_as_now(
+                recorded, settings, _canonical(recorded_defaults(_settings(type(config)()))), input_keys
+            )
         ):
             # Downstream stages were keyed on the recorded key: keep it, so they match too.
             self.keys[name] = recorded["key"]

@@ -171,6 +171,13 @@ def test_a_round_killed_after_writing_its_episodes_reports_them(bc_policy, tmp_p
         "train", "dagger", "--init", str(bc_policy), *DAGGER, "--lr-drops", "1", "--out", str(rewound), rc=2
     )
     assert "fit.lr_drops 0 there, 1 here" in result.stderr
+    # Except the prior correction, on by default since it came in: class-balanced fits before it had none.
+    del state["config"]["fit"]["prior_correction"]
+    (rewound / "dagger-state.json").write_text(json.dumps(state))
+    result = run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound), rc=2)
+    assert "fit.prior_correction false there, true here" in result.stderr
+    state["config"]["fit"]["prior_correction"] = True
+    (rewound / "dagger-state.json").write_text(json.dumps(state))
     run("train", "dagger", "--init", str(bc_policy), *DAGGER, "--out", str(rewound))
     card = json.loads((rewound / "rounds" / "round-2" / "model_card.json").read_text())
     assert card["expert"] == "rule" and card["expert_settings"] == state["config"]["expert_settings"]
