@@ -354,8 +354,13 @@ def logit_shift(
     posterior (`FitConfig.prior_correction`), or None where nothing is taken off."""
     if not (config.prior_correction and config.class_balance > 0):
         return None
-    counts = np.bincount(actions[train_idx], minlength=n_actions).astype(float)
-    return config.class_balance * np.log(np.maximum(counts, 1.0))
+    return config.class_balance * np.log(np.maximum(_label_counts(actions, train_idx, n_actions), 1.0))
+
+
+def _label_counts(actions: np.ndarray, train_idx: np.ndarray, n_actions: int) -> np.ndarray:
+    """(n_actions,) how many training frames carry each label: what class balance weighs and the correction
+    takes back."""
+    return np.bincount(actions[train_idx], minlength=n_actions).astype(float)
 
 
 def _replayed_kinematics(
@@ -486,7 +491,7 @@ def _class_weights(actions: np.ndarray, train_idx: np.ndarray, balance: float) -
 
     if balance == 0.0:
         return torch.ones(len(actions))
-    counts = np.bincount(actions[train_idx], minlength=int(actions.max()) + 1).astype(float)
+    counts = _label_counts(actions, train_idx, int(actions.max()) + 1)
     per_class = np.where(counts > 0, np.maximum(counts, 1.0) ** -balance, 0.0)
     per_class /= (per_class[actions[train_idx]]).mean()
     return torch.as_tensor(per_class[actions], dtype=torch.float32)
