@@ -5,7 +5,8 @@ value-based family where enabled (BC of DQN's Q network -> DQfD; BC of TD3's act
 from-scratch baselines, then `drive eval` of every policy on the same held-out seeds and one comparison
 report. Each stage's output folder records a key (a hash of its settings and of its inputs' keys): a rerun
 skips every stage whose key matches, or whose record lacks only settings that are at their defaults now (they
-did not exist when it ran), and a killed run resumes inside the first unfinished stage.
+did not exist when it ran; `drive.bc.FIT_BEFORE_RECORDED` names the one whose old behaviour is not its default),
+and a killed run resumes inside the first unfinished stage.
 """
 
 from __future__ import annotations
