@@ -79,8 +79,9 @@ class FitConfig:
     """Discrete policies with action probabilities (not DQN's Q-values) fitted to labels (not distillation
     targets) with class balance: fit the action logits less class_balance · log(label count), so that the saved
     policy decides by the labels' own frequencies while the loss still weighs rare labels up (logit adjustment,
-    Menon et al. 2021). Without it the balanced fit leans towards the rare actions and weaves: a camera DAgger crashed in 5.0% of 1,000 held-out episodes at
-    92.3% autonomy, and with the correction applied to it 1.6% at 97.1% (docs/RESULTS.md)."""
+    Menon et al. 2021). Without it the balanced fit leans towards the rare actions and weaves: a camera DAgger
+    crashed in 5.0% of 1,000 held-out episodes at 92.3% autonomy, and with the correction applied to it 1.6% at
+    97.1% (docs/RESULTS.md)."""
     start_weight: float = 1.0
     """Loss weight of each episode's first `start_decisions` frames against the others' 1: the learners' crashes
     come early, where the traffic spawns close around the ego and the rule changes lane three times as often,
