@@ -72,7 +72,7 @@ logger = logging.getLogger(__name__)
 
 CURVE_FILE = "curve.csv"
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
-BestBy = Literal["return", "score"]
+BestBy = Literal["return", "score", "score-at-start-return"]
 
 # Rollout sizes per (algorithm, core) where the config leaves them unset. On the batched core PPO steps 256
 # envs for 32 steps (rollouts of 8,192 steps, minibatches of 1,024: docs/RESULTS.md times it). The off-policy
@@ -184,8 +184,10 @@ class FinetuneConfig:
     denser traffic, where crashes come more often, keeps the checkpoint that drives best on the traffic it is for."""
     best_by: BestBy = "score"
     """Which validation evaluation keeps a model as the best: score (drive eval's highway score, zero for an
-    episode with a collision, a road departure or no progress; ties broken by return) or return (ties broken
-    by fewer collisions). docs/RESULTS.md compares the two."""
+    episode with a collision, a road departure or no progress; ties broken by return), return (ties broken
+    by fewer collisions), or score-at-start-return (the best score among the evaluations whose return is at
+    least the first evaluation's, the start's: a policy that buys score by driving slower is not kept).
+    docs/RESULTS.md compares them."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
     device: Device = "auto"
@@ -265,7 +267,7 @@ class FinetuneConfig:
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
         if self.best_by not in get_args(BestBy):
-            raise ValueError(f"best_by {self.best_by!r}: use return or score")
+            raise ValueError(f"best_by {self.best_by!r}: use {', '.join(get_args(BestBy))}")
         if self.eval_density is not None and not (math.isfinite(self.eval_density) and self.eval_density > 0):
             raise ValueError(f"eval density is {self.eval_density}: use a positive number, e.g. 1.0")
         check_device(self.device)
@@ -428,11 +430,13 @@ def _kl_weight(config: FinetuneConfig, step: int) -> float:
 # ----------------------------------------------------------------------------------------- evaluation
 
 
-def _rank(row: dict[str, Any], best_by: BestBy) -> tuple[float, float]:
-    """How an evaluation row ranks for keeping the best model: higher is better."""
-    if best_by == "score":
-        return row["score"], row["return_mean"]
-    return row["return_mean"], -row["collision_rate"]
+def best_of(curve: list[dict[str, Any]], best_by: BestBy) -> dict[str, Any]:
+    """The validation evaluation that `best_by` keeps, from a run's curve (its evaluations in order)."""
+    if best_by == "return":
+        return max(curve, key=lambda row: (row["return_mean"], -row["collision_rate"]))
+    if best_by == "score-at-start-return":  # the first evaluation, the start, always qualifies
+        curve = [row for row in curve if row["return_mean"] >= curve[0]["return_mean"]]
+    return max(curve, key=lambda row: (row["score"], row["return_mean"]))
 
 
 def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network) -> None:
@@ -465,8 +469,7 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network
         model.logger.record(f"eval/{key}", row[key])
     model.logger.dump(step=step)
     state["curve"].append(row)
-    best = state.get("best")
-    if best is None or _rank(row, config.best_by) > _rank(best, config.best_by):
+    if best_of(state["curve"], config.best_by) is row:
         state["best"] = row
         copy_policy(checkpoint, out / "best")
     state["next_eval"] = step + config.eval_every

@@ -19,7 +19,7 @@ import torch
 from drive.bc import BCConfig, FitConfig, train_bc
 from drive.collect import CollectConfig, collect
 from drive.envs import ScenarioConfig, make_env
-from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _rank, _set_actor_frozen, finetune
+from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _set_actor_frozen, best_of, finetune
 from drive.policies import load_model, new_model, read_card
 from drive.seeding import SEED_RANGES
 
@@ -138,10 +138,16 @@ def test_validation_drives_the_traffic_it_is_told_while_training_keeps_its_own(p
 def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, tmp_path):
     from stable_baselines3 import PPO
 
+    start = {"step": 0, "return_mean": 20.5, "collision_rate": 0.05, "score": 0.7}
     safer = {"step": 1, "return_mean": 20.0, "collision_rate": 0.0, "score": 0.8}
     faster = {"step": 2, "return_mean": 21.0, "collision_rate": 0.1, "score": 0.6}
-    assert max((safer, faster), key=lambda row: _rank(row, "return")) is faster
-    assert max((safer, faster), key=lambda row: _rank(row, "score")) is safer
+    paced = {"step": 3, "return_mean": 20.5, "collision_rate": 0.02, "score": 0.75}
+    curve = [start, safer, faster, paced]
+    assert best_of(curve, "return") is faster
+    assert best_of(curve, "score") is safer
+    # safer scores best but drives below the start's return; paced is the best score at the start's return.
+    assert best_of(curve, "score-at-start-return") is paced
+    assert best_of(curve[:3], "score-at-start-return") is start
     with pytest.raises(ValueError, match="best_by"):
         _small(best_by="speed")
 
@@ -150,7 +156,7 @@ def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, t
         _small(algorithm="ppo", init=policies["bc"], out=out, best_by="score", learning_rate=1e-2)
     )
     card = json.loads((out / "model_card.json").read_text())
-    chosen = max(result.curve, key=lambda row: _rank(row, "score"))
+    chosen = best_of(result.curve, "score")
     assert card["best"] == chosen
     kept = PPO.load(out / "model.zip").policy.state_dict()
     at_step = PPO.load(out / "checkpoints" / f"step-{chosen['step']}" / "model.zip").policy.state_dict()
