@@ -11,7 +11,8 @@ DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an 
   on them alone, and TD3 with TD3+BC's (drive.demo_replay).
 RL drives episodes from the RL seed range. Training evaluates with `drive eval`'s metrics every `eval_every`
 steps on validation seeds, never on the held-out seeds of reports; it keeps the best model (by drive eval's
-score unless `best_by` says return), checkpoints, and resumes from the last checkpoint on new RL seeds.
+score among the evaluations at the start's return or above, unless `best_by` says otherwise), checkpoints,
+and resumes from the last checkpoint on new RL seeds.
 """
 
 from __future__ import annotations
@@ -182,11 +183,11 @@ class FinetuneConfig:
     eval_density: float | None = None
     """Traffic density of the validation evaluations (default: the training traffic's), so that a run trained on
     denser traffic, where crashes come more often, keeps the checkpoint that drives best on the traffic it is for."""
-    best_by: BestBy = "score"
-    """Which validation evaluation keeps a model as the best: score (drive eval's highway score, zero for an
-    episode with a collision, a road departure or no progress; ties broken by return), return (ties broken
-    by fewer collisions), or score-at-start-return (the best score among the evaluations whose return is at
-    least the first evaluation's, the start's: a policy that buys score by driving slower is not kept).
+    best_by: BestBy = "score-at-start-return"
+    """Which validation evaluation keeps a model as the best: score-at-start-return (the best score among the
+    evaluations whose return is at least the first evaluation's, the start's: a policy that buys score by
+    driving slower is not kept), score (drive eval's highway score, zero for an episode with a collision, a
+    road departure or no progress; ties broken by return) or return (ties broken by fewer collisions).
     docs/RESULTS.md compares them."""
     overwrite: bool = False
     """Start again, deleting an earlier run at `out`; without it an unfinished run resumes."""
