@@ -455,9 +455,13 @@ def _initial_demonstrations(config: DAggerConfig) -> Path:
         )
     scenario = ScenarioConfig.from_dict(read_metadata(source)["scenario"])
     if scenario != config.scenario:
+        recorded, asked = scenario.to_dict(), config.scenario.to_dict()
+        differing = ", ".join(
+            f"{k} {recorded[k]} there, {asked[k]} here" for k in asked if recorded[k] != asked[k]
+        )
         raise DatasetError(
-            f"{source} was recorded on other scenario settings than --scenario asks: "
-            f"{scenario.to_dict()} vs {config.scenario.to_dict()}"
+            f"{source} was recorded on other scenario settings ({differing}): DAgger adds to one scenario's "
+            "dataset, so pass its settings or collect demonstrations with these (drive collect)"
         )
     return source
 

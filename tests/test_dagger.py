@@ -204,6 +204,10 @@ def test_a_dagger_start_without_demonstrations_writes_nothing_and_the_fixed_comm
     assert "holds no dataset" in result.stderr and "Traceback" not in result.stderr
     assert not out.exists()
     demos = str(bc_policy.parent / "demos")
+    denser = ["--dataset", demos, *DAGGER, "--density", "1.5", "--out", str(out)]
+    result = run("train", "dagger", "--init", str(bc_policy), *denser, rc=2)
+    assert "vehicles_density None there, 1.5 here" in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()
     run("train", "dagger", "--init", str(bc_policy), "--dataset", demos, *DAGGER, "--out", str(out))
     assert (out / "model.zip").is_file()
 
