@@ -516,6 +516,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         n_steps=args.n_steps,
         batch_size=args.batch_size,
         utd_ratio=args.utd_ratio,
+        critic_layer_norm=args.critic_layer_norm,
         eval_every=args.eval_every,
         n_eval_episodes=args.eval_episodes,
         n_eval_workers=args.eval_workers,
@@ -770,6 +771,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--n-steps", FinetuneConfig, "n_steps")
     _option(ft, "--batch-size", FinetuneConfig, "batch_size")
     _option(ft, "--utd-ratio", FinetuneConfig, "utd_ratio")
+    _option(ft, "--critic-layer-norm", FinetuneConfig, "critic_layer_norm")
     _option(ft, "--eval-every", FinetuneConfig, "eval_every")
     _option(ft, "--eval-episodes", FinetuneConfig, "n_eval_episodes", dest="eval_episodes")
     _option(ft, "--eval-workers", FinetuneConfig, "n_eval_workers", dest="eval_workers")

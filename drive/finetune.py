@@ -174,6 +174,10 @@ class FinetuneConfig:
     utd_ratio: float | None = None
     """SAC, DQN, TD3: gradient steps per environment step (the update-to-data ratio); default one per step of
     all envs, as SB3 does: 1/16 on the batched core, 1/2 on the exact cores."""
+    critic_layer_norm: bool = False
+    """SAC, TD3: LayerNorm after every hidden layer of the Q networks (RLPD, Ball et al. 2023): it keeps the
+    Q-values of actions away from the data bounded, whose overestimates otherwise pull the actor off a
+    pretrained start (docs/RESULTS.md)."""
     eval_every: int = 10_000
     """Evaluate (and checkpoint) every this many environment steps."""
     n_eval_episodes: int = 50
@@ -267,6 +271,11 @@ class FinetuneConfig:
             )
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
+        if self.critic_layer_norm and ALGORITHMS[self.algorithm].critic_head != "qf":
+            raise ValueError(
+                f"--critic-layer-norm normalises the Q networks of SAC and TD3; {self.algorithm.upper()} has "
+                "none: leave it out"
+            )
         if self.best_by not in get_args(BestBy):
             raise ValueError(f"best_by {self.best_by!r}: use {', '.join(get_args(BestBy))}")
         if self.eval_density is not None and not (math.isfinite(self.eval_density) and self.eval_density > 0):
@@ -672,6 +681,7 @@ def _resume_or_build(config: FinetuneConfig, run: Run, env: Any, pretrained: Any
         network=network,
         device=resolve_device(config.device),
         model_class=model_class,
+        critic_layer_norm=config.critic_layer_norm,
         **ALGORITHM_KWARGS[config.algorithm](config, env.action_space),
     )
     if pretrained is not None:

@@ -287,6 +287,38 @@ def policy_kwargs(
     return kwargs
 
 
+def _layer_norm_critic_policy(sb3_class_name: str, policy: str) -> type:
+    """SB3's `policy` of an actor-critic algorithm with continuous Q networks (SAC, TD3), with LayerNorm after
+    every hidden linear layer of each Q network, as RLPD does (Ball et al. 2023, arXiv 2302.02948).
+
+    Defined here rather than as an SB3 option (it has none): the zip carries the class, so the algorithm's
+    own `load` opens it where drive is installed."""
+    import torch
+    from stable_baselines3.common.policies import ContinuousCritic
+    from stable_baselines3.common.preprocessing import get_action_dim
+    from stable_baselines3.common.torch_layers import create_mlp
+
+    class LayerNormCritic(ContinuousCritic):
+        def __init__(self, *, net_arch: list[int], features_dim: int, **kwargs: Any) -> None:
+            super().__init__(net_arch=net_arch, features_dim=features_dim, **kwargs)
+            activation_fn = kwargs.get("activation_fn", torch.nn.ReLU)
+            inputs = features_dim + get_action_dim(self.action_space)
+            for index in range(self.n_critics):
+                layers = create_mlp(
+                    inputs, 1, net_arch, activation_fn, post_linear_modules=[torch.nn.LayerNorm]
+                )
+                q_net = torch.nn.Sequential(*layers)
+                self.add_module(f"qf{index}", q_net)  # replaces SB3's plain network of that name
+                self.q_networks[index] = q_net
+
+    class LayerNormCriticPolicy(sb3_class(sb3_class_name).policy_aliases[policy]):  # type: ignore[misc]
+        def make_critic(self, features_extractor: Any = None) -> Any:
+            critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+            return LayerNormCritic(**critic_kwargs).to(self.device)
+
+    return LayerNormCriticPolicy
+
+
 def network_name(scenario: ScenarioConfig, network: Network) -> str:
     """The network a model card names: PilotNet on images, else the kinematics network asked for."""
     return "pilotnet" if scenario.observation == "image" else network
@@ -326,6 +358,7 @@ def new_model(
     for_bc: bool = False,
     device: str = "cpu",
     model_class: Any = None,
+    critic_layer_norm: bool = False,
     **algorithm_kwargs: Any,
 ) -> Any:
     """A fresh SB3 model of `algorithm` with drive's network for `scenario`, on the torch `device`.
@@ -333,12 +366,19 @@ def new_model(
     `for_bc`: the model only carries a policy for behavioural cloning, so it gets no large replay buffer.
     `model_class`: a subclass of the algorithm's SB3 class to build instead (drive.demo_replay's), whose saved
     zips the SB3 class itself opens.
+    `critic_layer_norm`: LayerNorm in the Q networks (SAC, TD3; see `_layer_norm_critic_policy`).
     """
     check_algorithm_fits(algorithm, scenario)
     spec = ALGORITHMS[algorithm]
     if for_bc and spec.off_policy:
         algorithm_kwargs = {"buffer_size": 1_000, **algorithm_kwargs}
-    policy = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
+    policy: Any = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
+    if critic_layer_norm:
+        if spec.critic_head != "qf":
+            raise PolicyError(
+                f"{spec.sb3_class} has no continuous Q networks to normalise: leave out LayerNorm"
+            )
+        policy = _layer_norm_critic_policy(spec.sb3_class, policy)
     # The initial weights depend on torch's thread count (orthogonal init), which would otherwise be whatever
     # the process had: the core count in a fresh one, 1 after a training stage.
     set_training_threads()

@@ -243,6 +243,42 @@ def test_sac_starts_from_the_bc_actor_with_demonstrations(policies, tmp_path):
     assert any(row.get("finetune/bc_loss") not in (None, "") for row in logged)
 
 
+def test_layer_norm_critics_train_save_and_open_with_sac_load(policies, tmp_path):
+    out = tmp_path / "sac-ln"
+    finetune(
+        _small(
+            algorithm="sac",
+            scenario=TINY.replace(action="continuous"),
+            init=policies["sac-bc"],
+            out=out,
+            demo_dataset=policies["pursuit"],
+            total_timesteps=64,
+            critic_warmup_steps=16,
+            eval_every=64,
+            critic_layer_norm=True,
+        )
+    )
+    # Each Q network, and its target, has a LayerNorm after each hidden layer; the actor has none. SAC.load, in a
+    # fresh process that imports nothing of drive's first, opens the kept model and the checkpoints alike.
+    script = (
+        "import sys, torch; from stable_baselines3 import SAC\n"
+        "for zip_path in sys.argv[1:]:\n"
+        "    policy = SAC.load(zip_path).policy\n"
+        "    count = lambda net: sum(isinstance(m, torch.nn.LayerNorm) for m in net.modules())\n"
+        "    print(count(policy.critic.qf0), count(policy.critic.qf1), count(policy.critic_target.qf1), "
+        "count(policy.actor))\n"
+    )
+    zips = [out / "model.zip", out / "checkpoints" / "step-64" / "model.zip"]
+    opened = subprocess.run(
+        [sys.executable, "-c", script, *map(str, zips)], capture_output=True, text=True, env=ENV, check=True
+    )
+    assert opened.stdout.split("\n")[:2] == ["2 2 2 0", "2 2 2 0"]
+    plain = load_model(policies["sac-bc"]).policy.critic.qf0
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.modules())
+    with pytest.raises(ValueError, match="--critic-layer-norm normalises the Q networks of SAC and TD3; PPO"):
+        FinetuneConfig(algorithm="ppo", scenario=TINY, critic_layer_norm=True)
+
+
 def test_demo_buffer_mixes_at_the_fixed_ratio():
     space = gym.spaces.Box(-1, 1, (3,))
     buffer = DemoMixReplayBuffer(100, space, gym.spaces.Box(-1, 1, (2,)), device="cpu")
