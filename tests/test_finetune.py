@@ -80,6 +80,21 @@ def _small(**changes) -> FinetuneConfig:
     return FinetuneConfig(**{**base, **changes})
 
 
+def _small_sac(policies: dict[str, Path], out: Path, **changes) -> FinetuneConfig:
+    """64 steps of SAC from the BC actor with its demonstrations: a 16-step warm-up, one evaluation at the end."""
+    settings = {
+        "algorithm": "sac",
+        "scenario": TINY.replace(action="continuous"),
+        "init": policies["sac-bc"],
+        "out": out,
+        "demo_dataset": policies["pursuit"],
+        "total_timesteps": 64,
+        "critic_warmup_steps": 16,
+        "eval_every": 64,
+    }
+    return _small(**{**settings, **changes})
+
+
 def test_ppo_starts_from_the_bc_weights_and_evaluates_on_schedule(policies, tmp_path):
     from stable_baselines3 import PPO
 
@@ -222,18 +237,7 @@ def test_sac_starts_from_the_bc_actor_with_demonstrations(policies, tmp_path):
     from stable_baselines3 import SAC
 
     out = tmp_path / "sac"
-    finetune(
-        _small(
-            algorithm="sac",
-            scenario=TINY.replace(action="continuous"),
-            init=policies["sac-bc"],
-            out=out,
-            demo_dataset=policies["pursuit"],
-            total_timesteps=64,
-            critic_warmup_steps=16,
-            eval_every=64,
-        )
-    )
+    finetune(_small_sac(policies, out))
     start = SAC.load(out / "checkpoints" / "step-0" / "model.zip").actor.state_dict()
     bc = SAC.load(policies["sac-bc"] / "model.zip").actor.state_dict()
     assert all(torch.equal(start[k], bc[k]) for k in bc)
@@ -245,19 +249,7 @@ def test_sac_starts_from_the_bc_actor_with_demonstrations(policies, tmp_path):
 
 def test_layer_norm_critics_train_save_and_open_with_sac_load(policies, tmp_path):
     out = tmp_path / "sac-ln"
-    finetune(
-        _small(
-            algorithm="sac",
-            scenario=TINY.replace(action="continuous"),
-            init=policies["sac-bc"],
-            out=out,
-            demo_dataset=policies["pursuit"],
-            total_timesteps=64,
-            critic_warmup_steps=16,
-            eval_every=64,
-            critic_layer_norm=True,
-        )
-    )
+    finetune(_small_sac(policies, out, critic_layer_norm=True))
     # Each Q network, and its target, has a LayerNorm after each hidden layer; the actor has none. SAC.load, in a
     # fresh process that imports nothing of drive's first, opens the kept model and the checkpoints alike.
     script = (
@@ -476,17 +468,8 @@ def test_sac_takes_as_many_gradient_steps_as_the_update_to_data_ratio_asks(polic
     from stable_baselines3 import SAC
 
     out = tmp_path / "sac"
-    config = _small(
-        algorithm="sac",
-        scenario=TINY.replace(action="continuous", sim="batch"),
-        init=policies["sac-bc"],
-        out=out,
-        demo_dataset=policies["pursuit"],
-        n_envs=4,
-        utd_ratio=0.5,
-        total_timesteps=64,
-        critic_warmup_steps=16,
-        eval_every=64,
+    config = _small_sac(
+        policies, out, scenario=TINY.replace(action="continuous", sim="batch"), n_envs=4, utd_ratio=0.5
     )
     assert config.train_schedule == (1, 2)
     finetune(config)
