@@ -175,9 +175,9 @@ class FinetuneConfig:
     """SAC, DQN, TD3: gradient steps per environment step (the update-to-data ratio); default one per step of
     all envs, as SB3 does: 1/16 on the batched core, 1/2 on the exact cores."""
     critic_layer_norm: bool = False
-    """SAC, TD3: LayerNorm after every hidden layer of the Q networks (RLPD, Ball et al. 2023): it keeps the
-    Q-values of actions away from the data bounded, whose overestimates otherwise pull the actor off a
-    pretrained start (docs/RESULTS.md)."""
+    """SAC, TD3: LayerNorm after every hidden layer of the Q networks (RLPD, Ball et al. 2023), to bound the
+    Q-values of actions away from the data; from the continuous DAgger it mended neither the dip after the
+    warm-up nor the later fall (docs/RESULTS.md)."""
     eval_every: int = 10_000
     """Evaluate (and checkpoint) every this many environment steps."""
     n_eval_episodes: int = 50
