@@ -271,7 +271,7 @@ class FinetuneConfig:
             )
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
-        if self.critic_layer_norm and ALGORITHMS[self.algorithm].critic_head != "qf":
+        if self.critic_layer_norm and not ALGORITHMS[self.algorithm].has_q_networks:
             raise ValueError(
                 f"--critic-layer-norm normalises the Q networks of SAC and TD3; {self.algorithm.upper()} has "
                 "none: leave it out"

@@ -64,6 +64,11 @@ class AlgorithmSpec:
     """(network, its target network) attribute pairs, set equal when pretrained weights are loaded."""
 
     @property
+    def has_q_networks(self) -> bool:
+        """Acts with an actor beside continuous-action Q networks (SAC, TD3), which LayerNorm can normalise."""
+        return self.critic_head == "qf"
+
+    @property
     def dqfd(self) -> bool:
         """Learns DQfD's way: pretraining on the demonstrations, n-step returns and the margin loss."""
         return self.pull == "demo_margin"
@@ -374,7 +379,7 @@ def new_model(
         algorithm_kwargs = {"buffer_size": 1_000, **algorithm_kwargs}
     policy: Any = "CnnPolicy" if scenario.observation == "image" else "MlpPolicy"
     if critic_layer_norm:
-        if spec.critic_head != "qf":
+        if not spec.has_q_networks:
             raise PolicyError(
                 f"{spec.sb3_class} has no continuous Q networks to normalise: leave out LayerNorm"
             )
