@@ -511,6 +511,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         exploration=args.exploration,
         kl_weight=args.kl_weight,
         kl_decay_steps=args.kl_decay_steps,
+        kl_weight_final=args.kl_weight_final,
         demo_dataset=Path(args.demo_dataset) if args.demo_dataset else None,
         demo_ratio=args.demo_ratio,
         n_steps=args.n_steps,
@@ -766,6 +767,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the same as --kl-weight, under the name that fits the regulariser of SAC, DQN and TD3",
     )
     _option(ft, "--kl-decay-steps", FinetuneConfig, "kl_decay_steps")
+    _option(ft, "--kl-weight-final", FinetuneConfig, "kl_weight_final")
     _option(ft, "--demo-dataset", FinetuneConfig, "demo_dataset")
     _option(ft, "--demo-ratio", FinetuneConfig, "demo_ratio")
     _option(ft, "--n-steps", FinetuneConfig, "n_steps")

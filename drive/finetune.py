@@ -160,7 +160,9 @@ class FinetuneConfig:
     is on by default); toward the demonstrations in each batch, for DQN DQfD's margin loss and for TD3 TD3+BC's
     squared action error (1 in both papers)."""
     kl_decay_steps: int = 50_000
-    """Steps over which the KL weight decays linearly to zero."""
+    """Steps over which the KL weight decays linearly to its final weight."""
+    kl_weight_final: float = 0.0
+    """Weight the regulariser keeps after its decay: a pull that starts strong and then holds weaker."""
     demo_dataset: Path | None = None
     """SAC, DQN, TD3: demonstrations (LeRobot dataset) that seed the replay buffer (None: the init policy's
     dataset). DQN from --init none with demonstrations is DQfD: pretraining on them, then fine-tuning."""
@@ -243,6 +245,11 @@ class FinetuneConfig:
             )
         if self.kl_weight < 0 or self.kl_decay_steps < 1:
             raise ValueError("the KL weight must be >= 0 and its decay at least 1 step")
+        if not 0 <= self.kl_weight_final <= self.kl_weight:
+            raise ValueError(
+                f"final KL weight is {self.kl_weight_final}: use a weight from 0 to the initial "
+                f"--kl-weight ({self.kl_weight})"
+            )
         if not ALGORITHMS[self.algorithm].off_policy:
             object.__setattr__(self, "demo_ratio", 0.0)  # only a replay buffer replays demonstrations
             object.__setattr__(self, "utd_ratio", None)  # nor has gradient steps per env step
@@ -434,7 +441,8 @@ def _callbacks(config: FinetuneConfig, reference: Any, run: Run, bar: Any, netwo
 
 
 def _kl_weight(config: FinetuneConfig, step: int) -> float:
-    return config.kl_weight * max(0.0, 1.0 - step / config.kl_decay_steps)
+    left = max(0.0, 1.0 - step / config.kl_decay_steps)
+    return config.kl_weight_final + (config.kl_weight - config.kl_weight_final) * left
 
 
 # ----------------------------------------------------------------------------------------- evaluation

@@ -19,7 +19,14 @@ import torch
 from drive.bc import BCConfig, FitConfig, train_bc
 from drive.collect import CollectConfig, collect
 from drive.envs import ScenarioConfig, make_env
-from drive.finetune import DemoMixReplayBuffer, FinetuneConfig, _set_actor_frozen, best_of, finetune
+from drive.finetune import (
+    DemoMixReplayBuffer,
+    FinetuneConfig,
+    _kl_weight,
+    _set_actor_frozen,
+    best_of,
+    finetune,
+)
 from drive.policies import load_model, new_model, read_card
 from drive.seeding import SEED_RANGES
 
@@ -453,6 +460,16 @@ def test_rollout_sizes_follow_the_core_unless_given():
     assert slow.train_schedule == (4, 1)
     with pytest.raises(ValueError, match="update-to-data ratio is 0"):
         FinetuneConfig(algorithm="sac", scenario=TINY.replace(action="continuous"), utd_ratio=0.0)
+
+
+def test_the_pull_decays_linearly_to_its_final_weight_and_holds_there():
+    config = FinetuneConfig(scenario=TINY, kl_weight=100, kl_weight_final=10, kl_decay_steps=50_000)
+    assert [_kl_weight(config, step) for step in (0, 25_000, 50_000, 80_000)] == [100, 55, 10, 10]
+    assert _kl_weight(dataclasses.replace(config, kl_weight_final=0.0), 80_000) == 0  # the default: to zero
+    with pytest.raises(
+        ValueError, match=r"final KL weight is 20: use a weight from 0 to the initial --kl-weight"
+    ):
+        FinetuneConfig(scenario=TINY, kl_weight=10, kl_weight_final=20)
 
 
 def test_the_critic_warms_up_only_a_pretrained_actor_and_within_the_budget():
