@@ -28,9 +28,9 @@ def _validation_scenario(config: dict) -> ScenarioConfig:
     return scenario
 
 
-def rechoose(run: Path, n_episodes: int, out: Path, n_workers: int) -> tuple[list[dict], dict]:
-    """The run's evaluations pooled with `n_episodes` more validation episodes each, and the one its rule keeps."""
-    state = json.loads((run / "finetune-state.json").read_text())
+def rechoose(run: Path, state: dict, n_episodes: int, out: Path, n_workers: int) -> tuple[list[dict], dict]:
+    """The run's evaluations (`state`, its finetune-state.json) pooled with `n_episodes` more validation episodes
+    each, and the one its rule keeps."""
     config, curve = state["config"], state["curve"]
     own = config["n_eval_episodes"]
     labels = {f"step-{row['step']}": row for row in curve}
@@ -71,9 +71,16 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True, help="folder for the validation reports")
     args = parser.parse_args()
+    if args.episodes < 1:
+        parser.error(f"--episodes is {args.episodes}: use at least 1")
+    states = {}
     for run in args.runs:
-        state = json.loads((run / "finetune-state.json").read_text())
-        pooled, chosen = rechoose(run, args.episodes, args.out, args.workers)
+        try:
+            states[run] = json.loads((run / "finetune-state.json").read_text())
+        except (OSError, ValueError) as error:
+            parser.error(f"{run} is not a readable drive finetune run ({error}): pass its output folder")
+    for run, state in states.items():
+        pooled, chosen = rechoose(run, state, args.episodes, args.out, args.workers)
         total = state["config"]["n_eval_episodes"] + args.episodes
         print(f"{run.name}: {total} validation episodes a checkpoint; kept before {state['best']['step']}")
         for row in pooled:
