@@ -520,6 +520,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         critic_layer_norm=args.critic_layer_norm,
         eval_every=args.eval_every,
         n_eval_episodes=args.eval_episodes,
+        confirm_episodes=args.confirm_episodes,
         n_eval_workers=args.eval_workers,
         eval_density=args.eval_density,
         best_by=args.best_by,
@@ -528,12 +529,18 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     result = finetune(config)
-    for row in result.curve:
-        print(
-            f"step {row['step']:>7}: return {row['return_mean']:.2f} [{row['return_mean_ci_low']:.2f}, {row['return_mean_ci_high']:.2f}], "
-            f"collisions {100 * row['collision_rate']:.1f}%, score {row['score']:.3f}"
-        )
-    print(f"{result.out}: best model (model.zip, model_card.json), curve.csv, checkpoints/, logs/")
+    tables = [(config.n_eval_episodes, result.curve), (config.confirm_episodes, result.confirmed)]
+    for episodes, rows in tables if result.confirmed else tables[:1]:
+        print(f"on {episodes} validation episodes:")
+        for row in rows:
+            kept = "  (kept)" if row == result.best else ""
+            print(
+                f"step {row['step']:>7}: return {row['return_mean']:.2f} [{row['return_mean_ci_low']:.2f}, "
+                f"{row['return_mean_ci_high']:.2f}], collisions {100 * row['collision_rate']:.1f}%, "
+                f"score {row['score']:.3f}{kept}"
+            )
+    files = "curve.csv, confirmed.csv" if result.confirmed else "curve.csv"
+    print(f"{result.out}: best model (model.zip, model_card.json), {files}, checkpoints/, logs/")
     return 0
 
 
@@ -776,6 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--critic-layer-norm", FinetuneConfig, "critic_layer_norm")
     _option(ft, "--eval-every", FinetuneConfig, "eval_every")
     _option(ft, "--eval-episodes", FinetuneConfig, "n_eval_episodes", dest="eval_episodes")
+    _option(ft, "--confirm-episodes", FinetuneConfig, "confirm_episodes")
     _option(ft, "--eval-workers", FinetuneConfig, "n_eval_workers", dest="eval_workers")
     _option(ft, "--eval-density", FinetuneConfig, "eval_density")
     _option(ft, "--best-by", FinetuneConfig, "best_by")

@@ -433,18 +433,20 @@ def validation_row(
     n_episodes: int,
     n_workers: int,
     reference_cache: Path,
+    report: str = "eval",
     n_envs: int = LOCKSTEP_ENVS,
     backend: Backend = "local",
     ray_address: str | None = None,
 ) -> dict[str, float]:
-    """Evaluate a checkpoint (a policy folder) on validation seeds, counting mode, no videos, as training does to
-    choose checkpoints; the report goes to `policy/eval`. Returns ROW_FIGURES and their intervals as one flat row."""
+    """Evaluate a checkpoint (a policy folder) on the first `n_episodes` validation seeds, counting mode, no videos,
+    as training does to choose checkpoints; the report goes to `policy/report`. Returns ROW_FIGURES and their
+    intervals as one flat row."""
     summary = evaluate(
         EvalConfig(
             scenario=scenario,
             policies=(str(policy),),
             n_episodes=n_episodes,
-            out=Path(policy) / "eval",
+            out=Path(policy) / report,
             n_workers=n_workers,
             n_envs=n_envs,
             autonomy_mode="counting",

@@ -12,7 +12,8 @@ DLR-RM/stable-baselines3#543; Wolczyk et al., ICML 2024). Three guards, each an 
 RL drives episodes from the RL seed range. Training evaluates with `drive eval`'s metrics every `eval_every`
 steps on validation seeds, never on the held-out seeds of reports; it keeps the best model (by drive eval's
 score among the evaluations at the start's return or above, unless `best_by` says otherwise), checkpoints,
-and resumes from the last checkpoint on new RL seeds.
+and resumes from the last checkpoint on new RL seeds. With `confirm_episodes`, every checkpoint drives that many
+validation episodes once training ends, and the rule chooses again from those.
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 CURVE_FILE = "curve.csv"
+CONFIRMED_FILE = "confirmed.csv"
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 BestBy = Literal["return", "score", "score-at-start-return"]
 
@@ -99,6 +101,11 @@ DEFAULT_PRETRAIN_STEPS = 5_000
 EXPLORATION_DEFAULTS = {"dqn": (0.02, 0.05), "td3": (0.05, 0.1)}
 # DQN's target network is synced every this many gradient steps, in pretraining and in RL alike.
 TARGET_UPDATE_GRADIENT_STEPS = 500
+
+
+def validation_scenario(scenario: ScenarioConfig, eval_density: float | None) -> ScenarioConfig:
+    """The training scenario, in the traffic density of the validation evaluations where one is given."""
+    return scenario if eval_density is None else scenario.replace(vehicles_density=eval_density)
 
 
 @dataclass(frozen=True)
@@ -184,6 +191,11 @@ class FinetuneConfig:
     """Evaluate (and checkpoint) every this many environment steps."""
     n_eval_episodes: int = 50
     """Validation episodes per evaluation (seeds no report uses)."""
+    confirm_episodes: int = 0
+    """Validation episodes every checkpoint drives again once training ends, the first `n_eval_episodes`
+    included, for the kept model to be chosen again by `best_by` from those (0: off). On 200 episodes the start's
+    return, score-at-start-return's floor, is read to about +-1.7, room enough for a slower policy to pass it;
+    docs/RESULTS.md shows kept checkpoints falling below it on 700."""
     n_eval_workers: int = 2
     """Worker processes for the evaluations."""
     eval_density: float | None = None
@@ -260,6 +272,11 @@ class FinetuneConfig:
             raise ValueError(f"exploration is {self.exploration}: use a value in [0, 1], e.g. 0.05")
         if self.pretrain_steps < 0:  # type: ignore[operator]
             raise ValueError(f"pretrain steps is {self.pretrain_steps}: use 0 (none) or more")
+        if self.confirm_episodes and not self.confirm_episodes > self.n_eval_episodes:
+            raise ValueError(
+                f"confirm episodes is {self.confirm_episodes}: use 0 (off) or more than the "
+                f"{self.n_eval_episodes} episodes of each evaluation (--eval-episodes)"
+            )
         for name in ("total_timesteps", "n_envs", "eval_every", "n_eval_episodes", "n_steps", "batch_size"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -292,9 +309,7 @@ class FinetuneConfig:
     @property
     def validation_scenario(self) -> ScenarioConfig:
         """The scenario the validation evaluations drive in."""
-        if self.eval_density is None:
-            return self.scenario
-        return self.scenario.replace(vehicles_density=self.eval_density)
+        return validation_scenario(self.scenario, self.eval_density)
 
     @property
     def pretrained_start(self) -> bool:
@@ -322,6 +337,11 @@ class FinetuneConfig:
 class FinetuneResult:
     out: Path
     curve: list[dict[str, Any]]
+    """The validation evaluations during training, in order."""
+    confirmed: list[dict[str, Any]]
+    """The same checkpoints on `confirm_episodes` validation episodes (empty without them)."""
+    best: dict[str, Any]
+    """The evaluation (or confirmation) of the model kept."""
 
 
 def __getattr__(name: str) -> Any:
@@ -457,11 +477,15 @@ def best_of(curve: list[dict[str, Any]], best_by: BestBy) -> dict[str, Any]:
     return max(curve, key=lambda row: (row["score"], row["return_mean"]))
 
 
+def _checkpoint(out: Path, step: int) -> Path:
+    return out / "checkpoints" / f"step-{step}"
+
+
 def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network) -> None:
     """Evaluate the current model on validation seeds; checkpoint it; keep it if it is the best so far."""
     out, state = run.work, run.state
     step = int(model.num_timesteps)
-    checkpoint = out / "checkpoints" / f"step-{step}"
+    checkpoint = _checkpoint(out, step)
     card = model_card(
         "finetune-checkpoint",
         model,
@@ -517,6 +541,52 @@ def _evaluate_now(config: FinetuneConfig, model: Any, run: Run, network: Network
         row["return_mean"],
         100 * row["collision_rate"],
     )
+
+
+def _confirm(config: FinetuneConfig, run: Run) -> None:
+    """Drive every checkpoint on the first `confirm_episodes` validation seeds and keep the best by `best_by`
+    among those figures; a killed confirmation resumes after the last checkpoint it finished."""
+    out, state = run.work, run.state
+    confirmed = state.setdefault("confirmed", [])
+    bar = Progress(
+        total=len(state["curve"]),
+        initial=len(confirmed),
+        desc=f"checkpoints on {config.confirm_episodes} episodes",
+        unit="checkpoint",
+        disable=not config.progress,
+        dynamic_ncols=True,
+    )
+    for row in state["curve"][len(confirmed) :]:
+        checkpoint = _checkpoint(out, row["step"])
+        confirmed.append(
+            {
+                "step": row["step"],
+                **validation_row(
+                    config.validation_scenario,
+                    checkpoint,
+                    n_episodes=config.confirm_episodes,
+                    n_workers=config.n_eval_workers,
+                    reference_cache=out / "reference-distances.json",
+                    report="confirm",
+                ),
+            }
+        )
+        write_csv(out / CONFIRMED_FILE, confirmed)
+        run.save()
+        bar.update()
+    bar.close()
+    best = best_of(confirmed, config.best_by)
+    if best["step"] != state["best"]["step"]:
+        logger.info(
+            "on %d validation episodes the kept checkpoint is step %d (on %d: step %d)",
+            config.confirm_episodes,
+            best["step"],
+            config.n_eval_episodes,
+            state["best"]["step"],
+        )
+    state["best"] = best
+    copy_policy(_checkpoint(out, best["step"]), out / "best")
+    run.save()
 
 
 def _show_last_evaluation(bar: Any, run: Run) -> None:
@@ -796,6 +866,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         _evaluate_now(config, model, run, network)
     bar.close()
     env.close()
+    if config.confirm_episodes:
+        _confirm(config, run)
     card = model_card(
         "finetune",
         model,
@@ -805,10 +877,13 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         init=str(config.init) if config.init else None,
         best=state["best"],
         curve=state["curve"],
+        confirmed=state.get("confirmed", []),
         training={**config.identity(), "seconds_this_session": time.perf_counter() - start},
         # What it imitated: the init policy's demonstrations, else those DQfD pretrained on.
         dataset=init_card.get("dataset") if config.init else (demos[1] if demos else None),
     )
     copy_policy(out / "best", run.out, card)
     run.finish()
-    return FinetuneResult(out=run.out, curve=state["curve"])
+    return FinetuneResult(
+        out=run.out, curve=state["curve"], confirmed=state.get("confirmed", []), best=state["best"]
+    )

@@ -540,8 +540,10 @@ def hub_card(card: dict[str, Any], folder: str = "POLICY") -> str:
             facts.append(f"| {label} | {training[key]:.3f} |")
     best = card.get("best") or {}
     if best:
+        episodes = training.get("confirm_episodes") or training.get("n_eval_episodes")
+        on = f" on {episodes:,} validation episodes" if episodes else ""
         facts.append(
-            f"| kept checkpoint | step {best.get('step')}: validation return {best.get('return_mean', 0):.2f}, "
+            f"| kept checkpoint | step {best.get('step')}{on}: return {best.get('return_mean', 0):.2f}, "
             f"collisions {100 * best.get('collision_rate', 0):.1f}% |"
         )
     if training.get("total_timesteps"):

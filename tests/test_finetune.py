@@ -157,8 +157,11 @@ def test_validation_drives_the_traffic_it_is_told_while_training_keeps_its_own(p
         _small(algorithm="ppo", init=policies["bc"], eval_density=0.0)
 
 
-def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, tmp_path):
+def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, tmp_path, monkeypatch):
+    import pandas as pd
     from stable_baselines3 import PPO
+
+    import drive.finetune as module
 
     start = {"step": 0, "return_mean": 20.5, "collision_rate": 0.05, "score": 0.7}
     safer = {"step": 1, "return_mean": 20.0, "collision_rate": 0.0, "score": 0.8}
@@ -172,20 +175,52 @@ def test_the_kept_model_is_the_best_evaluation_by_the_chosen_measure(policies, t
     assert best_of(curve[:3], "score-at-start-return") is start
     with pytest.raises(ValueError, match="best_by"):
         _small(best_by="speed")
+    with pytest.raises(ValueError, match="confirm episodes is 2: use 0 .off. or more than the 2 episodes"):
+        _small(confirm_episodes=2)
 
+    # Training keeps the best evaluation; a run killed in its confirmation resumes it where it stopped.
+    real_row, confirmed_steps, killing = module.validation_row, [], [True]
+
+    def killed_after_one_confirmation(scenario, checkpoint, *, report="eval", **kwargs):
+        if report == "confirm":
+            if killing[0] and confirmed_steps:
+                raise RuntimeError("killed")
+            confirmed_steps.append(checkpoint.name)
+        return real_row(scenario, checkpoint, report=report, **kwargs)
+
+    def weights(policy: Path) -> dict:
+        return PPO.load(policy / "model.zip").policy.state_dict()
+
+    monkeypatch.setattr(module, "validation_row", killed_after_one_confirmation)
     out = tmp_path / "ppo"
-    result = finetune(
-        _small(algorithm="ppo", init=policies["bc"], out=out, best_by="score", learning_rate=1e-2)
-    )
-    card = json.loads((out / "model_card.json").read_text())
-    chosen = best_of(result.curve, "score")
-    assert card["best"] == chosen
-    kept = PPO.load(out / "model.zip").policy.state_dict()
-    at_step = PPO.load(out / "checkpoints" / f"step-{chosen['step']}" / "model.zip").policy.state_dict()
+    config = _small(init=policies["bc"], out=out, best_by="score", learning_rate=1e-2, confirm_episodes=4)
+    with pytest.raises(RuntimeError, match="killed"):
+        finetune(config)
+    state = json.loads((out / "finetune-state.json").read_text())
+    assert state["best"] == best_of(state["curve"], "score") and len(state["confirmed"]) == 1
+    kept, at_step = weights(out / "best"), weights(out / "checkpoints" / f"step-{state['best']['step']}")
     assert all(torch.equal(kept[k], at_step[k]) for k in kept)
+    killing[0] = False
+    confirmed_steps.clear()
+    result = finetune(config)
+    # Only the checkpoints the killed run had not confirmed are driven, and the rule chooses from all of them.
+    assert confirmed_steps == [f"step-{row['step']}" for row in result.curve[1:]]
+    assert [row["step"] for row in result.confirmed] == [row["step"] for row in result.curve]
+    assert result.best == best_of(result.confirmed, "score")
+    assert json.loads((out / "model_card.json").read_text())["best"] == result.best
+    kept, at_step = weights(out), weights(out / "checkpoints" / f"step-{result.best['step']}")
+    assert all(torch.equal(kept[k], at_step[k]) for k in kept)
+    assert len(list(csv.DictReader((out / "confirmed.csv").open()))) == len(result.curve)
+    assert "on 4 validation episodes" in (out / "README.md").read_text()
+    # Confirmation drives the evaluation's own first seeds again, and as many after them.
+    for checkpoint in (out / "checkpoints").glob("step-*"):
+        first = pd.read_csv(checkpoint / "eval" / "episodes.csv")
+        again = pd.read_csv(checkpoint / "confirm" / "episodes.csv")
+        assert len(again) == 4 and again["seed"].tolist()[:2] == first["seed"].tolist()
+        assert again["return"].tolist()[:2] == first["return"].tolist()
     # A resume under the other measure is refused, naming the setting that differs.
     with pytest.raises(ValueError, match='best_by "score" there, "return" here'):
-        finetune(_small(algorithm="ppo", init=policies["bc"], out=out, best_by="return", learning_rate=1e-2))
+        finetune(dataclasses.replace(config, best_by="return"))
 
 
 def test_rl_episodes_come_from_the_rl_seeds_and_a_resumed_run_takes_new_ones(policies, tmp_path, monkeypatch):
