@@ -387,21 +387,19 @@ def test_html_report_renders_in_a_real_browser(report):
 
 
 @pytest.mark.parametrize(
-    "policy",
+    "policies",
     [
-        "policies/highway-fast-bc",
-        "policies/highway-fast-dagger",
-        "policies/highway-fast-ppo-ft",
-        "policies/highway-fast-sac-ft",
-        "policies/highway-fast-image-dagger",
+        # One report for the policies that decide at the same rate, so one process loads them all.
+        ("highway-fast-bc", "highway-fast-dagger", "highway-fast-ppo-ft"),
+        ("highway-fast-sac-ft",),
+        ("highway-fast-image-dagger",),
     ],
 )
-def test_reference_policies_evaluate_after_install(policy, tmp_path):
+def test_reference_policies_evaluate_after_install(policies, tmp_path):
     root = Path(__file__).resolve().parents[1]
     result = run(
         "eval",
-        "--policy",
-        str(root / policy),
+        *(f"--policy={root / 'policies' / name}" for name in policies),
         "--episodes",
         "2",
         "--duration",
@@ -414,7 +412,7 @@ def test_reference_policies_evaluate_after_install(policy, tmp_path):
         "--out",
         str(tmp_path / "r"),
     )
-    assert "collisions" in result.stdout
+    assert all(f"{name}: collisions" in result.stdout for name in policies)
 
 
 @pytest.fixture(scope="module")
