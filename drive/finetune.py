@@ -552,7 +552,7 @@ def _confirm(config: FinetuneConfig, run: Run) -> None:
         total=len(state["curve"]),
         initial=len(confirmed),
         desc=f"checkpoints on {config.confirm_episodes} episodes",
-        unit="checkpoint",
+        unit="checkpoints",
         disable=not config.progress,
         dynamic_ncols=True,
     )
