@@ -529,8 +529,10 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     result = finetune(config)
-    tables = [(config.n_eval_episodes, result.curve), (config.confirm_episodes, result.confirmed)]
-    for episodes, rows in tables if result.confirmed else tables[:1]:
+    tables = [(config.n_eval_episodes, result.curve)]
+    if result.confirmed:
+        tables.append((config.confirm_episodes, result.confirmed))
+    for episodes, rows in tables:
         print(f"on {episodes} validation episodes:")
         for row in rows:
             kept = "  (kept)" if row == result.best else ""
