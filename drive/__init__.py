@@ -3,7 +3,11 @@ on highway-env."""
 
 import logging
 
-from drive.envs import register_envs
+from drive.numerics import pin_numeric_paths
+
+pin_numeric_paths()  # before numpy and torch load: they read it once
+
+from drive.envs import register_envs  # noqa: E402
 
 __version__ = "0.1.0"
 

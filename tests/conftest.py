@@ -3,13 +3,12 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
-import hashlib
+import hashlib  # noqa: I001  (drive before numpy: it pins numpy's and torch's CPU paths first)
 from pathlib import Path
 
+import drive  # noqa: F401  (and registers the gymnasium ids)
 import numpy as np
 import pytest
-
-import drive  # noqa: F401  (registers the gymnasium ids)
 from drive.envs import ScenarioConfig
 
 # A short highway-fast episode keeps tests quick while exercising the full stack.
