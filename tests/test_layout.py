@@ -6,7 +6,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "drive"
 # Lower layers first; a module may import only from layers strictly below its own.
 LAYERS = [
-    {"runs", "seeding", "stats", "sim"},
+    {"numerics", "runs", "seeding", "stats", "sim"},
     {"envs"},
     {"experts"},
     {"rollout"},
