@@ -9,8 +9,9 @@ PINNED = ("NPY_DISABLE_CPU_FEATURES", "ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUC
 
 @pytest.fixture
 def clean_env(monkeypatch):
-    for name in PINNED:
-        monkeypatch.delenv(name, raising=False)
+    for name in PINNED:  # set first, so that teardown restores each as it was, absent included
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     return monkeypatch
 
 
