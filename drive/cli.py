@@ -504,6 +504,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         gamma=args.gamma,
         reward=args.reward,
         collision_penalty=args.collision_penalty,
+        ttc_penalty=args.ttc_penalty,
         crash_replay=args.crash_replay,
         critic_warmup_steps=args.critic_warmup,
         pretrain_steps=args.pretrain_steps,
@@ -762,6 +763,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--gamma", FinetuneConfig, "gamma")
     _option(ft, "--reward", FinetuneConfig, "reward")
     _option(ft, "--collision-penalty", FinetuneConfig, "collision_penalty")
+    _option(ft, "--ttc-penalty", FinetuneConfig, "ttc_penalty")
     _option(ft, "--crash-replay", FinetuneConfig, "crash_replay")
     _option(ft, "--critic-warmup", FinetuneConfig, "critic_warmup_steps", dest="critic_warmup")
     _option(ft, "--pretrain-steps", FinetuneConfig, "pretrain_steps")

@@ -63,7 +63,13 @@ from drive.policies import (
     save_replay_buffer,
     set_training_threads,
 )
-from drive.rewards import RewardName, check_reward_fits, paid_rewards_of, reward_vec_env
+from drive.rewards import (
+    RewardName,
+    check_reward_fits,
+    check_ttc_penalty_fits,
+    paid_rewards_of,
+    reward_vec_env,
+)
 from drive.runs import Progress, Run, RunError, identity, open_run, write_csv
 from drive.seeding import SEED_RANGES
 
@@ -142,6 +148,11 @@ class FinetuneConfig:
     demonstrations are charged alike). Both rewards charge a crash little more than the decisions it cuts off
     (about 4 at gamma 0.8), while a faster policy earns a few hundredths per decision, so PPO buys speed with
     collisions once the KL pull fades (docs/RESULTS.md)."""
+    ttc_penalty: float = 0.0
+    """Subtracted from the reward of a decision that does not crash but leaves the vehicle ahead less than the
+    score's TTC threshold (0.95 s) away, on either reward (0: off; replayed demonstrations are charged alike).
+    The score fails a whole episode's TTC term there, which neither reward charges, so a policy they pay closes
+    up to go faster once the KL pull fades (docs/RESULTS.md)."""
     crash_replay: float = 0.0
     """Share of the training episodes that drive the traffic of a recent training episode that crashed again,
     each crash up to 3 times (0: off; the batched core). Crashes come about once in 2,000 decisions on the
@@ -220,6 +231,7 @@ class FinetuneConfig:
         check_reward_fits(self.reward, self.scenario)
         if not (self.collision_penalty >= 0 and math.isfinite(self.collision_penalty)):
             raise ValueError(f"collision penalty is {self.collision_penalty}: use a value >= 0, e.g. 50")
+        check_ttc_penalty_fits(self.ttc_penalty, self.scenario)
         if not 0.0 <= self.crash_replay <= 1.0:
             raise ValueError(f"crash replay is {self.crash_replay}: use a share in [0, 1], e.g. 0.5")
         if self.crash_replay and self.scenario.sim != "batch":
@@ -327,7 +339,7 @@ class FinetuneConfig:
     @property
     def pays_other_reward(self) -> bool:
         """Whether RL is paid other than highway-env's own reward (demonstrations then need relabelling)."""
-        return self.reward != "highway" or self.collision_penalty > 0
+        return self.reward != "highway" or self.collision_penalty > 0 or self.ttc_penalty > 0
 
     def identity(self) -> dict[str, Any]:
         return identity(self, ("overwrite", "progress", "n_eval_workers", "device"))
@@ -614,7 +626,7 @@ def _vec_env(config: FinetuneConfig) -> Any:
             vec_env_cls=SubprocVecEnv if n_envs > 1 else DummyVecEnv,
             vec_env_kwargs={"start_method": "spawn"} if n_envs > 1 else None,
         )
-    venv = reward_vec_env(venv, config.scenario, config.reward, config.collision_penalty)
+    venv = reward_vec_env(venv, config.scenario, config.reward, config.collision_penalty, config.ttc_penalty)
     # SB3 logs the episodes' returns in the reward RL optimises (make_vec_env's Monitors: highway-env's).
     return VecMonitor(venv) if config.scenario.sim == "batch" or config.pays_other_reward else venv
 
@@ -728,6 +740,7 @@ def _demonstrations(
             scenario=config.scenario,
             reward=config.reward,
             collision_penalty=config.collision_penalty,
+            ttc_penalty=config.ttc_penalty,
         )
         if config.pays_other_reward
         else None

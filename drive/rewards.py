@@ -23,6 +23,11 @@ the same reward for the same decision.
 
 Either reward can charge a crashing decision a collision penalty on top (`--collision-penalty`): at gamma 0.8
 both charge a crash about 4 (the decisions it cuts off), which 80 decisions 2 m/s faster earn back.
+
+Either can also charge a TTC penalty (`--ttc-penalty`) for each decision that does not crash but leaves the
+vehicle ahead less than the score's 0.95 s away. The score fails an episode's TTC term at its first such moment,
+5/16 of the episode's score, while the score reward takes 5/16 of that one decision's progress and highway-env's
+reward nothing: a policy paid either closes up to go faster.
 """
 
 from __future__ import annotations
@@ -56,6 +61,16 @@ def check_reward_fits(reward: str, scenario: ScenarioConfig) -> None:
         raise ValueError("--reward score reads the kinematics observation: use --observation kinematics")
     if reward == "score" and scenario.name not in ("highway", "highway-fast"):
         raise ValueError(f"--reward score models the straight highway roads, not {scenario.name}")
+
+
+def check_ttc_penalty_fits(penalty: float, scenario: ScenarioConfig) -> None:
+    """Raise ValueError, in one line, when a TTC penalty of `penalty` cannot be charged on `scenario`."""
+    if not (penalty >= 0 and math.isfinite(penalty)):
+        raise ValueError(f"TTC penalty is {penalty}: use a value >= 0, e.g. 1")
+    if penalty and scenario.observation != "kinematics":
+        raise ValueError("--ttc-penalty reads the kinematics observation: use --observation kinematics")
+    if penalty and scenario.name not in ("highway", "highway-fast"):
+        raise ValueError(f"--ttc-penalty models the straight highway roads, not {scenario.name}")
 
 
 class ScoreReward:
@@ -97,7 +112,7 @@ class ScoreReward:
         half_lane = 0.5 * LANE_WIDTH_M
         on_road = float(-half_lane <= scene.y_m <= (self.lanes - 1) * LANE_WIDTH_M + half_lane)
         progress = float(np.clip(scene.speed_mps * np.cos(scene.heading_rad) / self.top_speed, 0.0, 1.0))
-        ttc_fail = float(self._time_to_collision(scene) < self.bounds.ttc_pass_s)
+        ttc_fail = float(time_to_leader_s(scene, self.lanes) < self.bounds.ttc_pass_s)
         speeding = min(max(scene.speed_mps - HIGHWAY_SPEED_LIMIT_MPS, 0.0) / SPEEDING_TOLERANCE_MPS, 1.0)
         discomfort = 0.0
         if self.comfort:
@@ -118,18 +133,21 @@ class ScoreReward:
             * (1 - WEIGHTS["comfort"] * discomfort)
         )
 
-    def _time_to_collision(self, scene: Scene) -> float:
-        """Seconds until the ego reaches the nearest vehicle ahead, at constant speeds, in the lanes it spans."""
-        # The lanes the ego's body overlaps, as the experts' scene counts a vehicle in a lane.
-        lanes = [k for k in range(self.lanes) if abs(scene.y_m - k * LANE_WIDTH_M) < OCCUPANCY_M] or [
-            scene.lane
-        ]
-        leaders = [leader for lane in lanes if (leader := scene.leader(lane)) is not None]
-        if any(
-            leader.gap_m <= 0.0 for leader in leaders
-        ):  # touching counts as a collision now, closing or not
-            return 0.0
-        return min((time_to_collision_s(scene.speed_mps, leader) for leader in leaders), default=math.inf)
+
+def time_to_leader_s(scene: Scene, lanes: int) -> float:
+    """Seconds until the ego reaches the nearest vehicle ahead, at constant speeds, in the lanes it spans."""
+    # The lanes the ego's body overlaps, as the experts' scene counts a vehicle in a lane.
+    spanned = [k for k in range(lanes) if abs(scene.y_m - k * LANE_WIDTH_M) < OCCUPANCY_M] or [scene.lane]
+    leaders = [leader for lane in spanned if (leader := scene.leader(lane)) is not None]
+    if any(leader.gap_m <= 0.0 for leader in leaders):  # touching counts as a collision now, closing or not
+        return 0.0
+    return min((time_to_collision_s(scene.speed_mps, leader) for leader in leaders), default=math.inf)
+
+
+def closes_up(observation: np.ndarray, scenario: ScenarioConfig) -> bool:
+    """Whether the vehicle ahead is less than the score's TTC threshold away in a kinematics observation."""
+    scene = Scene.from_observation(observation, scenario.effective_lanes_count)
+    return time_to_leader_s(scene, scenario.effective_lanes_count) < MetricsConfig().ttc_pass_s
 
 
 def _wrap(angle: float) -> float:
@@ -153,20 +171,43 @@ def score_rewards_of(demos: Demonstrations, scenario: ScenarioConfig) -> np.ndar
     return rewards
 
 
+def closing_decisions_of(demos: Demonstrations, scenario: ScenarioConfig) -> np.ndarray:
+    """Whether each frame's action left the vehicle ahead closer than the score's TTC threshold in the next
+    frame's observation (False where it crashed, and for a truncated episode's last frame: no observation
+    follows it)."""
+    closing = np.zeros(len(demos.rewards), dtype=bool)
+    for t in range(len(closing) - 1):
+        if not demos.crashed[t] and demos.episode_index[t + 1] == demos.episode_index[t]:
+            closing[t] = closes_up(demos.observations[t + 1], scenario)
+    return closing
+
+
 def paid_rewards_of(
-    demos: Demonstrations, scenario: ScenarioConfig, reward: str, collision_penalty: float
+    demos: Demonstrations,
+    scenario: ScenarioConfig,
+    reward: str,
+    collision_penalty: float,
+    ttc_penalty: float = 0.0,
 ) -> np.ndarray:
-    """`demos.rewards` as a fine-tuning run with `reward` and `collision_penalty` pays them."""
+    """`demos.rewards` as a fine-tuning run with `reward`, `collision_penalty` and `ttc_penalty` pays them."""
     rewards = score_rewards_of(demos, scenario) if reward == "score" else demos.rewards.astype(np.float32)
-    return rewards - np.float32(collision_penalty) * demos.crashed.astype(np.float32)
+    rewards = rewards - np.float32(collision_penalty) * demos.crashed.astype(np.float32)
+    if ttc_penalty:
+        rewards = rewards - np.float32(ttc_penalty) * closing_decisions_of(demos, scenario)
+    return rewards
 
 
-def reward_vec_env(venv: Any, scenario: ScenarioConfig, reward: str, collision_penalty: float) -> Any:
-    """`venv` paying `reward` (highway: its own), less `collision_penalty` for each decision that crashes."""
+def reward_vec_env(
+    venv: Any, scenario: ScenarioConfig, reward: str, collision_penalty: float, ttc_penalty: float = 0.0
+) -> Any:
+    """`venv` paying `reward` (highway: its own), less `collision_penalty` for each decision that crashes and
+    `ttc_penalty` for each that does not but closes up to less than the score's TTC threshold."""
     if reward == "score":
         venv = score_reward_vec_env(venv, scenario)
     if collision_penalty:
         venv = _collision_penalty_vec_env(venv, collision_penalty)
+    if ttc_penalty:
+        venv = _ttc_penalty_vec_env(venv, scenario, ttc_penalty)
     return venv
 
 
@@ -183,6 +224,28 @@ def _collision_penalty_vec_env(venv: Any, penalty: float) -> Any:
             return observations, rewards - np.float32(penalty) * crashed, dones, infos
 
     return CollisionPenaltyVecEnv(venv)
+
+
+def _ttc_penalty_vec_env(venv: Any, scenario: ScenarioConfig, penalty: float) -> Any:
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class TTCPenaltyVecEnv(VecEnvWrapper):
+        def reset(self) -> Any:
+            return self.venv.reset()
+
+        def step_wait(self) -> Any:
+            observations, rewards, dones, infos = self.venv.step_wait()
+            # An ended episode's last observation is in its info; `observations` already starts the next one.
+            closing = np.array(
+                [
+                    not info.get("crashed", False)
+                    and closes_up(np.asarray(info.get("terminal_observation", obs)), scenario)
+                    for info, obs in zip(infos, observations)
+                ]
+            )
+            return observations, rewards - np.float32(penalty) * closing, dones, infos
+
+    return TTCPenaltyVecEnv(venv)
 
 
 def score_reward_vec_env(venv: Any, scenario: ScenarioConfig) -> Any:

@@ -327,6 +327,7 @@ def test_a_file_where_a_folder_belongs_and_a_folder_where_a_file_belongs(tmp_pat
             "[ppo] reward = 'fast' is not one of 'highway', 'score'",
         ),
         ("[collect]\nepisodes = 2\n[ppo]\ncollision_penalty = -1.0", "collision penalty is -1.0"),
+        ("[collect]\nepisodes = 2\n[sac]\nttc_penalty = -1.0", "TTC penalty is -1.0"),
         ("[collect]\nepisodes = 2\n[scenario.x]\n", "unknown key x in [scenario]"),
     ],
 )
@@ -408,6 +409,20 @@ def test_options_that_would_be_accepted_though_wrong(data, tmp_path):
                 *TINY,
             ],
             "collision penalty is nan",
+        ),
+        (
+            [
+                "finetune",
+                "ppo",
+                "--init",
+                data["policy"],
+                "--ttc-penalty",
+                "inf",
+                "--out",
+                tmp_path / "ft",
+                *TINY,
+            ],
+            "TTC penalty is inf",
         ),
         (
             ["train", "bc", "--dataset", data["dataset"], "--lr-drops", "-1", "--out", tmp_path / "new"],

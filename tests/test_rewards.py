@@ -10,6 +10,7 @@ from drive.finetune import FinetuneConfig
 from drive.rewards import (
     ScoreReward,
     check_reward_fits,
+    closes_up,
     paid_rewards_of,
     reward_vec_env,
     score_reward_vec_env,
@@ -154,3 +155,43 @@ def test_a_collision_penalty_charges_the_crashing_decision_live_and_in_the_repla
 def test_a_negative_collision_penalty_is_refused():
     with pytest.raises(ValueError, match="collision penalty is -1"):
         FinetuneConfig(scenario=SCENARIO, collision_penalty=-1.0)
+
+
+def test_closing_up_is_a_leader_less_than_the_scores_ttc_threshold_away():
+    # 10 m behind a leader 14 m/s slower: 0.71 s; 20 m behind one 5 m/s slower: 4 s; a slower car a lane over.
+    assert closes_up(observation(24, others=[(10 + 5, 0, -14)]), SCENARIO)
+    assert not closes_up(observation(24, others=[(20 + 5, 0, -5)]), SCENARIO)
+    assert not closes_up(observation(24, others=[(10 + 5, 4, -14)]), SCENARIO)
+    assert not closes_up(observation(24), SCENARIO)
+
+
+@pytest.mark.parametrize("reward", ["highway", "score"])
+def test_a_ttc_penalty_charges_each_closing_decision_live_and_in_the_replay(reward, tmp_path):
+    scenario = SCENARIO.replace(duration_s=10, sim="batch", vehicles_density=2.0)
+    collect(
+        CollectConfig(scenario=scenario, expert="random", n_episodes=4, out=tmp_path / "d", progress=False)
+    )
+    demos = load_demonstrations(tmp_path / "d")
+    unpenalised = paid_rewards_of(demos, scenario, reward, 50.0)
+    paid = paid_rewards_of(demos, scenario, reward, 50.0, ttc_penalty=2.0)
+    charged = np.isclose(unpenalised - paid, 2.0, atol=1e-6)
+    # The random driver closes up in dense traffic, never on a crashing decision, and nothing else changes.
+    assert charged.any() and not charged[demos.crashed].any()
+    np.testing.assert_allclose(paid[~charged], unpenalised[~charged], atol=1e-6)
+    for episode in np.unique(demos.episode_index):
+        rows = np.flatnonzero(demos.episode_index == episode)
+        venv = reward_vec_env(make_sb3_vec_env(scenario, 1), scenario, reward, 50.0, ttc_penalty=2.0)
+        venv.seed(int(demos.seeds[rows[0]]))
+        venv.reset()
+        live = [float(venv.step(np.asarray([demos.executed_actions[row]]))[1][0]) for row in rows]
+        kept = len(rows) if demos.crashed[rows[-1]] else len(rows) - 1
+        np.testing.assert_allclose(live[:kept], paid[rows[:kept]], atol=1e-6)
+
+
+def test_a_ttc_penalty_needs_kinematics_on_a_straight_highway():
+    with pytest.raises(ValueError, match="TTC penalty is -1"):
+        FinetuneConfig(scenario=SCENARIO, ttc_penalty=-1.0)
+    with pytest.raises(ValueError, match="--ttc-penalty reads the kinematics observation"):
+        FinetuneConfig(scenario=SCENARIO.replace(observation="image", sim="fast"), ttc_penalty=1.0)
+    with pytest.raises(ValueError, match="straight highway roads, not merge"):
+        FinetuneConfig(scenario=ScenarioConfig(name="merge"), ttc_penalty=1.0)
