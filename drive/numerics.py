@@ -7,16 +7,22 @@ sums round differently, so a fit's weights depend on the machine. Pinning the AV
 machines without AVX-512, where drive's recorded figures come from.
 
 Read when numpy and torch are imported, so `pin_numeric_paths` runs before either: `drive/__init__.py` calls it
-first. A variable already set is left as it is.
+first. A variable already set is left as it is. A script that imports numpy or torch before drive gets their
+AVX-512 kernels all the same, and a warning that says so.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
 from importlib import metadata
 from pathlib import Path
 
 CPU_INFO = Path("/proc/cpuinfo")
+READ_AT_IMPORT = ("numpy", "torch")  # the libraries that read the variables once, when they load
+
+logger = logging.getLogger(__name__)
 
 
 def has_avx512(cpu_info: Path = CPU_INFO) -> bool:
@@ -49,4 +55,12 @@ def pin_numeric_paths(cpu_info: Path = CPU_INFO) -> dict[str, str]:
     }
     pinned = {name: value for name, value in wanted.items() if value and name not in os.environ}
     os.environ.update(pinned)
+    loaded = [name for name in READ_AT_IMPORT if name in sys.modules]
+    if pinned and loaded:
+        logger.warning(
+            "%s loaded before drive and keeps its AVX-512 kernels, so results may differ from drive's recorded "
+            "ones in the last bits: import drive first, or set %s before Python starts",
+            " and ".join(loaded),
+            " ".join(f"{name}='{value}'" for name, value in pinned.items()),
+        )
     return pinned

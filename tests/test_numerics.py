@@ -1,4 +1,6 @@
+import logging
 import os
+import sys
 
 import pytest
 
@@ -31,6 +33,29 @@ def test_a_variable_the_user_set_is_kept(clean_env, tmp_path):
     clean_env.setenv("ATEN_CPU_CAPABILITY", "default")
     assert "ATEN_CPU_CAPABILITY" not in pin_numeric_paths(avx512)
     assert os.environ["ATEN_CPU_CAPABILITY"] == "default"
+
+
+def test_numpy_or_torch_loaded_before_drive_is_warned_about(clean_env, tmp_path, caplog):
+    avx512, plain = tmp_path / "avx512", tmp_path / "plain"
+    avx512.write_text("flags\t\t: avx2 avx512f\n")
+    plain.write_text("flags\t\t: avx2\n")
+    assert "numpy" in sys.modules  # the tests import it before this runs
+    with caplog.at_level(logging.WARNING, logger="drive.numerics"):
+        pin_numeric_paths(plain)
+        assert not caplog.records  # nothing to pin, nothing to warn about
+        pin_numeric_paths(avx512)
+    assert len(caplog.records) == 1 and "numpy" in caplog.records[0].getMessage()
+    assert "ATEN_CPU_CAPABILITY='avx2'" in caplog.records[0].getMessage()
+
+
+def test_nothing_is_warned_about_when_drive_comes_first(clean_env, tmp_path, caplog):
+    avx512 = tmp_path / "avx512"
+    avx512.write_text("flags\t\t: avx2 avx512f\n")
+    for name in ("numpy", "torch"):  # as a fresh interpreter that imports drive first sees them
+        clean_env.delitem(sys.modules, name, raising=False)
+    with caplog.at_level(logging.WARNING, logger="drive.numerics"):
+        assert set(pin_numeric_paths(avx512)) == set(PINNED)
+    assert not caplog.records
 
 
 def test_the_simulator_sees_the_pinned_numpy():

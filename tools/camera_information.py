@@ -15,12 +15,13 @@ which parts its decisions need, without the cost of training on images. Each vie
 It reports the validation accuracy and per-action recall of each, on BC's own validation episodes.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 import json
 from pathlib import Path
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 
 from drive.envs import META_ACTIONS as ACTION_NAMES

@@ -10,11 +10,12 @@ For a policy fitted before that option, this adds the same shift to its action h
 records the dataset, the counts and the commit under `prior_correction`.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 from pathlib import Path
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 
 from drive.bc import FitConfig, logit_shift

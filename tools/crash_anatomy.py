@@ -12,11 +12,12 @@ states within `--horizon` decisions of the crash where another meta-action, the 
     python tools/crash_anatomy.py --policy dagger=policies/highway-fast-dagger --first-seed 5000 --episodes 2500
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 import statistics
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 
 from drive.dagger import MixtureSource, find_escapes, replay_crashes

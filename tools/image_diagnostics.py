@@ -15,12 +15,13 @@ Writes `diagnostics.json` and `input.png` under `--out`:
   own, whatever the data.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 import json
 from pathlib import Path
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 
 from drive.envs import META_ACTIONS as ACTION_NAMES

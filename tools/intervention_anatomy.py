@@ -11,11 +11,12 @@ the ego, or closing in on a car in the ego's own lane.
 Seeds are drive eval's held-out ones (9,000,000 + --first-seed on), so the counts match its reports.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 import collections
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 
 from drive.envs import LANE_WIDTH_M, ScenarioConfig

@@ -9,13 +9,14 @@ METRICS.md's, in counting mode, as `drive eval` reports it. Seeds come from the 
 so that tuning leaves the benchmarks' seeds alone.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 import json
 import time
 from dataclasses import dataclass, fields, replace
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 
 from drive.envs import ScenarioConfig

@@ -26,6 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import drive  # noqa: E402, F401, I001  (before numpy and torch: it pins their CPU paths)
 import numpy as np  # noqa: E402
 from results_file import append, heading  # noqa: E402
 

@@ -20,6 +20,7 @@ from results_file import append, heading
 # The summary as `drive dataset info` computed it before: every frame through LeRobot, then numpy.
 THROUGH_LEROBOT = """
 import sys
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 from drive.dataset import load_demonstrations
 demos = load_demonstrations(sys.argv[1])

@@ -6,17 +6,17 @@ decisions per second of each scripted expert on held-out evaluation seeds.
 Appends a dated section to docs/RESULTS.md (--no-write to only print).
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 import platform
 import sys
 import time
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 from results_file import append, heading
 
-import drive
 from drive.envs import ScenarioConfig, make_env
 from drive.rollout import ExpertSource, run_episode, run_episodes
 from drive.seeding import scenario_seeds

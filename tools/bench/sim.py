@@ -19,11 +19,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 
+import drive  # noqa: E402, F401, I001  (before numpy and torch: it pins their CPU paths)
 import numpy as np  # noqa: E402
 from results_file import append, heading  # noqa: E402
 from test_sim import _episode  # noqa: E402  (the tests' own step-by-step record)
 
-import drive  # noqa: E402
 from drive.envs import SCENARIOS, ScenarioConfig, make_env  # noqa: E402
 from drive.experts import make_expert  # noqa: E402
 

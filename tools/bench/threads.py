@@ -8,16 +8,16 @@ thread hand-offs can grow. This times a BC/PPO policy step (batch 64 and 256) an
 with 1 and 2 threads, alternating in rounds, and appends a table to docs/RESULTS.md (--no-write to print).
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 import time
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import numpy as np
 import torch
 from results_file import append, heading
 
-import drive
 from drive.envs import ScenarioConfig, make_env
 from drive.policies import new_model
 
