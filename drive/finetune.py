@@ -149,10 +149,10 @@ class FinetuneConfig:
     (about 4 at gamma 0.8), while a faster policy earns a few hundredths per decision, so PPO buys speed with
     collisions once the KL pull fades (docs/RESULTS.md)."""
     ttc_penalty: float = 0.0
-    """Subtracted from the reward of a decision that does not crash but leaves the vehicle ahead less than the
-    score's TTC threshold (0.95 s) away, on either reward (0: off; replayed demonstrations are charged alike).
-    The score fails a whole episode's TTC term there, which neither reward charges, so a policy they pay closes
-    up to go faster once the KL pull fades (docs/RESULTS.md)."""
+    """Subtracted from the reward of a decision that does not crash but comes closer to another vehicle than the
+    score's TTC threshold (0.95 s of box TTC) in one of its simulation frames, on either reward (0: off; the
+    batched core, without demonstrations in the replay, which record no frames). The score fails a whole
+    episode's TTC term there, which neither reward charges (drive.rewards)."""
     crash_replay: float = 0.0
     """Share of the training episodes that drive the traffic of a recent training episode that crashed again,
     each crash up to 3 times (0: off; the batched core). Crashes come about once in 2,000 decisions on the
@@ -307,6 +307,10 @@ class FinetuneConfig:
             )
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo ratio is {self.demo_ratio}: use a share in [0, 1)")
+        if self.ttc_penalty and self.demo_ratio > 0:
+            raise ValueError(
+                "--ttc-penalty charges simulation frames, which demonstrations do not record: use --demo-ratio 0"
+            )
         if self.critic_layer_norm and not ALGORITHMS[self.algorithm].has_q_networks:
             raise ValueError(
                 f"--critic-layer-norm normalises the Q networks of SAC and TD3; {self.algorithm.upper()} has "
@@ -740,7 +744,6 @@ def _demonstrations(
             scenario=config.scenario,
             reward=config.reward,
             collision_penalty=config.collision_penalty,
-            ttc_penalty=config.ttc_penalty,
         )
         if config.pays_other_reward
         else None

@@ -24,14 +24,17 @@ the same reward for the same decision.
 Either reward can charge a crashing decision a collision penalty on top (`--collision-penalty`): at gamma 0.8
 both charge a crash about 4 (the decisions it cuts off), which 80 decisions 2 m/s faster earn back.
 
-Either can also charge a TTC penalty (`--ttc-penalty`) for each decision that does not crash but leaves the
-vehicle ahead less than the score's 0.95 s away. The score fails an episode's TTC term at its first such moment,
-5/16 of the episode's score, while the score reward takes 5/16 of that one decision's progress and highway-env's
-reward nothing: a policy paid either closes up to go faster.
+Either can also charge a TTC penalty (`--ttc-penalty`) for each decision that does not crash but, in any
+simulation frame it spans, leaves the ego less than the score's 0.95 s from another vehicle by the score's own
+box TTC. The score fails an episode's TTC term at its first such frame, 5/16 of the episode's score, which
+neither reward charges: the score reward's TTC term reads the observation at each decision, which sees about one
+failure in seventy (docs/RESULTS.md), and highway-env's reward has none. A policy paid either closes up to go
+faster. The frames come from the batched core, so demonstrations, which record decisions only, cannot be charged.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING, Any, Literal, get_args
 
@@ -39,7 +42,9 @@ import numpy as np
 
 from drive.envs import LANE_WIDTH_M, ScenarioConfig
 from drive.experts.scene import OCCUPANCY_M, Scene, time_to_collision_s
-from drive.metrics import MetricsConfig
+from drive.metrics import MetricsConfig, time_to_collision
+from drive.sim.batch import dynamics
+from drive.sim.frames import N_NEIGHBOURS, NEIGHBOUR_RADIUS_M
 
 if TYPE_CHECKING:
     from drive.dataset import Demonstrations
@@ -67,10 +72,8 @@ def check_ttc_penalty_fits(penalty: float, scenario: ScenarioConfig) -> None:
     """Raise ValueError, in one line, when a TTC penalty of `penalty` cannot be charged on `scenario`."""
     if not (penalty >= 0 and math.isfinite(penalty)):
         raise ValueError(f"TTC penalty is {penalty}: use a value >= 0, e.g. 1")
-    if penalty and scenario.observation != "kinematics":
-        raise ValueError("--ttc-penalty reads the kinematics observation: use --observation kinematics")
-    if penalty and scenario.name not in ("highway", "highway-fast"):
-        raise ValueError(f"--ttc-penalty models the straight highway roads, not {scenario.name}")
+    if penalty and scenario.sim != "batch":
+        raise ValueError("--ttc-penalty reads the batched core's simulation frames: add --sim batch")
 
 
 class ScoreReward:
@@ -144,12 +147,6 @@ def time_to_leader_s(scene: Scene, lanes: int) -> float:
     return min((time_to_collision_s(scene.speed_mps, leader) for leader in leaders), default=math.inf)
 
 
-def closes_up(observation: np.ndarray, scenario: ScenarioConfig) -> bool:
-    """Whether the vehicle ahead is less than the score's TTC threshold away in a kinematics observation."""
-    scene = Scene.from_observation(observation, scenario.effective_lanes_count)
-    return time_to_leader_s(scene, scenario.effective_lanes_count) < MetricsConfig().ttc_pass_s
-
-
 def _wrap(angle: float) -> float:
     return float((angle + np.pi) % (2 * np.pi) - np.pi)
 
@@ -171,43 +168,26 @@ def score_rewards_of(demos: Demonstrations, scenario: ScenarioConfig) -> np.ndar
     return rewards
 
 
-def closing_decisions_of(demos: Demonstrations, scenario: ScenarioConfig) -> np.ndarray:
-    """Whether each frame's action left the vehicle ahead closer than the score's TTC threshold in the next
-    frame's observation (False where it crashed, and for a truncated episode's last frame: no observation
-    follows it)."""
-    closing = np.zeros(len(demos.rewards), dtype=bool)
-    for t in range(len(closing) - 1):
-        if not demos.crashed[t] and demos.episode_index[t + 1] == demos.episode_index[t]:
-            closing[t] = closes_up(demos.observations[t + 1], scenario)
-    return closing
-
-
 def paid_rewards_of(
-    demos: Demonstrations,
-    scenario: ScenarioConfig,
-    reward: str,
-    collision_penalty: float,
-    ttc_penalty: float = 0.0,
+    demos: Demonstrations, scenario: ScenarioConfig, reward: str, collision_penalty: float
 ) -> np.ndarray:
-    """`demos.rewards` as a fine-tuning run with `reward`, `collision_penalty` and `ttc_penalty` pays them."""
+    """`demos.rewards` as a fine-tuning run with `reward` and `collision_penalty` pays them."""
     rewards = score_rewards_of(demos, scenario) if reward == "score" else demos.rewards.astype(np.float32)
-    rewards = rewards - np.float32(collision_penalty) * demos.crashed.astype(np.float32)
-    if ttc_penalty:
-        rewards = rewards - np.float32(ttc_penalty) * closing_decisions_of(demos, scenario)
-    return rewards
+    return rewards - np.float32(collision_penalty) * demos.crashed.astype(np.float32)
 
 
 def reward_vec_env(
     venv: Any, scenario: ScenarioConfig, reward: str, collision_penalty: float, ttc_penalty: float = 0.0
 ) -> Any:
     """`venv` paying `reward` (highway: its own), less `collision_penalty` for each decision that crashes and
-    `ttc_penalty` for each that does not but closes up to less than the score's TTC threshold."""
+    `ttc_penalty` for each that does not but comes closer than the score's TTC threshold in one of its frames
+    (`venv` on the batched core)."""
     if reward == "score":
         venv = score_reward_vec_env(venv, scenario)
     if collision_penalty:
         venv = _collision_penalty_vec_env(venv, collision_penalty)
     if ttc_penalty:
-        venv = _ttc_penalty_vec_env(venv, scenario, ttc_penalty)
+        venv = _ttc_penalty_vec_env(venv, ttc_penalty)
     return venv
 
 
@@ -226,8 +206,17 @@ def _collision_penalty_vec_env(venv: Any, penalty: float) -> Any:
     return CollisionPenaltyVecEnv(venv)
 
 
-def _ttc_penalty_vec_env(venv: Any, scenario: ScenarioConfig, penalty: float) -> Any:
+def _ttc_penalty_vec_env(venv: Any, penalty: float) -> Any:
     from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    core_env = venv.unwrapped
+    if not hasattr(core_env, "record_trace"):
+        raise ValueError("--ttc-penalty reads the batched core's simulation frames: add --sim batch")
+    core_env.record_trace = True
+    threshold = MetricsConfig().ttc_pass_s
+    # Only whether a TTC is below the threshold matters: projected no further, the boxes meet at the same
+    # times below it, and far fewer pairs are close enough to be projected.
+    up_to_threshold = dataclasses.replace(MetricsConfig(), ttc_horizon_s=threshold)
 
     class TTCPenaltyVecEnv(VecEnvWrapper):
         def reset(self) -> Any:
@@ -235,17 +224,45 @@ def _ttc_penalty_vec_env(venv: Any, scenario: ScenarioConfig, penalty: float) ->
 
         def step_wait(self) -> Any:
             observations, rewards, dones, infos = self.venv.step_wait()
-            # An ended episode's last observation is in its info; `observations` already starts the next one.
-            closing = np.array(
-                [
-                    not info.get("crashed", False)
-                    and closes_up(np.asarray(info.get("terminal_observation", obs)), scenario)
-                    for info, obs in zip(infos, observations)
-                ]
-            )
+            crashed = np.array([bool(info.get("crashed", False)) for info in infos])
+            closing = (step_time_to_collision_s(core_env.core.trace, up_to_threshold) < threshold) & ~crashed
             return observations, rewards - np.float32(penalty) * closing, dones, infos
 
     return TTCPenaltyVecEnv(venv)
+
+
+def step_time_to_collision_s(trace: np.ndarray, config: MetricsConfig | None = None) -> np.ndarray:
+    """(envs,) the lowest box TTC (`drive.metrics.time_to_collision`, s) over the frames of each env's last step
+    on the batched core, from its trace (envs, frames, vehicles, 6: x, y, heading, speed, lane, crashed), with
+    the neighbours a frame recording keeps: the score's TTC, frame by frame."""
+    envs, frames = trace.shape[:2]
+    states = trace.reshape(envs * frames, *trace.shape[2:])
+    ego, others = states[:, 0], states[:, 1:]
+    distances = np.linalg.norm(others[..., :2] - ego[:, None, :2], axis=2)
+    near = distances <= NEIGHBOUR_RADIUS_M
+    order = np.argsort(np.where(near, distances, np.inf), axis=1, kind="stable")[:, :N_NEIGHBOURS]
+    kept = np.take_along_axis(near, order, axis=1)
+    chosen = np.take_along_axis(others, order[..., None], axis=1)  # (rows, neighbours, 6)
+
+    def neighbour(values: np.ndarray) -> np.ndarray:  # NaN where no neighbour is: never a TTC candidate
+        return np.where(kept, values, np.nan)
+
+    record = {
+        "x_m": ego[:, 0],
+        "y_m": ego[:, 1],
+        "heading_rad": ego[:, 2],
+        "speed_mps": ego[:, 3],
+        "length_m": np.full(len(ego), dynamics.LENGTH),
+        "width_m": np.full(len(ego), dynamics.WIDTH),
+        "nb_x_m": neighbour(chosen[..., 0]),
+        "nb_y_m": neighbour(chosen[..., 1]),
+        "nb_heading_rad": neighbour(chosen[..., 2]),
+        "nb_speed_mps": neighbour(chosen[..., 3]),
+        "nb_length_m": neighbour(np.full(kept.shape, dynamics.LENGTH)),
+        "nb_width_m": neighbour(np.full(kept.shape, dynamics.WIDTH)),
+    }
+    ttc = time_to_collision(record, config or MetricsConfig())
+    return ttc.reshape(envs, frames).min(axis=1) if frames else np.full(envs, np.inf)
 
 
 def score_reward_vec_env(venv: Any, scenario: ScenarioConfig) -> Any:

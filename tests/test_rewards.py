@@ -7,15 +7,17 @@ from drive.collect import CollectConfig, collect
 from drive.dataset import load_demonstrations
 from drive.envs import KINEMATICS_FEATURES, KINEMATICS_RANGES, ScenarioConfig, make_sb3_vec_env
 from drive.finetune import FinetuneConfig
+from drive.metrics import MetricsConfig, time_to_collision
 from drive.rewards import (
     ScoreReward,
     check_reward_fits,
-    closes_up,
     paid_rewards_of,
     reward_vec_env,
     score_reward_vec_env,
     score_rewards_of,
+    step_time_to_collision_s,
 )
+from drive.rollout import ExpertSource, run_episodes
 
 SCENARIO = ScenarioConfig(name="highway-fast")  # 3 lanes, discrete, 1 decision/s
 CONTINUOUS = SCENARIO.replace(action="continuous")  # 5 decisions/s
@@ -157,41 +159,56 @@ def test_a_negative_collision_penalty_is_refused():
         FinetuneConfig(scenario=SCENARIO, collision_penalty=-1.0)
 
 
-def test_closing_up_is_a_leader_less_than_the_scores_ttc_threshold_away():
-    # 10 m behind a leader 14 m/s slower: 0.71 s; 20 m behind one 5 m/s slower: 4 s; a slower car a lane over.
-    assert closes_up(observation(24, others=[(10 + 5, 0, -14)]), SCENARIO)
-    assert not closes_up(observation(24, others=[(20 + 5, 0, -5)]), SCENARIO)
-    assert not closes_up(observation(24, others=[(10 + 5, 4, -14)]), SCENARIO)
-    assert not closes_up(observation(24), SCENARIO)
+def test_a_steps_ttc_is_the_scores_box_ttc_over_the_frames_it_spans():
+    scenario = SCENARIO.replace(duration_s=10, sim="batch", vehicles_density=2.0)
+    config = MetricsConfig()
+    failing = 0
+    for episode in run_episodes(scenario, ExpertSource("random"), [3, 4, 5]):
+        recorded = time_to_collision(episode.frames, config)  # one frame at reset, then each step's
+        venv = make_sb3_vec_env(scenario, 1)
+        venv.record_trace = True
+        venv.seed(episode.seed)
+        venv.reset()
+        frames = venv.core.frames
+        for k, action in enumerate(episode.actions):
+            venv.step(np.asarray([action]))
+            if episode.ego["crashed"][k]:
+                break  # the recording stops at the crash's frame
+            expected = recorded[1 + k * frames : 1 + (k + 1) * frames].min()
+            assert step_time_to_collision_s(venv.core.trace, config)[0] == expected
+            failing += expected < config.ttc_pass_s
+    assert failing  # the random driver comes within the threshold in dense traffic
 
 
 @pytest.mark.parametrize("reward", ["highway", "score"])
-def test_a_ttc_penalty_charges_each_closing_decision_live_and_in_the_replay(reward, tmp_path):
+def test_a_ttc_penalty_charges_each_decision_whose_frames_fail_the_scores_ttc(reward):
     scenario = SCENARIO.replace(duration_s=10, sim="batch", vehicles_density=2.0)
-    collect(
-        CollectConfig(scenario=scenario, expert="random", n_episodes=4, out=tmp_path / "d", progress=False)
-    )
-    demos = load_demonstrations(tmp_path / "d")
-    unpenalised = paid_rewards_of(demos, scenario, reward, 50.0)
-    paid = paid_rewards_of(demos, scenario, reward, 50.0, ttc_penalty=2.0)
-    charged = np.isclose(unpenalised - paid, 2.0, atol=1e-6)
-    # The random driver closes up in dense traffic, never on a crashing decision, and nothing else changes.
-    assert charged.any() and not charged[demos.crashed].any()
-    np.testing.assert_allclose(paid[~charged], unpenalised[~charged], atol=1e-6)
-    for episode in np.unique(demos.episode_index):
-        rows = np.flatnonzero(demos.episode_index == episode)
-        venv = reward_vec_env(make_sb3_vec_env(scenario, 1), scenario, reward, 50.0, ttc_penalty=2.0)
-        venv.seed(int(demos.seeds[rows[0]]))
-        venv.reset()
-        live = [float(venv.step(np.asarray([demos.executed_actions[row]]))[1][0]) for row in rows]
-        kept = len(rows) if demos.crashed[rows[-1]] else len(rows) - 1
-        np.testing.assert_allclose(live[:kept], paid[rows[:kept]], atol=1e-6)
+    config = MetricsConfig()
+    charged = 0
+    for seed in (3, 4, 5):
+        actions = np.random.default_rng(seed).integers(0, 5, 10)
+        plain = reward_vec_env(make_sb3_vec_env(scenario, 1), scenario, reward, 50.0)
+        penalised = reward_vec_env(make_sb3_vec_env(scenario, 1), scenario, reward, 50.0, ttc_penalty=2.0)
+        for venv in (plain, penalised):
+            venv.seed(seed)
+            venv.reset()
+        for action in actions:
+            _, paid, done, info = plain.step(np.asarray([action]))
+            _, penalty_paid, _, _ = penalised.step(np.asarray([action]))
+            ttc = step_time_to_collision_s(penalised.unwrapped.core.trace, config)[0]
+            closing = ttc < config.ttc_pass_s and not info[0]["crashed"]
+            np.testing.assert_allclose(paid - penalty_paid, 2.0 * closing, atol=1e-6)
+            charged += closing
+            if done[0]:
+                break
+    assert charged
 
 
-def test_a_ttc_penalty_needs_kinematics_on_a_straight_highway():
+def test_a_ttc_penalty_needs_the_batched_core_and_no_demonstrations():
     with pytest.raises(ValueError, match="TTC penalty is -1"):
         FinetuneConfig(scenario=SCENARIO, ttc_penalty=-1.0)
-    with pytest.raises(ValueError, match="--ttc-penalty reads the kinematics observation"):
-        FinetuneConfig(scenario=SCENARIO.replace(observation="image", sim="fast"), ttc_penalty=1.0)
-    with pytest.raises(ValueError, match="straight highway roads, not merge"):
-        FinetuneConfig(scenario=ScenarioConfig(name="merge"), ttc_penalty=1.0)
+    with pytest.raises(ValueError, match="--ttc-penalty reads the batched core's simulation frames"):
+        FinetuneConfig(scenario=SCENARIO.replace(sim="fast"), ttc_penalty=1.0)
+    with pytest.raises(ValueError, match="use --demo-ratio 0"):
+        FinetuneConfig(algorithm="sac", scenario=CONTINUOUS, ttc_penalty=1.0, demo_ratio=0.5)
+    FinetuneConfig(algorithm="sac", scenario=CONTINUOUS, ttc_penalty=1.0, demo_ratio=0.0)

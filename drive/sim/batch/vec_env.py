@@ -88,6 +88,8 @@ class BatchVecEnv(VecEnv):
     ):
         self.core = core
         self.crash_replay = crash_replay
+        self.record_trace = False
+        """Whether each step keeps its simulation frames in `core.trace` (drive.rewards' TTC penalty reads them)."""
         self.render_mode = None
         super().__init__(core.num_envs, observation_space, action_space)
         self._actions: np.ndarray | None = None
@@ -106,7 +108,7 @@ class BatchVecEnv(VecEnv):
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         assert self._actions is not None, "step_async comes first"
-        result = self.core.step(self._actions)
+        result = self.core.step(self._actions, trace=self.record_trace)
         self._actions = None
         done = result.terminated | result.truncated
         infos: list[dict[str, Any]] = []
