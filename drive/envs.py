@@ -385,6 +385,16 @@ def crash_replay_of(venv: Any) -> Any:
     return getattr(venv.unwrapped, "crash_replay", None)
 
 
+def traced_core_of(venv: Any) -> Any:
+    """The batched core under an SB3 VecEnv, set to keep each step's simulation frames in its `trace` (None: the
+    VecEnv is not on the batched core)."""
+    inner = venv.unwrapped
+    if not hasattr(inner, "record_trace"):
+        return None
+    inner.record_trace = True
+    return inner.core
+
+
 def make_batch_core(scenario: ScenarioConfig, num_envs: int) -> Any:
     """The batched core of `num_envs` envs of a scenario (`BatchCore`), for those who step it themselves."""
     from drive.sim.batch.core import BatchCore

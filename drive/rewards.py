@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 
-from drive.envs import LANE_WIDTH_M, ScenarioConfig
+from drive.envs import LANE_WIDTH_M, ScenarioConfig, traced_core_of
 from drive.experts.scene import OCCUPANCY_M, Scene, time_to_collision_s
 from drive.metrics import MetricsConfig, time_to_collision
 from drive.sim.batch import dynamics
@@ -209,10 +209,9 @@ def _collision_penalty_vec_env(venv: Any, penalty: float) -> Any:
 def _ttc_penalty_vec_env(venv: Any, penalty: float) -> Any:
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
-    core_env = venv.unwrapped
-    if not hasattr(core_env, "record_trace"):
+    core = traced_core_of(venv)
+    if core is None:
         raise ValueError("--ttc-penalty reads the batched core's simulation frames: add --sim batch")
-    core_env.record_trace = True
     threshold = MetricsConfig().ttc_pass_s
     # Only whether a TTC is below the threshold matters: projected no further, the boxes meet at the same
     # times below it, and far fewer pairs are close enough to be projected.
@@ -225,7 +224,7 @@ def _ttc_penalty_vec_env(venv: Any, penalty: float) -> Any:
         def step_wait(self) -> Any:
             observations, rewards, dones, infos = self.venv.step_wait()
             crashed = np.array([bool(info.get("crashed", False)) for info in infos])
-            closing = (step_time_to_collision_s(core_env.core.trace, up_to_threshold) < threshold) & ~crashed
+            closing = (step_time_to_collision_s(core.trace, up_to_threshold) < threshold) & ~crashed
             return observations, rewards - np.float32(penalty) * closing, dones, infos
 
     return TTCPenaltyVecEnv(venv)
