@@ -10,11 +10,12 @@ the pairs asked for. `--pooled` then tests the pairs together, each pair's seeds
 policy of every pair against the second (five BC fits against their five ensembles, say).
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001
 
 import argparse
 from pathlib import Path
 
+import drive  # noqa: F401  (before numpy and torch: it pins their CPU paths)
 import pandas as pd
 
 from drive.pipeline import paired_verdict
