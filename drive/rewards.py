@@ -27,8 +27,8 @@ both charge a crash about 4 (the decisions it cuts off), which 80 decisions 2 m/
 Either can also charge a TTC penalty (`--ttc-penalty`) for each decision that does not crash but, in any
 simulation frame it spans, leaves the ego less than the score's 0.95 s from another vehicle by the score's own
 box TTC. The score fails an episode's TTC term at its first such frame, 5/16 of the episode's score, which
-neither reward charges: the score reward's TTC term reads the observation at each decision, which sees about one
-failure in seventy (docs/RESULTS.md), and highway-env's reward has none. A policy paid either closes up to go
+neither reward charges: the score reward's TTC term reads the observation at each decision, which sees one failing
+episode in 35 to 70 (docs/RESULTS.md), and highway-env's reward has none. A policy paid either closes up to go
 faster. The frames come from the batched core, so demonstrations, which record decisions only, cannot be charged.
 """
 
