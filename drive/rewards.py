@@ -44,7 +44,7 @@ from drive.envs import LANE_WIDTH_M, ScenarioConfig, traced_core_of
 from drive.experts.scene import OCCUPANCY_M, Scene, time_to_collision_s
 from drive.metrics import MetricsConfig, time_to_collision
 from drive.sim.batch import dynamics
-from drive.sim.frames import N_NEIGHBOURS, NEIGHBOUR_RADIUS_M
+from drive.sim.batch.frames import neighbours_of
 
 if TYPE_CHECKING:
     from drive.dataset import Demonstrations
@@ -236,16 +236,7 @@ def step_time_to_collision_s(trace: np.ndarray, config: MetricsConfig | None = N
     the neighbours a frame recording keeps: the score's TTC, frame by frame."""
     envs, frames = trace.shape[:2]
     states = trace.reshape(envs * frames, *trace.shape[2:])
-    ego, others = states[:, 0], states[:, 1:]
-    distances = np.linalg.norm(others[..., :2] - ego[:, None, :2], axis=2)
-    near = distances <= NEIGHBOUR_RADIUS_M
-    order = np.argsort(np.where(near, distances, np.inf), axis=1, kind="stable")[:, :N_NEIGHBOURS]
-    kept = np.take_along_axis(near, order, axis=1)
-    chosen = np.take_along_axis(others, order[..., None], axis=1)  # (rows, neighbours, 6)
-
-    def neighbour(values: np.ndarray) -> np.ndarray:  # NaN where no neighbour is: never a TTC candidate
-        return np.where(kept, values, np.nan)
-
+    ego = states[:, 0]
     record = {
         "x_m": ego[:, 0],
         "y_m": ego[:, 1],
@@ -253,12 +244,7 @@ def step_time_to_collision_s(trace: np.ndarray, config: MetricsConfig | None = N
         "speed_mps": ego[:, 3],
         "length_m": np.full(len(ego), dynamics.LENGTH),
         "width_m": np.full(len(ego), dynamics.WIDTH),
-        "nb_x_m": neighbour(chosen[..., 0]),
-        "nb_y_m": neighbour(chosen[..., 1]),
-        "nb_heading_rad": neighbour(chosen[..., 2]),
-        "nb_speed_mps": neighbour(chosen[..., 3]),
-        "nb_length_m": neighbour(np.full(kept.shape, dynamics.LENGTH)),
-        "nb_width_m": neighbour(np.full(kept.shape, dynamics.WIDTH)),
+        **neighbours_of(states)[0],
     }
     ttc = time_to_collision(record, config or MetricsConfig())
     return ttc.reshape(envs, frames).min(axis=1) if frames else np.full(envs, np.inf)

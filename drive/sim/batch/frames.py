@@ -189,8 +189,7 @@ class TraceRecorder:
         gap = np.where(has_leader, ahead - longitudinal - (dynamics.LENGTH + dynamics.LENGTH) / 2, math.inf)
         leader_speed = np.where(has_leader, leader[:, 3], math.nan)
         others = states[:, 1:]
-        distances = np.linalg.norm(others[..., :2] - states[:, :1, :2], axis=2)  # (frames, others)
-        near = distances <= NEIGHBOUR_RADIUS_M
+        neighbours, near = neighbours_of(states)
         # The mean speed of the vehicles near: np.mean of each frame's own row, as FrameRecorder takes it
         # (frames with as many near vehicles share one call, row by row; the same sums).
         traffic_speed = np.full(n, math.nan)
@@ -199,26 +198,36 @@ class TraceRecorder:
             rows = np.flatnonzero(counts == k)
             columns = np.nonzero(near[rows])[1].reshape(len(rows), k)
             traffic_speed[rows] = others[rows[:, None], columns, 3].mean(axis=1)
-        order = np.argsort(np.where(near, distances, np.inf), axis=1, kind="stable")[:, :N_NEIGHBOURS]
-        kept = np.take_along_axis(near, order, axis=1)  # the nearest first; far ones sort last
-        width = order.shape[1]
-        neighbours = {name: np.full((n, N_NEIGHBOURS), np.nan) for name in NEIGHBOUR_FRAME_SIGNALS}
-        neighbours["nb_id"] = np.full((n, N_NEIGHBOURS), -1, dtype=np.int64)
-        neighbours["nb_id"][:, :width] = np.where(kept, order + 1, -1)  # the ego is vehicle 0 on the road
-        chosen = others[frames[:, None], order]  # (frames, width, 6)
-        for name, column in (
-            ("nb_x_m", 0),
-            ("nb_y_m", 1),
-            ("nb_heading_rad", 2),
-            ("nb_speed_mps", 3),
-            ("nb_crashed", 5),
-        ):
-            neighbours[name][:, :width] = np.where(kept, chosen[..., column], np.nan)
-        neighbours["nb_length_m"][:, :width] = np.where(kept, dynamics.LENGTH, np.nan)
-        neighbours["nb_width_m"][:, :width] = np.where(kept, dynamics.WIDTH, np.nan)
         return {
             "leader_gap_m": gap,
             "leader_speed_mps": leader_speed,
             "traffic_speed_mps": traffic_speed,
             **neighbours,
         }
+
+
+def neighbours_of(states: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The neighbour signals (NEIGHBOUR_FRAME_SIGNALS) of traced frames `states` (frames, vehicles, 6), as a
+    frame recording keeps them: the nearest N_NEIGHBOURS within NEIGHBOUR_RADIUS_M, NaN (id -1) where there are
+    fewer; and which vehicles are near (frames, vehicles - 1)."""
+    n, others = len(states), states[:, 1:]
+    distances = np.linalg.norm(others[..., :2] - states[:, :1, :2], axis=2)  # (frames, others)
+    near = distances <= NEIGHBOUR_RADIUS_M
+    order = np.argsort(np.where(near, distances, np.inf), axis=1, kind="stable")[:, :N_NEIGHBOURS]
+    kept = np.take_along_axis(near, order, axis=1)  # the nearest first; far ones sort last
+    width = order.shape[1]
+    neighbours = {name: np.full((n, N_NEIGHBOURS), np.nan) for name in NEIGHBOUR_FRAME_SIGNALS}
+    neighbours["nb_id"] = np.full((n, N_NEIGHBOURS), -1, dtype=np.int64)
+    neighbours["nb_id"][:, :width] = np.where(kept, order + 1, -1)  # the ego is vehicle 0 on the road
+    chosen = others[np.arange(n)[:, None], order]  # (frames, width, 6)
+    for name, column in (
+        ("nb_x_m", 0),
+        ("nb_y_m", 1),
+        ("nb_heading_rad", 2),
+        ("nb_speed_mps", 3),
+        ("nb_crashed", 5),
+    ):
+        neighbours[name][:, :width] = np.where(kept, chosen[..., column], np.nan)
+    neighbours["nb_length_m"][:, :width] = np.where(kept, dynamics.LENGTH, np.nan)
+    neighbours["nb_width_m"][:, :width] = np.where(kept, dynamics.WIDTH, np.nan)
+    return neighbours, near
