@@ -732,3 +732,51 @@ def test_the_score_reward_pays_the_training_envs_and_the_demonstrations(policies
     np.testing.assert_array_equal(relabelled["rewards"], score_rewards_of(demos, scored.scenario)[rows])
     np.testing.assert_array_equal(recorded["rewards"], demos.rewards[rows].astype(np.float32))
     assert not np.allclose(recorded["rewards"], relabelled["rewards"])
+
+
+def test_rechoose_chain_chooses_among_both_stages_by_the_first_start(tmp_path):
+    """`tools/rechoose_checkpoint.py --chain` pools a run continued from another run's checkpoint into one curve,
+    steps counted from the first run's start, and keeps a later checkpoint that beats only the first start; it
+    reads finished validation reports again rather than driving; it refuses a run that did not continue the one
+    before."""
+    figures = {  # (return, score) per checkpoint step
+        "first": {0: (20.0, 0.80), 100: (19.0, 0.99), 200: (21.0, 0.80)},
+        "second": {0: (21.0, 0.80), 50: (21.0, 0.85), 100: (20.5, 0.95)},
+        "stray": {0: (21.0, 0.80), 50: (21.0, 0.90)},
+    }
+    inits = {"first": None, "second": "first/checkpoints/step-200", "stray": "first/checkpoints/step-150"}
+    out = tmp_path / "rechosen"
+    for name, rows in figures.items():
+        run = tmp_path / name
+        run.mkdir()
+        curve = [
+            {"step": s, "return_mean": r, "score": c, "collision_rate": 0.0} for s, (r, c) in rows.items()
+        ]
+        config = {"n_eval_episodes": 2, "best_by": "score-at-start-return", "init": inits[name]}
+        if inits[name]:
+            config["init"] = str(tmp_path / inits[name])
+        state = {"config": config, "curve": curve, "best": curve[0]}
+        (run / "finetune-state.json").write_text(json.dumps(state))
+        labels = [f"step-{s}" for s in rows]
+        summary = {
+            "seeds": [8000002, 8000004],
+            "policy_specs": {label: f"{label}={run / 'checkpoints' / label}" for label in labels},
+            "policies": {f"step-{row['step']}": row for row in curve},
+        }
+        (out / name).mkdir(parents=True)
+        (out / name / "summary.json").write_text(json.dumps(summary))
+    tool = [sys.executable, str(Path(__file__).parents[1] / "tools" / "rechoose_checkpoint.py")]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    first, second = str(tmp_path / "first"), str(tmp_path / "second")
+    args = ["--chain", "--episodes", "3", "--out", str(out)]
+    chained = subprocess.run([*tool, first, second, *args], capture_output=True, text=True, env=env)
+    assert chained.returncode == 0, chained.stderr
+    second_alone, chain = chained.stdout.split("\nsecond: ")[1].split("\nfirst then second: ")
+    assert "     50  return   21.00  score 0.850  collisions 0.00%  <- chosen" in second_alone
+    assert "    300  second  return   20.50  score 0.950  collisions 0.00%  <- chosen" in chain
+    assert "    200  second" not in chain  # the second run's start is the first run's step 200, listed once
+    assert f"chosen checkpoint: {tmp_path / 'second' / 'checkpoints' / 'step-100'}" in chain
+    stray = subprocess.run(
+        [*tool, first, str(tmp_path / "stray"), *args], capture_output=True, text=True, env=env
+    )
+    assert stray.returncode == 2 and "not a checkpoint of" in stray.stderr, stray.stderr
