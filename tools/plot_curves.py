@@ -4,7 +4,8 @@
         --run "PPO from scratch=policies/highway-fast-ppo-scratch" --line "rule expert=22.70/1" \
         --line "BC=22.53/5" --out docs/finetune-curves.png
 
-Each run is LABEL=FOLDER with the curve.csv `drive finetune` writes; each line is LABEL=RETURN,
+Each run is LABEL=FOLDER with the curve.csv `drive finetune` writes, or LABEL=FOLDER@STEP for a run continued from
+another run's checkpoint at STEP, drawn from there on; each line is LABEL=RETURN,
 LABEL=RETURN/COLLISION% or LABEL=RETURN/COLLISION%/SCORE, drawn horizontally on the return panel and, given
 a collision rate or a score, on those too (say where its figures were measured: runs evaluate on validation
 seeds).
@@ -26,7 +27,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--run", action="append", required=True, help="LABEL=FOLDER holding curve.csv")
+    parser.add_argument("--run", action="append", required=True, help="LABEL=FOLDER[@STEP] holding curve.csv")
     parser.add_argument(
         "--line",
         action="append",
@@ -38,12 +39,17 @@ def main() -> None:
     figure, (returns, collisions, scores) = plt.subplots(1, 3, figsize=(15, 3.6))
     for item in args.run:
         label, _, folder = item.partition("=")
+        folder, _, start = folder.partition("@")
+        if start and not start.isdigit():
+            parser.error(
+                f"--run {item!r}: the step after @ is {start!r}; write LABEL=FOLDER@STEP, e.g. run@1007616"
+            )
         if not (Path(folder) / "curve.csv").is_file():
             parser.error(
                 f"--run {item!r}: no curve.csv in {folder}; give LABEL=FOLDER of a drive finetune run"
             )
         rows = list(csv.DictReader((Path(folder) / "curve.csv").open()))
-        steps = [int(r["step"]) for r in rows]
+        steps = [int(start or 0) + int(r["step"]) for r in rows]
         returns.plot(steps, [float(r["return_mean"]) for r in rows], marker="o", label=label)
         returns.fill_between(
             steps,
