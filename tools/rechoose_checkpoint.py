@@ -14,7 +14,8 @@ chosen checkpoints is `drive eval`'s.
 
 With `--chain` the runs are the stages of one fine-tuning, each started (`--init`) from a checkpoint of the run
 before it: their checkpoints are pooled into one curve, steps counted from the first run's start, and the first
-run's rule and start choose among all of them.
+run's rule and start choose among all of them. Run it from the folder the runs were started in: an --init recorded
+as a relative path is read from there.
 """
 
 from __future__ import annotations
