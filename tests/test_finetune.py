@@ -780,3 +780,7 @@ def test_rechoose_chain_chooses_among_both_stages_by_the_first_start(tmp_path):
         [*tool, first, str(tmp_path / "stray"), *args], capture_output=True, text=True, env=env
     )
     assert stray.returncode == 2 and "not a checkpoint of" in stray.stderr, stray.stderr
+    (out / "stray" / "summary.json").write_text("{not json")
+    corrupt = subprocess.run([*tool, str(tmp_path / "stray"), *args], capture_output=True, text=True, env=env)
+    assert corrupt.returncode == 2 and "unreadable" in corrupt.stderr and "--overwrite" in corrupt.stderr
+    assert (out / "stray" / "summary.json").read_text() == "{not json"  # refused, not replaced

@@ -39,9 +39,15 @@ def _validation_figures(
     specs = {label: f"{label}={run / 'checkpoints' / label}" for label in labels}
     report = out / run.name / "summary.json"
     if report.is_file() and not overwrite:
-        summary = json.loads(report.read_text())
-        first, last = summary["seeds"]
-        if summary["policy_specs"] == specs and last - first + 1 == n_episodes:
+        try:
+            summary = json.loads(report.read_text())
+            first, last = summary["seeds"]
+            reusable = summary["policy_specs"] == specs and last - first + 1 == n_episodes
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise RunError(
+                f"{report} is unreadable ({error!r}): pass --overwrite to drive it again"
+            ) from error
+        if reusable:
             return summary["policies"]
     return evaluate(
         EvalConfig(
@@ -149,8 +155,11 @@ def main() -> None:
     states = {}
     for run in args.runs:
         try:
-            states[run] = json.loads((run / "finetune-state.json").read_text())
-        except (OSError, ValueError) as error:
+            state = json.loads((run / "finetune-state.json").read_text())
+            if not {"config", "curve", "best"} <= state.keys() or "n_eval_episodes" not in state["config"]:
+                raise ValueError("no config, curve or best")
+            states[run] = state
+        except (OSError, ValueError, AttributeError, TypeError) as error:
             parser.error(f"{run} is not a readable drive finetune run ({error}): pass its output folder")
     curves = {}
     for run, state in states.items():
