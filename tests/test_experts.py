@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -40,6 +41,35 @@ def test_rule_picks_its_thresholds_by_whether_it_can_slow_below_the_traffic():
     assert RuleExpert(3, np.array([20.0, 25.0, 30.0])).config == RuleConfig.brisk_floored()
     assert RuleExpert(3, np.array([10.0, 15.0, 20.0, 25.0, 30.0])).config == RuleConfig.brisk()
     assert RuleConfig.brisk().lane_choice.follower_check == "kinematic"
+
+
+def _platoon_obs(beyond_dx_m: float | None, beyond_speed_mps: float = 15.0) -> np.ndarray:
+    """Ego in lane 1 at 25 m/s, both lanes beside blocked alongside, a 23 m/s leader 30 m ahead (bumper to
+    bumper) and, `beyond_dx_m` ahead of the ego (centres), a car ahead of that leader."""
+    obs = np.zeros((15, 9), dtype=np.float32)
+    obs[0, :6] = [1, 0.0, 4 / 20, 25 / 80, 0, 1]
+    obs[1, :6] = [1, 35 / 200, 0, -2 / 80, 0, 1]
+    obs[2, :6] = [1, 3 / 200, 4 / 20, 0, 0, 1]
+    obs[3, :6] = [1, 3 / 200, -4 / 20, 0, 0, 1]
+    if beyond_dx_m is not None:
+        obs[4, :6] = [1, beyond_dx_m / 200, 0, (beyond_speed_mps - 25) / 80, 0, 1]
+    return obs
+
+
+def test_rule_below_the_traffic_brakes_for_a_leader_about_to_brake_for_its_platoon():
+    set_points = np.array([10.0, 15.0, 20.0, 25.0, 30.0])
+    expert = RuleExpert(3, set_points)
+    # 13 m behind a car 8 m/s slower, highway-env's IDM brakes the leader at 6 m/s^2: a second from now it
+    # closes on the ego's lane at 17 m/s, 3.75 s away. The ego slows now instead of speeding up.
+    assert expert.act(_platoon_obs(35.0 + 13.0)) == 4  # SLOWER
+    # The same leader 80 m behind a car at its own speed, or alone, or unseen by a rule that does not
+    # anticipate, invites speed.
+    assert expert.act(_platoon_obs(35.0 + 80.0, beyond_speed_mps=23.0)) == 3  # FASTER
+    assert expert.act(_platoon_obs(None)) == 3
+    blind = RuleExpert(3, set_points, replace(RuleConfig.brisk(), anticipation_s=0.0))
+    assert blind.act(_platoon_obs(35.0 + 13.0)) == 3
+    # At a floor above the traffic, early braking only adds time at the floor: that rule does not anticipate.
+    assert RuleConfig.brisk_floored().anticipation_s == 0.0
 
 
 def _dead_end_obs(side_dx_m: float, side_speed_mps: float) -> np.ndarray:

@@ -87,6 +87,7 @@ def main() -> None:
         "--target-speeds", help="speed set-points in m/s, e.g. 10,15,20,25,30 (default: highway-env's)"
     )
     parser.add_argument("--policy-frequency", type=int, help="decisions per second (default: the scenario's)")
+    parser.add_argument("--density", type=float, help="traffic density (default: the scenario's)")
     parser.add_argument(
         "--variant",
         action="append",
@@ -102,7 +103,10 @@ def main() -> None:
         )
     try:
         scenario = ScenarioConfig(
-            name=args.scenario, target_speeds_mps=speeds, policy_frequency_hz=args.policy_frequency
+            name=args.scenario,
+            target_speeds_mps=speeds,
+            policy_frequency_hz=args.policy_frequency,
+            vehicles_density=args.density,
         )
     except ValueError as error:
         parser.error(str(error))

@@ -127,10 +127,13 @@ def _drop_unused_checks(settings: dict[str, Any]) -> dict[str, Any]:
     """`settings` without the lane-change checks added after datasets recorded settings, where they are off, so
     those datasets resume and compare as before."""
     out = {}
+    anticipating = settings.get("anticipation_s", 0.0) != 0.0
     for key, value in settings.items():
         if isinstance(value, dict):
             value = _drop_unused_checks(value)
         if key == "far_lane_behind_m" and value == 0.0:
+            continue
+        if key in ("anticipation_s", "anticipated_brake_mps2") and not anticipating:
             continue
         out[key] = value
     return out

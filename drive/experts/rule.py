@@ -12,7 +12,7 @@ import numpy as np
 
 from drive.envs import LANE_WIDTH_M
 from drive.experts.lane_choice import LaneChoiceConfig, choose_lane, lane_change_is_safe
-from drive.experts.scene import Scene, time_to_collision_s
+from drive.experts.scene import Neighbour, Scene, idm_acceleration, time_to_collision_s
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
 # A slowest set-point at or above this cannot follow highway-fast's traffic (about 20.5 m/s on average).
@@ -23,6 +23,21 @@ SETTLED_HEADING_RAD = 0.02
 # `rule-far-lane` waits while a car in the lane beyond the target one is alongside or this close behind: at 5 Hz,
 # 100 interventions in 1,000 validation episodes against 199 (autonomy 98.0% against 96.1%) at 0.7% less speed.
 FAR_LANE_BEHIND_M = 5.0
+
+
+def anticipated(
+    leader: Neighbour, beyond: Neighbour | None, horizon_s: float, min_brake_mps2: float
+) -> Neighbour:
+    """The leader at the speed it will have after `horizon_s`, when highway-env's IDM (gaps between centres, 10 m
+    at a standstill, braking at most 6 m/s^2) makes it brake harder than `min_brake_mps2` for the car beyond it.
+    Its desired speed is taken to be its speed now, as for traffic cruising at its own set-point."""
+    if beyond is None:
+        return leader
+    between = Neighbour(beyond.gap_m - leader.gap_m, beyond.speed_mps)  # centre to centre: equal lengths
+    accel = max(idm_acceleration(leader.speed_mps, between, leader.speed_mps, min_gap_m=10.0), -6.0)
+    if accel > -min_brake_mps2:
+        return leader
+    return Neighbour(leader.gap_m, max(leader.speed_mps + accel * horizon_s, 0.0))
 
 
 def holds_lane_changes(decision_period_s: float) -> bool:
@@ -63,6 +78,12 @@ class RuleConfig:
         )
     )
     """Margins accepted for a lane change when staying means a collision within emergency_ttc_s."""
+    anticipation_s: float = 0.0
+    """The braking and speed-up checks see the leader at the speed it will have this much later, when IDM
+    (highway-env's traffic) has it brake hard for the car ahead of it: in a tight platoon the leader brakes before
+    its speed shows it (0: the leader's speed now)."""
+    anticipated_brake_mps2: float = 2.0
+    """How hard the leader must be about to brake for `anticipation_s` to count it."""
 
     @classmethod
     def brisk(cls) -> RuleConfig:
@@ -78,6 +99,7 @@ class RuleConfig:
             brake_headway_s=0.7,
             speed_up_headway_s=0.8,
             emergency_ttc_s=4.0,
+            anticipation_s=1.0,
         )
 
     @classmethod
@@ -107,6 +129,7 @@ class RuleConfig:
             emergency_ttc_s=15.0,
             dead_end_ttc_s=15.0,
             dead_end_neighbour_m=30.0,
+            anticipation_s=0.0,  # braking early for a platoon only adds time at a floor above the traffic
         )
 
     def watching_far_lane(self) -> RuleConfig:
@@ -156,6 +179,11 @@ class RuleExpert:
         v = scene.speed_mps
         leader = scene.leader(scene.lane)
         set_point = int(np.argmin(np.abs(self.target_speeds_mps - v)))
+        if cfg.anticipation_s > 0.0 and leader is not None:
+            beyond = scene.leaders(scene.lane, 2)[1:]
+            leader = anticipated(
+                leader, beyond[0] if beyond else None, cfg.anticipation_s, cfg.anticipated_brake_mps2
+            )
         ttc = time_to_collision_s(v, leader)
         too_close = leader is not None and (ttc < cfg.brake_ttc_s or leader.gap_m < cfg.brake_headway_s * v)
 

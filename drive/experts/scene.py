@@ -124,6 +124,13 @@ class Scene:
         i = int(np.argmin(np.where(mask, self.others[:, 0], np.inf)))
         return Neighbour(max(self.others[i, 0] - VEHICLE_LENGTH_M, 0.0), float(self.others[i, 2]))
 
+    def leaders(self, lane: int, count: int) -> list[Neighbour]:
+        """The `count` nearest vehicles ahead of the ego's front bumper in `lane`, nearest first."""
+        mask = self._in_lane(lane) & (self.others[:, 0] > 0.0)
+        ahead = self.others[mask]
+        ahead = ahead[np.argsort(ahead[:, 0], kind="stable")][:count]
+        return [Neighbour(max(float(dx) - VEHICLE_LENGTH_M, 0.0), float(vx)) for dx, _, vx, _ in ahead]
+
     def speeds_near(self, lane: int, behind_m: float, ahead_m: float) -> np.ndarray:
         """Speeds (m/s) of the vehicles in `lane` whose centres lie between behind_m behind and ahead_m ahead."""
         dx = self.others[:, 0]
