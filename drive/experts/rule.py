@@ -89,7 +89,11 @@ class RuleConfig:
     def brisk(cls) -> RuleConfig:
         """Short headways, small lane-change gains, and new followers judged by whether they can brake in time
         rather than by IDM's comfort. On highway-fast with set-points of 10-30 m/s it drove 24.1 m/s without a
-        collision over 600 validation episodes, against 22.8 m/s for the cautious set (docs/RESULTS.md)."""
+        collision over 600 validation episodes, against 22.8 m/s for the cautious set (docs/RESULTS.md).
+
+        It reads the leader a second ahead, as IDM brakes it for its own leader: in dense traffic (density 2)
+        at 1 Hz, 33 collisions in 800 validation episodes against 139, for 0.03 m/s on highway-fast's own
+        traffic (docs/RESULTS.md)."""
         # A car moving into the target lane, or just ahead in the lane beyond it (it may move into the target
         # lane at the same moment), waits the lane change: 0 collisions in 600 validation episodes, against 3.
         lane_choice = replace(LaneChoiceConfig.brisk(), merge_horizon_s=1.0, far_lane_window_m=10.0)
