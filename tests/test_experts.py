@@ -59,8 +59,8 @@ def _platoon_obs(beyond_dx_m: float | None, beyond_speed_mps: float = 15.0) -> n
 def test_rule_below_the_traffic_brakes_for_a_leader_about_to_brake_for_its_platoon():
     set_points = np.array([10.0, 15.0, 20.0, 25.0, 30.0])
     expert = RuleExpert(3, set_points)
-    # 13 m behind a car 8 m/s slower, highway-env's IDM brakes the leader at 6 m/s^2: a second from now it
-    # closes on the ego's lane at 17 m/s, 3.75 s away. The ego slows now instead of speeding up.
+    # 13 m behind a car 8 m/s slower, highway-env's IDM brakes the leader at 6 m/s^2: read at the 17 m/s it
+    # will drive a second from now, it is 3.75 s away. The ego slows now instead of speeding up.
     assert expert.act(_platoon_obs(35.0 + 13.0)) == 4  # SLOWER
     # The same leader 80 m behind a car at its own speed, or alone, or unseen by a rule that does not
     # anticipate, invites speed.
