@@ -25,14 +25,10 @@ SETTLED_HEADING_RAD = 0.02
 FAR_LANE_BEHIND_M = 5.0
 
 
-def anticipated(
-    leader: Neighbour, beyond: Neighbour | None, horizon_s: float, min_brake_mps2: float
-) -> Neighbour:
+def anticipated(leader: Neighbour, beyond: Neighbour, horizon_s: float, min_brake_mps2: float) -> Neighbour:
     """The leader at the speed it will have after `horizon_s`, when highway-env's IDM (gaps between centres, 10 m
     at a standstill, braking at most 6 m/s^2) makes it brake harder than `min_brake_mps2` for the car beyond it.
     Its desired speed is taken to be its speed now, as for traffic cruising at its own set-point."""
-    if beyond is None:
-        return leader
     between = Neighbour(beyond.gap_m - leader.gap_m, beyond.speed_mps)  # centre to centre: equal lengths
     accel = max(idm_acceleration(leader.speed_mps, between, leader.speed_mps, min_gap_m=10.0), -6.0)
     if accel > -min_brake_mps2:
@@ -183,11 +179,9 @@ class RuleExpert:
         v = scene.speed_mps
         leader = scene.leader(scene.lane)
         set_point = int(np.argmin(np.abs(self.target_speeds_mps - v)))
-        if cfg.anticipation_s > 0.0 and leader is not None:
-            beyond = scene.leaders(scene.lane, 2)[1:]
-            leader = anticipated(
-                leader, beyond[0] if beyond else None, cfg.anticipation_s, cfg.anticipated_brake_mps2
-            )
+        ahead = scene.leaders(scene.lane, 2) if cfg.anticipation_s > 0.0 else []
+        if len(ahead) == 2:
+            leader = anticipated(ahead[0], ahead[1], cfg.anticipation_s, cfg.anticipated_brake_mps2)
         ttc = time_to_collision_s(v, leader)
         too_close = leader is not None and (ttc < cfg.brake_ttc_s or leader.gap_m < cfg.brake_headway_s * v)
 
