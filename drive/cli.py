@@ -506,6 +506,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         collision_penalty=args.collision_penalty,
         ttc_penalty=args.ttc_penalty,
         crash_replay=args.crash_replay,
+        crash_rewind=args.crash_rewind,
         critic_warmup_steps=args.critic_warmup,
         pretrain_steps=args.pretrain_steps,
         pretrain_learning_rate=args.pretrain_lr,
@@ -765,6 +766,7 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--collision-penalty", FinetuneConfig, "collision_penalty")
     _option(ft, "--ttc-penalty", FinetuneConfig, "ttc_penalty")
     _option(ft, "--crash-replay", FinetuneConfig, "crash_replay")
+    _option(ft, "--crash-rewind", FinetuneConfig, "crash_rewind")
     _option(ft, "--critic-warmup", FinetuneConfig, "critic_warmup_steps", dest="critic_warmup")
     _option(ft, "--pretrain-steps", FinetuneConfig, "pretrain_steps")
     _option(ft, "--pretrain-lr", FinetuneConfig, "pretrain_learning_rate", dest="pretrain_lr")

@@ -366,17 +366,21 @@ def make_vector_env(scenario: ScenarioConfig, num_envs: int) -> gym.vector.Vecto
 
 
 def make_sb3_vec_env(
-    scenario: ScenarioConfig, num_envs: int, crash_replay: float = 0.0, replay_seed: int = 0
+    scenario: ScenarioConfig,
+    num_envs: int,
+    crash_replay: float = 0.0,
+    replay_seed: int = 0,
+    crash_rewind: int = 0,
 ) -> Any:
     """The batched core as an SB3 VecEnv of `num_envs` envs (`PPO("MlpPolicy", venv)` trains on it); a share
     `crash_replay` of its episodes drive a crashed episode's traffic again (`CrashReplay`, seeded by
-    `replay_seed`)."""
+    `replay_seed`), from its spawn or `crash_rewind` decisions before the crash."""
     if scenario.sim != "batch":
         raise ValueError(f"make_sb3_vec_env runs the batched core: got sim={scenario.sim!r}")
     from drive.sim.batch.env import spaces_of
     from drive.sim.batch.vec_env import BatchVecEnv, CrashReplay
 
-    replay = CrashReplay(crash_replay, replay_seed) if crash_replay else None
+    replay = CrashReplay(crash_replay, replay_seed, crash_rewind) if crash_replay else None
     return BatchVecEnv(make_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()), replay)
 
 

@@ -157,6 +157,9 @@ class FinetuneConfig:
     """Share of the training episodes that drive the traffic of a recent training episode that crashed again,
     each crash up to 3 times (0: off; the batched core). Crashes come about once in 2,000 decisions on the
     training traffic; replays put the learner back where it failed (drive.sim.batch.vec_env.CrashReplay)."""
+    crash_rewind: int = 0
+    """Decisions before the crash that a replay starts from, in the state the crashed episode was in there (0:
+    from the episode's spawn). Kinematics observations only: an image stack would start empty part-way."""
     critic_warmup_steps: int | None = None
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off);
     default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch and for DQN, whose Q
@@ -236,6 +239,12 @@ class FinetuneConfig:
             raise ValueError(f"crash replay is {self.crash_replay}: use a share in [0, 1], e.g. 0.5")
         if self.crash_replay and self.scenario.sim != "batch":
             raise ValueError("--crash-replay replays traffic on the batched core: add --sim batch")
+        if self.crash_rewind < 0:
+            raise ValueError(f"crash rewind is {self.crash_rewind}: use 0 (from the spawn) or more decisions")
+        if self.crash_rewind and not self.crash_replay:
+            raise ValueError("--crash-rewind says where crash replays start: add --crash-replay, e.g. 0.5")
+        if self.crash_rewind and self.scenario.observation != "kinematics":
+            raise ValueError("--crash-rewind starts replays part-way, which an image stack cannot: drop it")
         warmup = self.critic_warmup_steps
         value_based = ALGORITHMS[self.algorithm].critic_head is None
         if warmup and value_based:
@@ -622,7 +631,13 @@ def _vec_env(config: FinetuneConfig) -> Any:
     n_envs = config.n_envs
     assert n_envs is not None  # settled by the config
     if config.scenario.sim == "batch":  # all envs in lockstep in this process; the same episodes
-        venv = make_sb3_vec_env(config.scenario, n_envs, config.crash_replay, replay_seed=config.seed)
+        venv = make_sb3_vec_env(
+            config.scenario,
+            n_envs,
+            config.crash_replay,
+            replay_seed=config.seed,
+            crash_rewind=config.crash_rewind,
+        )
     else:
         venv = make_vec_env(
             functools.partial(make_env, config.scenario),

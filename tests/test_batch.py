@@ -201,6 +201,34 @@ def test_crash_replay_drives_a_crashed_episodes_traffic_again_then_the_fresh_one
     assert restored.queue == replay.queue and restored.rng.random() == replay.rng.random()
 
 
+def test_a_rewound_crash_replay_starts_where_the_crashed_episode_was_that_many_decisions_before():
+    """Always FASTER in dense traffic: a replay rewound 2 decisions starts in the crashed episode's state 2
+    decisions before its crash (the same observation) and, the actions being the same, crashes after 2; its
+    queue entry survives a JSON round trip."""
+    from drive.sim.batch.vec_env import CrashReplay
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=8, vehicles_density=2.0, sim="batch")
+    venv = make_sb3_vec_env(scenario, 1, crash_replay=1.0, crash_rewind=2)
+    venv.seed(5)
+    obs, episode, episodes = venv.reset(), [], []
+    for _ in range(60):
+        episode.append(obs[0].copy())
+        obs, _, dones, infos = venv.step(np.array([3]))  # FASTER
+        if dones[0]:
+            episodes.append((episode, bool(infos[0]["crashed"])))
+            episode = []
+    crashed_at = next(i for i, (frames, crashed) in enumerate(episodes) if crashed and len(frames) > 2)
+    frames = episodes[crashed_at][0]
+    replays = episodes[crashed_at + 1 : crashed_at + 1 + CrashReplay.REPLAYS_PER_CRASH]
+    assert len(replays) == CrashReplay.REPLAYS_PER_CRASH
+    for replay_frames, crashed in replays:
+        assert crashed and len(replay_frames) == 2
+        assert np.array_equal(replay_frames[0], frames[-2])
+    restored = CrashReplay(1.0, seed=1, rewind=2)
+    restored.load_state_dict(json.loads(json.dumps(venv.crash_replay.state_dict())))
+    assert restored.queue == venv.crash_replay.queue
+
+
 def test_ppo_trains_on_the_sb3_vec_env():
     from stable_baselines3 import PPO
 

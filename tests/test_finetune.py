@@ -416,6 +416,31 @@ def test_crash_replay_is_a_share_on_the_batched_core_and_a_run_keeps_its_queue(p
     assert counts["fresh_crashed"] > 0 and counts["replayed"] > 0, counts
 
 
+def test_crash_rewind_starts_replays_part_way_and_needs_crash_replay_on_kinematics(
+    policies, tmp_path, monkeypatch
+):
+    from drive.sim.batch.vec_env import CrashReplay
+
+    with pytest.raises(ValueError, match="crash rewind is -1"):
+        _small(scenario=TINY.replace(sim="batch"), crash_replay=0.5, crash_rewind=-1)
+    with pytest.raises(ValueError, match="add --crash-replay"):
+        _small(scenario=TINY.replace(sim="batch"), crash_rewind=3)
+    with pytest.raises(ValueError, match="image stack"):
+        _small(scenario=TINY.replace(sim="batch", observation="image"), crash_replay=0.5, crash_rewind=3)
+    starts, real_choose = [], CrashReplay.choose
+
+    def recording_choose(self, *args):
+        chosen = real_choose(self, *args)
+        starts.extend(start for start in chosen if start is not None)
+        return chosen
+
+    monkeypatch.setattr(CrashReplay, "choose", recording_choose)
+    dense = TINY.replace(sim="batch", vehicles_density=2.0)
+    out = tmp_path / "rewound"
+    finetune(_small(scenario=dense, init=policies["bc"], out=out, n_envs=4, crash_replay=1.0, crash_rewind=3))
+    assert starts and all("part_way" in start for start in starts)
+
+
 def test_a_resumed_run_goes_on_with_the_crash_replay_it_checkpointed(policies, tmp_path, monkeypatch):
     import drive.finetune as module
     from drive.sim.batch.vec_env import CrashReplay

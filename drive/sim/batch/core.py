@@ -85,6 +85,12 @@ class StepResult:
 
 REWARD_TERMS = ("collision_reward", "right_lane_reward", "high_speed_reward", "on_road_reward")
 
+# BatchCore's arrays that hold an env's state between decisions; the generator matters only at a spawn.
+_STATE_ARRAYS = (
+    "x", "y", "heading", "speed", "lane", "target_lane", "target_speed", "has_target", "speed_index",
+    "timer", "delta", "steering", "acceleration", "crashed", "impact", "has_impact", "count", "time",
+)  # fmt: skip
+
 
 class BatchCore:
     """`num_envs` episodes of one scenario; `reset` and `step` work on all envs or on a mask of them."""
@@ -159,11 +165,16 @@ class BatchCore:
     ) -> np.ndarray:
         """Start a new episode in each env of `mask` (all by default); `seeds[e]` reseeds env e's generator
         as `env.reset(seed=...)` does, None continues it. `replays[e]`, an earlier episode's `spawn_states`
-        entry, drives that episode's traffic again and leaves env e's generator where it was. Returns every
-        env's observation."""
+        entry, drives that episode's traffic again, and `{"part_way": {name: row}}` (rows of `state_arrays`)
+        starts env e where that state was, part-way through an episode; both leave env e's generator where it
+        was. Returns every env's observation (an image stack starts empty)."""
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         for e in np.flatnonzero(mask).tolist():
             replay = None if replays is None else replays[e]
+            if replay is not None and "part_way" in replay:
+                self.spawn_states[e] = None  # an episode begun part-way has no spawn of its own
+                self._restore(e, replay["part_way"])
+                continue
             if replay is not None:
                 generator = np.random.Generator(getattr(np.random, replay["bit_generator"])())
                 generator.bit_generator.state = replay
@@ -176,6 +187,15 @@ class BatchCore:
             self.spawn_states[e] = dict(generator.bit_generator.state)
             self._spawn(e, generator)
         return self.observe(mask, restart=True)
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """Every array that holds the envs' state between two decisions (row e: env e), by name: what `reset`
+        restores from a `replays` entry that holds `{"part_way": ...}`."""
+        return {name: getattr(self, name) for name in _STATE_ARRAYS}
+
+    def _restore(self, e: int, state: dict[str, Any]) -> None:
+        for name, rows in self.state_arrays().items():
+            rows[e] = np.asarray(state[name], dtype=rows.dtype)
 
     def _spawn(self, e: int, rng: np.random.Generator) -> None:
         for rows in (self.x, self.y, self.heading, self.speed, self.steering, self.acceleration, self.timer):

@@ -27,34 +27,75 @@ class CrashReplay:
     al. 2021) replays the levels with the most to learn, puts the learner back where it failed. Each crash is
     replayed at most `REPLAYS_PER_CRASH` times, so traffic where no action escapes cannot fill the runs; a
     replay that crashes again is not queued again. The other episodes are each env's fresh ones, the episodes
-    it would drive without replays."""
+    it would drive without replays.
+
+    With `rewind` > 0 a replay starts `rewind` decisions before the crash (at the episode's start if it had
+    fewer), in the state the crashed episode was in there, as restarting from states along a trajectory
+    (Salimans and Chen 2018) puts the learner at the decisions that matter: a crash is mostly decided in its
+    last few decisions (docs/RESULTS.md, "Where the learners' crashes come from"), and a replay from the
+    spawn spends the rest of its episode getting there, or drives elsewhere."""
 
     REPLAYS_PER_CRASH = 3
 
-    def __init__(self, share: float, seed: int):
+    def __init__(self, share: float, seed: int, rewind: int = 0):
         if not 0.0 <= share <= 1.0:
             raise ValueError(f"crash replay share is {share}: use a share in [0, 1], e.g. 0.5")
+        if rewind < 0:
+            raise ValueError(f"crash rewind is {rewind}: use 0 (replay from the spawn) or more decisions")
         self.share = share
+        self.rewind = rewind
         self.rng = np.random.default_rng(seed)
-        self.queue: list[tuple[dict[str, Any], int]] = []  # (spawn state, replays left), oldest first
+        # (a spawn state or {"part_way": state}, and the replays left), oldest first
+        self.queue: list[tuple[dict[str, Any], int]] = []
         self.replaying: list[bool] = []  # per env: whether its current episode is a replay
+        # With a rewind: each env's state before each of its last `rewind` decisions (history[d % rewind]
+        # before global decision d), and the decisions its current episode has taken.
+        self.history: dict[str, np.ndarray] = {}
+        self.decisions = np.zeros(0, dtype=np.int64)
+        self.steps = 0
         # Ended episodes so far, fresh and replayed, and how many of each crashed.
         self.counts = {"fresh": 0, "fresh_crashed": 0, "replayed": 0, "replayed_crashed": 0}
 
     def restart(self, num_envs: int) -> None:
         """Every env starts a fresh episode (a reset of all envs)."""
         self.replaying = [False] * num_envs
+        self.decisions = np.zeros(num_envs, dtype=np.int64)
+
+    def remember(self, core: BatchCore) -> None:
+        """Before a step: keep the envs' states, for a rewound replay of a crash in the next `rewind` steps."""
+        if not self.rewind:
+            return
+        arrays = core.state_arrays()
+        if not self.history:
+            self.history = {
+                name: np.zeros((self.rewind, *rows.shape), rows.dtype) for name, rows in arrays.items()
+            }
+        for name, rows in arrays.items():
+            self.history[name][self.steps % self.rewind] = rows
+        self.steps += 1
+        self.decisions += 1
+
+    def _start_of(self, core: BatchCore, e: int) -> dict[str, Any] | None:
+        """Where a replay of env e's crash (in the step just taken) starts: its spawn, or with a rewind
+        `{"part_way": ...}`, the state `rewind` decisions before the crash or at the episode's start."""
+        if not self.rewind:
+            return core.spawn_states[e]
+        back = min(self.rewind, int(self.decisions[e]))  # steps back to the state wanted, the last one 1
+        slot = (self.steps - back) % self.rewind
+        return {"part_way": {name: rows[slot, e].tolist() for name, rows in self.history.items()}}
 
     def choose(self, core: BatchCore, ended: np.ndarray, crashed: np.ndarray) -> list[dict[str, Any] | None]:
-        """Queue the crashes among the `ended` episodes; the spawn state each ended env replays (None: fresh)."""
+        """Queue the crashes among the `ended` episodes; where each ended env starts its next episode: the
+        start of a replay (see `_start_of`), or None for a fresh one."""
         replays: list[dict[str, Any] | None] = [None] * core.num_envs
         for e in np.flatnonzero(ended).tolist():
             kind = "replayed" if self.replaying[e] else "fresh"
             self.counts[kind] += 1
             self.counts[f"{kind}_crashed"] += bool(crashed[e])
-            state = core.spawn_states[e]
-            if crashed[e] and not self.replaying[e] and state is not None:
+            state = self._start_of(core, e) if crashed[e] and not self.replaying[e] else None
+            if state is not None:
                 self.queue.append((state, self.REPLAYS_PER_CRASH))
+            self.decisions[e] = 0
         for e in np.flatnonzero(ended).tolist():
             self.replaying[e] = bool(self.queue) and self.rng.random() < self.share
             if self.replaying[e]:
@@ -108,6 +149,8 @@ class BatchVecEnv(VecEnv):
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         assert self._actions is not None, "step_async comes first"
+        if self.crash_replay is not None:
+            self.crash_replay.remember(self.core)
         result = self.core.step(self._actions, trace=self.record_trace)
         self._actions = None
         done = result.terminated | result.truncated
