@@ -31,9 +31,11 @@ class CrashReplay:
 
     With `rewind` > 0 a replay starts `rewind` decisions before the crash (at the episode's start if it had
     fewer), in the state the crashed episode was in there, as restarting from states along a trajectory
-    (Salimans and Chen 2018) puts the learner at the decisions that matter: a crash is mostly decided in its
-    last few decisions (docs/RESULTS.md, "Where the learners' crashes come from"), and a replay from the
-    spawn spends the rest of its episode getting there, or drives elsewhere."""
+    (Salimans and Chen 2018) puts the learner at the decisions that matter, where a replay from the spawn
+    spends most of its episode getting there, or drives elsewhere. Which decisions those are depends on the
+    learner: docs/RESULTS.md ("Where the learners' crashes come from", "Crash replays that start five
+    decisions before the crash") finds most of one PPO policy's crashes decided in their last five decisions
+    and half of a later one's 6-27 decisions ahead."""
 
     REPLAYS_PER_CRASH = 3
 
