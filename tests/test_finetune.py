@@ -809,3 +809,42 @@ def test_rechoose_chain_chooses_among_both_stages_by_the_first_start(tmp_path):
     corrupt = subprocess.run([*tool, str(tmp_path / "stray"), *args], capture_output=True, text=True, env=env)
     assert corrupt.returncode == 2 and "unreadable" in corrupt.stderr and "--overwrite" in corrupt.stderr
     assert (out / "stray" / "summary.json").read_text() == "{not json"  # refused, not replaced
+
+
+def test_average_checkpoints_writes_the_mean_of_their_weights_and_refuses_other_networks_in_one_line(
+    tmp_path,
+):
+    """`tools/average_checkpoints.py`: the mean of two policies' weights, opened by `PPO.load`; policies of
+    different networks, or an --out that holds a policy, are refused with one line and nothing written."""
+    from stable_baselines3 import PPO
+
+    from drive.policies import model_card, save_policy
+
+    env = make_env(TINY)
+    for name, seed, network in (("a", 0, "mlp"), ("b", 1, "mlp"), ("other", 0, "attention")):
+        model = new_model(TINY, "ppo", env, seed=seed, network=network)
+        save_policy(model, tmp_path / name, model_card("finetune-checkpoint", model, TINY, "ppo", network))
+    tool = [sys.executable, str(Path(__file__).parents[1] / "tools" / "average_checkpoints.py")]
+    env_vars = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+
+    def run(*args: Path | str) -> subprocess.CompletedProcess:
+        return subprocess.run([*tool, *map(str, args)], capture_output=True, text=True, env=env_vars)
+
+    done = run(tmp_path / "a", tmp_path / "b", "--out", tmp_path / "mean")
+    assert done.returncode == 0, done.stderr
+    weights = [PPO.load(tmp_path / name / "model.zip").policy.state_dict() for name in ("a", "b", "mean")]
+    for key, mean in weights[2].items():
+        if mean.is_floating_point():
+            assert torch.allclose(mean, (weights[0][key] + weights[1][key]) / 2), key
+    assert read_card(tmp_path / "mean")["averaged"] == [str(tmp_path / "a"), str(tmp_path / "b")]
+    for args, message in (
+        ((tmp_path / "a", tmp_path / "other", "--out", tmp_path / "bad"), "different networks"),
+        ((tmp_path / "a", tmp_path / "missing", "--out", tmp_path / "bad"), "no policy at"),
+        ((tmp_path / "a", tmp_path / "b", "--out", tmp_path / "mean"), "already holds a policy"),
+    ):
+        refused = run(*args)
+        last = refused.stderr.strip().splitlines()[-1]
+        assert refused.returncode == 2 and message in last and "Traceback" not in refused.stderr, (
+            refused.stderr
+        )
+    assert not (tmp_path / "bad").exists()

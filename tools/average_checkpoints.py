@@ -24,14 +24,17 @@ from drive.policies import PolicyError, load_model, read_card, save_policy
 
 def average_weights(state_dicts: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     """The element-wise mean of each floating-point tensor; other tensors (counters) from the first."""
-    keys = state_dicts[0].keys()
-    if any(state.keys() != keys for state in state_dicts[1:]):
+    first = state_dicts[0]
+    if any(
+        state.keys() != first.keys() or any(state[key].shape != first[key].shape for key in first)
+        for state in state_dicts[1:]
+    ):
         raise PolicyError("the checkpoints have different networks: average checkpoints of one run")
     return {
         key: torch.stack([state[key] for state in state_dicts]).mean(dim=0)
-        if state_dicts[0][key].is_floating_point()
-        else state_dicts[0][key]
-        for key in keys
+        if first[key].is_floating_point()
+        else first[key]
+        for key in first
     }
 
 
@@ -46,14 +49,13 @@ def main() -> None:
         parser.error(f"{args.out} already holds a policy: pass another --out")
     try:
         models = [load_model(path) for path in args.checkpoints]
-    except PolicyError as error:
+        models[0].policy.load_state_dict(average_weights([model.policy.state_dict() for model in models]))
+        card = read_card(args.checkpoints[0])
+        card["kind"] = "checkpoint-average"
+        card["averaged"] = [str(path) for path in args.checkpoints]
+        save_policy(models[0], args.out, card)
+    except (PolicyError, OSError) as error:
         parser.error(str(error))
-    average = average_weights([model.policy.state_dict() for model in models])
-    models[0].policy.load_state_dict(average)
-    card = read_card(args.checkpoints[0])
-    card["kind"] = "checkpoint-average"
-    card["averaged"] = [str(path) for path in args.checkpoints]
-    save_policy(models[0], args.out, card)
     print(f"{args.out}: the mean of {len(models)} checkpoints")
 
 
