@@ -221,6 +221,16 @@ def _add_engine_options(parser: argparse.ArgumentParser) -> None:
     _option(group, "--ray-address", CollectConfig, "ray_address")
 
 
+def _numbers(flag: str, text: str | None) -> tuple[float, ...] | None:
+    """A comma-separated list of numbers given to `flag` (None where it was not given)."""
+    if text is None:
+        return None
+    try:
+        return tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag} {text!r} is not a comma-separated list of numbers") from None
+
+
 def _trained_settings_from_args(
     args: argparse.Namespace, policies: tuple[str, ...], observation: str
 ) -> dict[str, Any]:
@@ -230,12 +240,7 @@ def _trained_settings_from_args(
 
     settings = policy_settings(list(policies), observation)
     if args.target_speeds_mps:
-        try:
-            settings["target_speeds_mps"] = tuple(float(s) for s in args.target_speeds_mps.split(","))
-        except ValueError:
-            raise ValueError(
-                f"--target-speeds {args.target_speeds_mps!r} is not a comma-separated list of numbers"
-            ) from None
+        settings["target_speeds_mps"] = _numbers("--target-speeds", args.target_speeds_mps)
     if args.policy_frequency_hz is not None:
         settings["policy_frequency_hz"] = args.policy_frequency_hz
     if args.image_size_px:
@@ -507,6 +512,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         ttc_penalty=args.ttc_penalty,
         crash_replay=args.crash_replay,
         crash_rewind=args.crash_rewind,
+        train_densities=_numbers("--train-densities", args.train_densities),
         critic_warmup_steps=args.critic_warmup,
         pretrain_steps=args.pretrain_steps,
         pretrain_learning_rate=args.pretrain_lr,
@@ -791,6 +797,15 @@ def build_parser() -> argparse.ArgumentParser:
     _option(ft, "--eval-episodes", FinetuneConfig, "n_eval_episodes", dest="eval_episodes")
     _option(ft, "--confirm-episodes", FinetuneConfig, "confirm_episodes")
     _option(ft, "--eval-workers", FinetuneConfig, "n_eval_workers", dest="eval_workers")
+    _option(
+        ft,
+        "--train-densities",
+        FinetuneConfig,
+        "train_densities",
+        type=str,
+        metavar="D,D,...",
+        default_text="the scenario's --density; comma-separated, e.g. 1,1.75",
+    )
     _option(ft, "--eval-density", FinetuneConfig, "eval_density")
     _option(ft, "--best-by", FinetuneConfig, "best_by")
     _option(ft, "--overwrite", FinetuneConfig, "overwrite")

@@ -371,17 +371,20 @@ def make_sb3_vec_env(
     crash_replay: float = 0.0,
     replay_seed: int = 0,
     crash_rewind: int = 0,
+    densities: tuple[float, ...] | None = None,
 ) -> Any:
     """The batched core as an SB3 VecEnv of `num_envs` envs (`PPO("MlpPolicy", venv)` trains on it); a share
     `crash_replay` of its episodes drive a crashed episode's traffic again (`CrashReplay`, seeded by
-    `replay_seed`), from its spawn or `crash_rewind` decisions before the crash."""
+    `replay_seed`), from its spawn or `crash_rewind` decisions before the crash; `densities` splits the envs
+    over traffic densities (see `make_batch_core`)."""
     if scenario.sim != "batch":
         raise ValueError(f"make_sb3_vec_env runs the batched core: got sim={scenario.sim!r}")
     from drive.sim.batch.env import spaces_of
     from drive.sim.batch.vec_env import BatchVecEnv, CrashReplay
 
     replay = CrashReplay(crash_replay, replay_seed, crash_rewind) if crash_replay else None
-    return BatchVecEnv(make_batch_core(scenario, num_envs), *spaces_of(scenario.resolved()), replay)
+    core = make_batch_core(scenario, num_envs, densities)
+    return BatchVecEnv(core, *spaces_of(scenario.resolved()), replay)
 
 
 def crash_replay_of(venv: Any) -> Any:
@@ -399,11 +402,14 @@ def traced_core_of(venv: Any) -> Any:
     return inner.core
 
 
-def make_batch_core(scenario: ScenarioConfig, num_envs: int) -> Any:
-    """The batched core of `num_envs` envs of a scenario (`BatchCore`), for those who step it themselves."""
+def make_batch_core(
+    scenario: ScenarioConfig, num_envs: int, densities: tuple[float, ...] | None = None
+) -> Any:
+    """The batched core of `num_envs` envs of a scenario (`BatchCore`), for those who step it themselves;
+    `densities` splits the envs over traffic densities in place of the scenario's (env e at densities[e % k])."""
     from drive.sim.batch.core import BatchCore
 
-    return BatchCore(scenario.name, scenario.resolved(), num_envs, _default_target_speeds())
+    return BatchCore(scenario.name, scenario.resolved(), num_envs, _default_target_speeds(), densities)
 
 
 def _make_highway_env(render_mode: str | None = None, **scenario_fields: Any) -> gym.Env:

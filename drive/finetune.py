@@ -109,6 +109,16 @@ EXPLORATION_DEFAULTS = {"dqn": (0.02, 0.05), "td3": (0.05, 0.1)}
 TARGET_UPDATE_GRADIENT_STEPS = 500
 
 
+def check_train_densities(densities: tuple[float, ...], scenario: ScenarioConfig) -> None:
+    """Refuse a density mix the batched core cannot split its envs over, in one line."""
+    if scenario.sim != "batch":
+        raise ValueError("--train-densities splits the batched core's envs: add --sim batch")
+    if scenario.vehicles_density is not None:
+        raise ValueError("--train-densities replaces --density: pass one of them")
+    if not densities or not all(math.isfinite(d) and d > 0 for d in densities):
+        raise ValueError(f"train densities {list(densities)}: use positive numbers, e.g. 1,1.75")
+
+
 def validation_scenario(scenario: ScenarioConfig, eval_density: float | None) -> ScenarioConfig:
     """The training scenario, in the traffic density of the validation evaluations where one is given."""
     return scenario if eval_density is None else scenario.replace(vehicles_density=eval_density)
@@ -160,6 +170,10 @@ class FinetuneConfig:
     crash_rewind: int = 0
     """Decisions before the crash that a replay starts from, in the state the crashed episode was in there (0:
     from the episode's spawn). Kinematics observations only: an image stack would start empty part-way."""
+    train_densities: tuple[float, ...] | None = None
+    """Traffic densities the training envs are split over, in place of the scenario's one (env e drives
+    densities[e % k]; the batched core), so that a run meets dense traffic's states while it keeps the training
+    traffic's speed (None: the scenario's). Validation drives the scenario's density, or --eval-density."""
     critic_warmup_steps: int | None = None
     """Steps during which only the critic learns, on rollouts of the frozen pretrained actor (0: off);
     default 5,000 (at most half the budget) with a pretrained actor, 0 from scratch and for DQN, whose Q
@@ -245,6 +259,8 @@ class FinetuneConfig:
             raise ValueError("--crash-rewind says where crash replays start: add --crash-replay, e.g. 0.5")
         if self.crash_rewind and self.scenario.observation != "kinematics":
             raise ValueError("--crash-rewind starts replays part-way, which an image stack cannot: drop it")
+        if self.train_densities is not None:
+            check_train_densities(self.train_densities, self.scenario)
         warmup = self.critic_warmup_steps
         value_based = ALGORITHMS[self.algorithm].critic_head is None
         if warmup and value_based:
@@ -304,6 +320,10 @@ class FinetuneConfig:
                 raise ValueError(f"{name} is {value}: use at least 1")
         if self.n_envs is not None and self.n_envs > 1_000:  # each training seed's block has 1,000 RL seeds
             raise ValueError(f"{self.n_envs} envs: use at most 1,000")
+        if self.train_densities and self.n_envs is not None and self.n_envs < len(self.train_densities):
+            raise ValueError(
+                f"{self.n_envs} envs cannot drive {len(self.train_densities)} train densities: pass more --envs"
+            )
         if self.utd_ratio is not None and not self.utd_ratio > 0:
             raise ValueError(f"update-to-data ratio is {self.utd_ratio}: use a positive value, e.g. 0.25")
         if warmup < 0 or warmup >= self.total_timesteps:
@@ -637,6 +657,7 @@ def _vec_env(config: FinetuneConfig) -> Any:
             config.crash_replay,
             replay_seed=config.seed,
             crash_rewind=config.crash_rewind,
+            densities=config.train_densities,
         )
     else:
         venv = make_vec_env(

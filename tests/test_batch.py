@@ -229,6 +229,27 @@ def test_a_rewound_crash_replay_starts_where_the_crashed_episode_was_that_many_d
     assert restored.queue == venv.crash_replay.queue
 
 
+def test_train_densities_split_the_envs_and_a_crash_replays_at_the_density_it_spawned_at():
+    """Envs 0 and 1 of a core split over densities 1 and 2 spawn what one-density cores spawn from the same
+    seeds; env 1's spawn, replayed on env 0, brings back its density-2 traffic."""
+    from drive.envs import make_batch_core
+
+    scenario = ScenarioConfig(name="highway-fast", duration_s=8, sim="batch")
+    mixed = make_batch_core(scenario, 2, densities=(1.0, 2.0))
+    mixed.reset(seeds=[3, 4])
+    for e, density in enumerate((1.0, 2.0)):
+        alone = make_batch_core(scenario.replace(vehicles_density=density), 2)
+        alone.reset(seeds=[3, 4])
+        assert np.array_equal(mixed.x[e], alone.x[e]) and np.array_equal(mixed.speed[e], alone.speed[e])
+    sparse_x, dense_x = mixed.x[0].copy(), mixed.x[1].copy()
+    assert not np.array_equal(sparse_x, dense_x)
+    replay = json.loads(json.dumps(mixed.spawn_states[1]))
+    mixed.reset(replays=[replay, None])
+    assert np.array_equal(mixed.x[0], dense_x)
+    with pytest.raises(ValueError, match="traffic densities \\[1.0, 0.0\\]"):
+        make_batch_core(scenario, 2, densities=(1.0, 0.0))
+
+
 def test_ppo_trains_on_the_sb3_vec_env():
     from stable_baselines3 import PPO
 

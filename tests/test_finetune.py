@@ -441,6 +441,32 @@ def test_crash_rewind_starts_replays_part_way_and_needs_crash_replay_on_kinemati
     assert starts and all("part_way" in start for start in starts)
 
 
+def test_train_densities_split_the_batched_envs_and_validation_keeps_the_scenarios_density(
+    policies, tmp_path
+):
+    import drive.finetune as module
+
+    batch = TINY.replace(sim="batch")
+    with pytest.raises(ValueError, match="add --sim batch"):
+        _small(scenario=TINY.replace(sim="fast"), train_densities=(1.0, 1.75))
+    with pytest.raises(ValueError, match="replaces --density"):
+        _small(scenario=batch.replace(vehicles_density=1.5), train_densities=(1.0, 1.75))
+    with pytest.raises(ValueError, match="train densities \\[1.0, -1.0\\]"):
+        _small(scenario=batch, train_densities=(1.0, -1.0))
+    with pytest.raises(ValueError, match="1 envs cannot drive 2 train densities"):
+        _small(scenario=batch, train_densities=(1.0, 1.75))
+    config = _small(
+        scenario=batch, init=policies["bc"], out=tmp_path / "mix", n_envs=4, train_densities=(1.0, 1.75)
+    )
+    venv = module._vec_env(config)
+    assert venv.unwrapped.core.densities.tolist() == [1.0, 1.75, 1.0, 1.75]
+    venv.close()
+    finetune(config)
+    card = read_card(tmp_path / "mix")
+    assert card["training"]["train_densities"] == [1.0, 1.75]
+    assert card["scenario"]["vehicles_density"] is None  # validated on the scenario's own traffic
+
+
 def test_a_resumed_run_goes_on_with_the_crash_replay_it_checkpointed(policies, tmp_path, monkeypatch):
     import drive.finetune as module
     from drive.sim.batch.vec_env import CrashReplay

@@ -14,6 +14,7 @@ vehicle's lane, as the core does. `unsupported_reason` names anything else, and 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -95,8 +96,16 @@ _STATE_ARRAYS = (
 class BatchCore:
     """`num_envs` episodes of one scenario; `reset` and `step` work on all envs or on a mask of them."""
 
-    def __init__(self, name: str, config: dict[str, Any], num_envs: int, default_target_speeds: np.ndarray):
-        """`config`: the resolved highway-env config of scenario `name` (ScenarioConfig.resolved())."""
+    def __init__(
+        self,
+        name: str,
+        config: dict[str, Any],
+        num_envs: int,
+        default_target_speeds: np.ndarray,
+        densities: tuple[float, ...] | None = None,
+    ):
+        """`config`: the resolved highway-env config of scenario `name` (ScenarioConfig.resolved()). `densities`
+        splits the envs over traffic densities in place of the config's (env e spawns at densities[e % k])."""
         reason = unsupported_reason(name, config)
         if reason is not None:
             raise ValueError(f"{reason}: --sim fast runs it")
@@ -108,7 +117,10 @@ class BatchCore:
         self.num_envs = num_envs
         self.lanes = int(config["lanes_count"])
         self.traffic = int(config["vehicles_count"])
-        self.density = config["vehicles_density"]
+        mix = densities or (config["vehicles_density"],)
+        if not all(math.isfinite(d) and d > 0 for d in mix):
+            raise ValueError(f"traffic densities {list(mix)}: use positive numbers, e.g. 1,1.75")
+        self.densities = np.array([mix[e % len(mix)] for e in range(num_envs)], dtype=float)
         self.ego_spacing = config["ego_spacing"]
         # Vehicle.create_random's spacing factor, computed by numpy as there.
         self.spacing_factor = float(np.exp(-5 / 40 * self.lanes))
@@ -175,17 +187,20 @@ class BatchCore:
                 self.spawn_states[e] = None  # an episode begun part-way has no spawn of its own
                 self._restore(e, replay["part_way"])
                 continue
+            density = float(self.densities[e])
             if replay is not None:
-                generator = np.random.Generator(getattr(np.random, replay["bit_generator"])())
-                generator.bit_generator.state = replay
+                spawn = dict(replay)
+                density = float(spawn.pop("density", density))
+                generator = np.random.Generator(getattr(np.random, spawn["bit_generator"])())
+                generator.bit_generator.state = spawn
             else:
                 seed = None if seeds is None else seeds[e]
                 if seed is not None or self.generators[e] is None:
                     self.generators[e] = seeding.np_random(seed)[0]
                 generator = self.generators[e]
                 assert generator is not None
-            self.spawn_states[e] = dict(generator.bit_generator.state)
-            self._spawn(e, generator)
+            self.spawn_states[e] = dict(generator.bit_generator.state) | {"density": density}
+            self._spawn(e, generator, density)
         return self.observe(mask, restart=True)
 
     def state_arrays(self) -> dict[str, np.ndarray]:
@@ -197,7 +212,7 @@ class BatchCore:
         for name, rows in self.state_arrays().items():
             rows[e] = np.asarray(state[name], dtype=rows.dtype)
 
-    def _spawn(self, e: int, rng: np.random.Generator) -> None:
+    def _spawn(self, e: int, rng: np.random.Generator, density: float) -> None:
         for rows in (self.x, self.y, self.heading, self.speed, self.steering, self.acceleration, self.timer):
             rows[e] = 0.0
         self.delta[e], self.target_speed[e], self.impact[e] = 0.0, 0.0, 0.0
@@ -213,7 +228,7 @@ class BatchCore:
             lanes_drawn[i] = rng.integers(self.lanes)
             uniforms[i] = rng.random(3)  # speed, gap, then randomize_behavior's delta
         self._dynamics.place_vehicles(
-            e, lanes_drawn, uniforms, self.lanes, self.spacing_factor, self.ego_spacing, 1 / self.density,
+            e, lanes_drawn, uniforms, self.lanes, self.spacing_factor, self.ego_spacing, 1 / density,
             not self.continuous, self.target_speeds,
             self.x, self.y, self.speed, self.lane, self.target_lane, self.target_speed, self.has_target,
             self.speed_index, self.timer, self.delta,
